@@ -1,0 +1,5 @@
+import sys
+
+from fourdrvo.cli import main
+
+sys.exit(main())
