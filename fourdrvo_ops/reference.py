@@ -98,7 +98,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, query_lengths: Optional[
         d = _sqdist(q[:, :, None, :], r[:, None, :, :])  # [B, M, N]
         rvalid = _valid_mask(N, ref_lengths, B, q.device) & torch.isfinite(r).all(-1)
         qvalid = _valid_mask(M, query_lengths, B, q.device) & torch.isfinite(q).all(-1)
-        ok = rvalid[:, None, :] & qvalid[:, :, None] & ~torch.isnan(d)
+        ok = rvalid[:, None, :] & qvalid[:, :, None] & torch.isfinite(d)
         d = torch.where(ok, d, torch.full_like(d, float("inf")))
         sd, si = torch.sort(d, dim=-1, stable=True)
         kk = min(k, N)

@@ -1,0 +1,139 @@
+"""Timing and reporting shared by the benchmarks.
+
+CUDA timings use CUDA events around each call (after warm-up), CPU timings time.perf_counter;
+both report the median and p90 over >= 100 timed runs. Results carry the device, torch, CUDA and
+git commit so a number can be traced to what produced it.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import torch
+
+RESULTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_fn(fn: Callable[[], object], device: str, runs: int = 100, warmup: int = 10,
+            min_runs: int = 100, budget_s: Optional[float] = None) -> Dict[str, float]:
+    """Median / p90 / mean in milliseconds of ``fn()`` over ``runs`` timed calls."""
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    times: List[float] = []
+    t_start = time.perf_counter()
+    n = max(runs, min_runs)
+    for i in range(n):
+        if device.startswith("cuda"):
+            a = torch.cuda.Event(enable_timing=True)
+            b = torch.cuda.Event(enable_timing=True)
+            a.record()
+            fn()
+            b.record()
+            b.synchronize()
+            times.append(a.elapsed_time(b))
+        else:
+            t0 = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - t0) * 1e3)
+        if budget_s is not None and time.perf_counter() - t_start > budget_s and i + 1 >= 10:
+            break
+    times.sort()
+    return {
+        "median_ms": statistics.median(times),
+        "p90_ms": times[min(len(times) - 1, int(0.9 * len(times)))],
+        "mean_ms": statistics.fmean(times),
+        "runs": len(times),
+    }
+
+
+def count_kernel_launches(fn: Callable[[], object]) -> int:
+    """Number of CUDA kernels one call of ``fn`` launches (torch profiler)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        fn()
+        torch.cuda.synchronize()
+    return sum(1 for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA
+               and not e.name.startswith(("Memcpy", "Memset", "cudaMemcpy")))
+
+
+def environment(device: str) -> Dict[str, object]:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=os.path.dirname(RESULTS_DIR)).stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, cwd=os.path.dirname(RESULTS_DIR)).stdout.strip()
+        if dirty:
+            commit += "+dirty"
+    except OSError:
+        commit = "unknown"
+    env = {
+        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "commit": commit,
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_threads": torch.get_num_threads(),
+    }
+    if device.startswith("cuda"):
+        env["device"] = torch.cuda.get_device_name(0)
+        env["sm_count"] = torch.cuda.get_device_properties(0).multi_processor_count
+    else:
+        env["device"] = f"CPU ({os.cpu_count()} cores, {torch.get_num_threads()} torch threads)"
+    return env
+
+
+def device_slug(env: Dict[str, object]) -> str:
+    name = str(env["device"]).split("(")[0].strip().lower()
+    return "".join(c if c.isalnum() else "-" for c in name).strip("-")
+
+
+def write_atomic(path: str, text: str) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def markdown_table(rows: List[Dict[str, object]], columns: List[str]) -> str:
+    out = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        out.append("| " + " | ".join(_fmt(r.get(c, "")) for c in columns) + " |")
+    return "\n".join(out)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def save_results(name: str, env: Dict[str, object], rows: List[Dict[str, object]], columns: List[str],
+                 notes: str = "") -> str:
+    stem = f"{name}-{device_slug(env)}-{env['date'][:10]}"
+    base = os.path.join(RESULTS_DIR, stem)
+    write_atomic(base + ".json", json.dumps({"env": env, "rows": rows}, indent=1))
+    md = [f"# {name} on {env['device']}", "",
+          f"torch {env['torch']}, CUDA {env['cuda']}, commit {env['commit']}, {env['date']}", ""]
+    if notes:
+        md += [notes, ""]
+    md.append(markdown_table(rows, columns))
+    write_atomic(base + ".md", "\n".join(md) + "\n")
+    return base

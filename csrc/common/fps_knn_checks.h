@@ -1,0 +1,55 @@
+// Argument checks of furthest_point_sample and knn, shared by the CPU and CUDA entry points.
+#pragma once
+
+#include "common/checks.h"
+
+namespace fourdrvo {
+
+inline void check_fps_args(const at::Tensor& points, int64_t k, const c10::optional<at::Tensor>& lengths,
+                           const c10::optional<at::Tensor>& start_idx) {
+  check_dim(points, 3, "points", "[B, N, D]");
+  check_float(points, "points");
+  check_positive(k, "k");
+  check_fits_int32(points.size(1), "points: N");
+  check_fits_int32(k, "k");
+  check_lengths(lengths, "lengths", points.size(0), points.size(1), points);
+  if (start_idx.has_value()) {
+    const at::Tensor& s = *start_idx;
+    check_index(s, "start_idx");
+    TORCH_CHECK_VALUE(s.dim() == 1 && s.size(0) == points.size(0), "start_idx: expected shape [",
+                      points.size(0), "], got ", describe(s));
+    check_same_device(points, "points", s, "start_idx");
+  }
+}
+
+inline void check_knn_args(const at::Tensor& query, const at::Tensor& ref, int64_t k,
+                           const c10::optional<at::Tensor>& qlen, const c10::optional<at::Tensor>& rlen) {
+  check_dim(query, 3, "query", "[B, M, D]");
+  check_dim(ref, 3, "ref", "[B, N, D]");
+  check_float(query, "query");
+  check_float(ref, "ref");
+  check_positive(k, "k");
+  check_same_device(query, "query", ref, "ref");
+  check_same_dtype(query, "query", ref, "ref");
+  TORCH_CHECK_VALUE(query.size(0) == ref.size(0), "ref: batch size ", ref.size(0), " does not match query's ",
+                    query.size(0));
+  TORCH_CHECK_VALUE(query.size(2) == ref.size(2), "ref: point dimension D=", ref.size(2),
+                    " does not match query's D=", query.size(2));
+  check_fits_int32(ref.size(1), "ref: N");
+  check_fits_int32(query.size(1), "query: M");
+  check_lengths(qlen, "query_lengths", query.size(0), query.size(1), query);
+  check_lengths(rlen, "ref_lengths", query.size(0), ref.size(1), query);
+}
+
+inline void check_knn_backward_args(const at::Tensor& grad, const at::Tensor& query, const at::Tensor& ref,
+                                    const at::Tensor& idx) {
+  check_dim(idx, 3, "idx", "[B, M, k]");
+  check_index(idx, "idx");
+  TORCH_CHECK_VALUE(grad.sizes() == idx.sizes(), "grad_dist2: expected the shape of idx, got ", describe(grad));
+  TORCH_CHECK_VALUE(idx.size(0) == query.size(0) && idx.size(1) == query.size(1), "idx: expected shape [B=",
+                    query.size(0), ", M=", query.size(1), ", k], got ", describe(idx));
+  check_same_device(query, "query", idx, "idx");
+  check_same_device(query, "query", grad, "grad_dist2");
+}
+
+}  // namespace fourdrvo

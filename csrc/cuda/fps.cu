@@ -1,0 +1,378 @@
+// furthest_point_sample on CUDA.
+//
+// Design (why it is fast): the k iterations of FPS are sequential, so the cost per iteration is
+// what matters. Each thread keeps its points' coordinates AND running min-distances in registers
+// (PPT points per thread, compile-time), so an iteration touches no global memory at all. The
+// argmax is a warp-shuffle reduction on a packed 64-bit key (distance bits << 32 | ~index): one
+// integer max gives "largest distance, then smallest index", the tie rule that makes CPU and CUDA
+// agree. The winner's coordinates travel with the key through the reduction, so no thread has to
+// read them back from memory. One __syncthreads per iteration (double-buffered warp slots).
+//
+// A cloud of B=1 would leave all but one SM idle; when B is small and N large, a cloud is split
+// over a thread-block cluster (Hopper, sm_90) of up to 16 CTAs that exchange their block winners
+// through distributed shared memory with one cluster barrier per iteration. This also multiplies
+// the register capacity: 16 CTAs x 512 threads x 16 points = 131072 points without any memory
+// traffic. Clouds beyond that, or D != 3, take a generic kernel (coordinates from global memory,
+// min-distances in a global scratch buffer).
+#include <ATen/Dispatch.h>
+#include <ATen/ops/empty.h>
+#include <cooperative_groups.h>
+#include <torch/library.h>
+
+#include <limits>
+
+#include "common/distance.h"
+#include "common/fps_knn_checks.h"
+#include "cuda/utils.cuh"
+
+namespace cg = cooperative_groups;
+
+namespace fourdrvo {
+namespace cuda {
+namespace {
+
+// Encoded per-point state: mind >= 0 finite point (its distance to the chosen set), -1 point with a
+// non-finite coordinate (loses to every finite point), -2 no point in this register slot.
+template <typename acc_t>
+struct FpsKey;
+
+template <>
+struct FpsKey<float> {
+  using Key = unsigned long long;
+  static __device__ __forceinline__ Key make(float mind, int idx) {
+    if (mind < -1.5f) return 0ull;
+    const unsigned hi = mind < 0.f ? 0u : __float_as_uint(mind) + 1u;  // non-negative float bits are monotone
+    return (Key(hi) << 32) | Key(0xFFFFFFFFu - unsigned(idx));
+  }
+  static __device__ __forceinline__ bool greater(Key a, Key b) { return a > b; }
+  static __device__ __forceinline__ int index(Key k) { return int(0xFFFFFFFFu - unsigned(k & 0xFFFFFFFFull)); }
+  static __device__ __forceinline__ Key shfl_xor(Key k, int m) { return __shfl_xor_sync(0xffffffffu, k, m); }
+  static __device__ __forceinline__ Key lowest() { return 0ull; }
+};
+
+// float64 distances do not fit a 32-bit half of the key: carry (distance, index) as a pair.
+template <>
+struct FpsKey<double> {
+  struct Key {
+    double d;
+    int idx;
+  };
+  static __device__ __forceinline__ Key make(double mind, int idx) { return mind < -1.5 ? lowest() : Key{mind, idx}; }
+  static __device__ __forceinline__ bool greater(Key a, Key b) {
+    return a.d > b.d || (a.d == b.d && a.idx < b.idx);
+  }
+  static __device__ __forceinline__ int index(Key k) { return k.idx; }
+  static __device__ __forceinline__ Key shfl_xor(Key k, int m) {
+    return Key{__shfl_xor_sync(0xffffffffu, k.d, m), __shfl_xor_sync(0xffffffffu, k.idx, m)};
+  }
+  static __device__ __forceinline__ Key lowest() { return Key{-3.0, 0x7fffffff}; }
+};
+
+template <typename acc_t, int D>
+struct Cand {
+  typename FpsKey<acc_t>::Key key;
+  acc_t c[D];
+};
+
+template <typename acc_t, int D>
+__device__ __forceinline__ void warp_argmax(Cand<acc_t, D>& x) {
+  using Ops = FpsKey<acc_t>;
+#pragma unroll
+  for (int off = 16; off > 0; off >>= 1) {
+    Cand<acc_t, D> o;
+    o.key = Ops::shfl_xor(x.key, off);
+#pragma unroll
+    for (int j = 0; j < D; ++j) o.c[j] = __shfl_xor_sync(0xffffffffu, x.c[j], off);
+    if (Ops::greater(o.key, x.key)) x = o;
+  }
+}
+
+template <typename scalar_t, typename acc_t, int PPT>
+__global__ void __launch_bounds__(512) fps_reg_kernel(const scalar_t* __restrict__ pts,
+                                                      const int64_t* __restrict__ lengths,
+                                                      const int64_t* __restrict__ start_idx,
+                                                      int64_t* __restrict__ out, int N, int k, int csize,
+                                                      int per_cta) {
+  constexpr int D = 3;
+  using Ops = FpsKey<acc_t>;
+  using C = Cand<acc_t, D>;
+  __shared__ C warp_slot[2][32];
+  __shared__ C cta_slot[2];
+  int rank = 0;
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  if (csize > 1) rank = int(cg::this_cluster().block_rank());
+#endif
+  const int64_t b = blockIdx.x / csize;
+  int n = lengths ? int(min(max(lengths[b], int64_t(0)), int64_t(N))) : N;
+  const int kk = min(k, n);
+  int64_t* ob = out + b * k;
+  if (rank == 0)
+    for (int j = kk + threadIdx.x; j < k; j += blockDim.x) ob[j] = -1;
+  if (n == 0) return;  // uniform over the cluster, so no CTA waits at a barrier alone
+  int s = start_idx ? int(start_idx[b]) : 0;
+  if (s < 0 || s >= n) s = 0;  // memory safety; the CPU path raises for this input
+  const scalar_t* P = pts + b * int64_t(N) * D;
+  const acc_t inf = std::numeric_limits<acc_t>::infinity();
+
+  acc_t px[PPT][D];
+  acc_t mind[PPT];
+  const int base = rank * per_cta;
+#pragma unroll
+  for (int i = 0; i < PPT; ++i) {
+    const int local = threadIdx.x + i * blockDim.x;
+    const int g = base + local;
+    const bool present = local < per_cta && g < n;
+    bool fin = true;
+#pragma unroll
+    for (int j = 0; j < D; ++j) {
+      px[i][j] = present ? static_cast<acc_t>(P[int64_t(g) * D + j]) : acc_t(0);
+      fin = fin && is_finite_val(px[i][j]);
+    }
+    mind[i] = !present ? acc_t(-2) : (fin ? inf : acc_t(-1));
+  }
+  acc_t sel[D];
+#pragma unroll
+  for (int j = 0; j < D; ++j) sel[j] = static_cast<acc_t>(P[int64_t(s) * D + j]);
+  if (rank == 0 && threadIdx.x == 0) ob[0] = s;
+
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nwarps = blockDim.x >> 5;
+  int buf = 0;
+  for (int it = 1; it < kk; ++it) {
+    C best;
+    best.key = Ops::lowest();
+#pragma unroll
+    for (int j = 0; j < D; ++j) best.c[j] = acc_t(0);
+#pragma unroll
+    for (int i = 0; i < PPT; ++i) {
+      if (mind[i] >= acc_t(0)) {
+        acc_t d = sqdist<D>(px[i], sel);
+        if (d != d) d = inf;  // distance to a non-finite start point: no information
+        mind[i] = d < mind[i] ? d : mind[i];
+      }
+      const auto key = Ops::make(mind[i], base + int(threadIdx.x) + i * int(blockDim.x));
+      if (Ops::greater(key, best.key)) {
+        best.key = key;
+#pragma unroll
+        for (int j = 0; j < D; ++j) best.c[j] = px[i][j];
+      }
+    }
+    warp_argmax<acc_t, D>(best);
+    if (lane == 0) warp_slot[buf][warp] = best;
+    __syncthreads();
+    // Every warp reduces the warp winners itself: no second barrier, every thread learns the winner.
+    if (lane < nwarps) {
+      best = warp_slot[buf][lane];
+    } else {
+      best.key = Ops::lowest();
+    }
+    warp_argmax<acc_t, D>(best);
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+    if (csize > 1) {
+      cg::cluster_group cluster = cg::this_cluster();
+      if (threadIdx.x == 0) cta_slot[buf] = best;
+      cluster.sync();
+      if (lane < csize) {
+        best = *cluster.map_shared_rank(&cta_slot[buf], lane);
+      } else {
+        best.key = Ops::lowest();
+      }
+      warp_argmax<acc_t, D>(best);
+    }
+#endif
+#pragma unroll
+    for (int j = 0; j < D; ++j) sel[j] = best.c[j];
+    if (rank == 0 && threadIdx.x == 0) ob[it] = Ops::index(best.key);
+    buf ^= 1;
+  }
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  // A CTA's shared memory must outlive the remote reads of the last iteration.
+  if (csize > 1) cg::this_cluster().sync();
+#endif
+}
+
+// Generic fallback: any D, any N. One CTA per cloud; coordinates read from global memory each
+// iteration and the min-distances in a scratch buffer (what the register path avoids).
+template <typename scalar_t, typename acc_t>
+__global__ void __launch_bounds__(1024) fps_generic_kernel(const scalar_t* __restrict__ pts,
+                                                           const int64_t* __restrict__ lengths,
+                                                           const int64_t* __restrict__ start_idx,
+                                                           acc_t* __restrict__ scratch, int64_t* __restrict__ out,
+                                                           int N, int D, int k) {
+  using Ops = FpsKey<acc_t>;
+  using Key = typename Ops::Key;
+  __shared__ Key warp_slot[2][32];
+  const int64_t b = blockIdx.x;
+  const int n = lengths ? int(min(max(lengths[b], int64_t(0)), int64_t(N))) : N;
+  const int kk = min(k, n);
+  int64_t* ob = out + b * k;
+  for (int j = kk + threadIdx.x; j < k; j += blockDim.x) ob[j] = -1;
+  if (n == 0) return;
+  int s = start_idx ? int(start_idx[b]) : 0;
+  if (s < 0 || s >= n) s = 0;
+  const scalar_t* P = pts + b * int64_t(N) * D;
+  acc_t* mind = scratch + b * int64_t(N);
+  const acc_t inf = std::numeric_limits<acc_t>::infinity();
+  for (int i = threadIdx.x; i < n; i += blockDim.x) {
+    bool fin = true;
+    for (int j = 0; j < D; ++j) fin = fin && is_finite_val(static_cast<acc_t>(P[int64_t(i) * D + j]));
+    mind[i] = fin ? inf : acc_t(-1);
+  }
+  if (threadIdx.x == 0) ob[0] = s;
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nwarps = blockDim.x >> 5;
+  int cur = s, buf = 0;
+  for (int it = 1; it < kk; ++it) {
+    Key best = Ops::lowest();
+    for (int i = threadIdx.x; i < n; i += blockDim.x) {
+      acc_t m = mind[i];
+      if (m >= acc_t(0)) {
+        const scalar_t* a = P + int64_t(i) * D;
+        const scalar_t* c = P + int64_t(cur) * D;
+        acc_t d0 = static_cast<acc_t>(a[0]) - static_cast<acc_t>(c[0]);
+        acc_t d = mul_rn(d0, d0);
+        for (int j = 1; j < D; ++j) {
+          acc_t dj = static_cast<acc_t>(a[j]) - static_cast<acc_t>(c[j]);
+          d = add_rn(d, mul_rn(dj, dj));
+        }
+        if (d != d) d = inf;
+        m = d < m ? d : m;
+        mind[i] = m;
+      }
+      const Key key = Ops::make(m, i);
+      if (Ops::greater(key, best)) best = key;
+    }
+#pragma unroll
+    for (int off = 16; off > 0; off >>= 1) {
+      Key o = Ops::shfl_xor(best, off);
+      if (Ops::greater(o, best)) best = o;
+    }
+    if (lane == 0) warp_slot[buf][warp] = best;
+    __syncthreads();
+    best = lane < nwarps ? warp_slot[buf][lane] : Ops::lowest();
+#pragma unroll
+    for (int off = 16; off > 0; off >>= 1) {
+      Key o = Ops::shfl_xor(best, off);
+      if (Ops::greater(o, best)) best = o;
+    }
+    cur = Ops::index(best);
+    if (threadIdx.x == 0) ob[it] = cur;
+    buf ^= 1;
+  }
+}
+
+struct FpsPlan {
+  int csize = 1, threads = 32, ppt = 1, per_cta = 0;
+  bool generic = false;
+};
+
+constexpr int kMaxPPT = 16;
+constexpr int kRegThreads = 512;
+
+FpsPlan plan_fps(int64_t B, int64_t N, int64_t D, int device) {
+  FpsPlan p;
+  if (D != 3) {
+    p.generic = true;
+    return p;
+  }
+  const bool clusters = cc_major(device) >= 9;
+  const int sms = sm_count(device);
+  // Split a cloud over more CTAs while the GPU has idle SMs and each CTA keeps >= 1024 points,
+  // and further if the cloud does not fit one CTA's registers.
+  if (clusters) {
+    while (p.csize < 8 && B * p.csize * 2 <= sms && N / (p.csize * 2) >= 1024) p.csize *= 2;
+    while (p.csize < 16 && ceil_div<int64_t>(N, p.csize) > int64_t(kRegThreads) * kMaxPPT) p.csize *= 2;
+  }
+  p.per_cta = int(ceil_div<int64_t>(N, p.csize));
+  if (p.per_cta > kRegThreads * kMaxPPT) {
+    p.generic = true;
+    return p;
+  }
+  if (p.per_cta <= kRegThreads) {
+    p.threads = pow2_at_least(p.per_cta, 32, kRegThreads);
+    p.ppt = 1;
+  } else {
+    p.threads = kRegThreads;
+    p.ppt = pow2_at_least(ceil_div<int64_t>(p.per_cta, kRegThreads), 1, kMaxPPT);
+  }
+  return p;
+}
+
+template <typename scalar_t, typename acc_t, int PPT>
+bool launch_reg(const FpsPlan& p, const scalar_t* pts, const int64_t* lp, const int64_t* sp, int64_t* op, int64_t B,
+                int N, int k, cudaStream_t stream) {
+  auto kernel = fps_reg_kernel<scalar_t, acc_t, PPT>;
+  cudaLaunchConfig_t cfg = {};
+  cfg.gridDim = dim3(unsigned(B * p.csize));
+  cfg.blockDim = dim3(unsigned(p.threads));
+  cfg.dynamicSmemBytes = 0;
+  cfg.stream = stream;
+  cudaLaunchAttribute attr[1];
+  cfg.attrs = attr;
+  cfg.numAttrs = 0;
+  if (p.csize > 1) {
+    if (p.csize > 8) {
+      C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeNonPortableClusterSizeAllowed, 1));
+    }
+    attr[0].id = cudaLaunchAttributeClusterDimension;
+    attr[0].val.clusterDim.x = unsigned(p.csize);
+    attr[0].val.clusterDim.y = 1;
+    attr[0].val.clusterDim.z = 1;
+    cfg.numAttrs = 1;
+    if (p.csize > 8) {
+      int clusters = 0;
+      if (cudaOccupancyMaxActiveClusters(&clusters, kernel, &cfg) != cudaSuccess || clusters < 1) {
+        (void)cudaGetLastError();  // clear the sticky-free error of the query and fall back
+        return false;
+      }
+    }
+  }
+  C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, pts, lp, sp, op, N, k, p.csize, p.per_cta));
+  return true;
+}
+
+at::Tensor fps_cuda(const at::Tensor& points_in, int64_t k, const c10::optional<at::Tensor>& lengths,
+                    const c10::optional<at::Tensor>& start_idx) {
+  check_fps_args(points_in, k, lengths, start_idx);
+  c10::cuda::CUDAGuard guard(points_in.device());
+  const at::Tensor points = points_in.contiguous();
+  const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
+  at::Tensor out = at::empty({B, k}, points.options().dtype(at::kLong));
+  if (B == 0) return out;
+  at::Tensor lc = lengths.has_value() ? lengths->contiguous() : at::Tensor();
+  at::Tensor sc = start_idx.has_value() ? start_idx->contiguous() : at::Tensor();
+  const int64_t* lp = lc.defined() ? lc.data_ptr<int64_t>() : nullptr;
+  const int64_t* sp = sc.defined() ? sc.data_ptr<int64_t>() : nullptr;
+  int64_t* op = out.data_ptr<int64_t>();
+  auto stream = c10::cuda::getCurrentCUDAStream();
+  FpsPlan plan = plan_fps(B, N, D, points.get_device());
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "furthest_point_sample_cuda", [&] {
+    using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
+    const scalar_t* pp = points.data_ptr<scalar_t>();
+    bool done = false;
+    if (!plan.generic && N > 0) {
+      switch (plan.ppt) {
+        case 1: done = launch_reg<scalar_t, acc_t, 1>(plan, pp, lp, sp, op, B, int(N), int(k), stream); break;
+        case 2: done = launch_reg<scalar_t, acc_t, 2>(plan, pp, lp, sp, op, B, int(N), int(k), stream); break;
+        case 4: done = launch_reg<scalar_t, acc_t, 4>(plan, pp, lp, sp, op, B, int(N), int(k), stream); break;
+        case 8: done = launch_reg<scalar_t, acc_t, 8>(plan, pp, lp, sp, op, B, int(N), int(k), stream); break;
+        default: done = launch_reg<scalar_t, acc_t, 16>(plan, pp, lp, sp, op, B, int(N), int(k), stream); break;
+      }
+    }
+    if (!done) {
+      at::Tensor scratch = at::empty({B, std::max<int64_t>(N, 1)}, points.options().dtype(
+                                                                       c10::CppTypeToScalarType<acc_t>::value));
+      fps_generic_kernel<scalar_t, acc_t><<<unsigned(B), 1024, 0, stream>>>(
+          pp, lp, sp, scratch.data_ptr<acc_t>(), op, int(N), int(D), int(k));
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  });
+  return out;
+}
+
+}  // namespace
+}  // namespace cuda
+
+TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("furthest_point_sample", &cuda::fps_cuda);
+}
+
+}  // namespace fourdrvo

@@ -1,0 +1,306 @@
+// knn and its backward on CUDA.
+//
+// Forward: one thread per query, the queries of a block share each tile of TR reference points that
+// the block stages through shared memory (coalesced loads, every point then read by all threads
+// from shared memory as a broadcast). For k <= 32 the sorted top-k lives in registers (compile-time
+// K, common/topk.h); for larger k a generic kernel keeps it in global memory. Reference points are
+// visited in ascending index with a strict "closer than the k-th" test, so ties keep the smaller
+// index, as on the CPU. No host synchronisation: lengths are read on the device.
+//
+// Backward: a thread per query accumulates its own grad_query row; grad_ref is a scatter. The default
+// path uses atomicAdd (flagged with alertNotDeterministic); under torch.use_deterministic_algorithms
+// the contributions are reduced in a fixed order by cuda/deterministic_scatter.
+#include <ATen/Context.h>
+#include <ATen/Dispatch.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
+
+#include <limits>
+#include <tuple>
+
+#include "common/distance.h"
+#include "common/fps_knn_checks.h"
+#include "common/topk.h"
+#include "cuda/deterministic_scatter.h"
+#include "cuda/utils.cuh"
+
+namespace fourdrvo {
+namespace cuda {
+namespace {
+
+constexpr int kTileRef = 256;
+constexpr int kQueriesPerBlock = 128;
+constexpr int kMaxRegD = 8;
+
+// Squared distance with D fixed (D > 0) or a run-time d <= kMaxRegD held in a fixed-size register
+// array (the guard keeps every index a compile-time constant). Same summation order as the CPU.
+template <int D, typename T>
+__device__ __forceinline__ T dist_reg(const T* q, const T* r, int d) {
+  if constexpr (D > 0) {
+    return sqdist<D>(q, r);
+  } else {
+    T d0 = q[0] - r[0];
+    T acc = mul_rn(d0, d0);
+#pragma unroll
+    for (int j = 1; j < kMaxRegD; ++j) {
+      if (j < d) {
+        T dj = q[j] - r[j];
+        acc = add_rn(acc, mul_rn(dj, dj));
+      }
+    }
+    return acc;
+  }
+}
+
+template <typename scalar_t, typename acc_t, int D, int KT>
+__global__ void __launch_bounds__(kQueriesPerBlock) knn_reg_kernel(
+    const scalar_t* __restrict__ query, const scalar_t* __restrict__ ref, const int64_t* __restrict__ qlen,
+    const int64_t* __restrict__ rlen, scalar_t* __restrict__ dout, int64_t* __restrict__ iout, int M, int N,
+    int d_rt, int k, int blocks_per_batch) {
+  constexpr int DM = D > 0 ? D : kMaxRegD;
+  __shared__ acc_t tile[kTileRef * DM];
+  const int dd = D > 0 ? D : d_rt;
+  const int64_t b = blockIdx.x / blocks_per_batch;
+  const int m = (blockIdx.x % blocks_per_batch) * kQueriesPerBlock + threadIdx.x;
+  const int nq = qlen ? int(min(max(qlen[b], int64_t(0)), int64_t(M))) : M;
+  const int nr = rlen ? int(min(max(rlen[b], int64_t(0)), int64_t(N))) : N;
+  const acc_t inf = std::numeric_limits<acc_t>::infinity();
+
+  acc_t q[DM];
+  bool valid = m < nq;
+#pragma unroll
+  for (int j = 0; j < DM; ++j) {
+    q[j] = (valid && j < dd) ? static_cast<acc_t>(query[(b * M + m) * int64_t(dd) + j]) : acc_t(0);
+    if (j < dd) valid = valid && is_finite_val(q[j]);
+  }
+  acc_t bd[KT];
+  int bi[KT];
+#pragma unroll
+  for (int s = 0; s < KT; ++s) {
+    bd[s] = inf;
+    bi[s] = -1;
+  }
+  const scalar_t* R = ref + b * int64_t(N) * dd;
+  for (int t0 = 0; t0 < nr; t0 += kTileRef) {
+    const int cnt = min(kTileRef, nr - t0);
+    __syncthreads();
+    for (int e = threadIdx.x; e < cnt * dd; e += kQueriesPerBlock) {
+      tile[(e / dd) * DM + (e % dd)] = static_cast<acc_t>(R[int64_t(t0) * dd + e]);
+    }
+    __syncthreads();
+    if (valid) {
+      for (int j = 0; j < cnt; ++j) {
+        topk_insert<KT>(bd, bi, dist_reg<D>(q, &tile[j * DM], dd), t0 + j);  // non-finite d is rejected
+      }
+    }
+  }
+  if (m >= M) return;
+  scalar_t* dp = dout + (b * M + m) * int64_t(k);
+  int64_t* ip = iout + (b * M + m) * int64_t(k);
+#pragma unroll
+  for (int s = 0; s < KT; ++s) {
+    if (s < k) {
+      ip[s] = bi[s];
+      dp[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
+    }
+  }
+}
+
+// Any k, any D: the sorted list lives in global memory (acc_t scratch for the distances).
+template <typename scalar_t, typename acc_t>
+__global__ void __launch_bounds__(kQueriesPerBlock) knn_generic_kernel(
+    const scalar_t* __restrict__ query, const scalar_t* __restrict__ ref, const int64_t* __restrict__ qlen,
+    const int64_t* __restrict__ rlen, acc_t* __restrict__ dacc, int64_t* __restrict__ iout, int M, int N, int D,
+    int k, int blocks_per_batch) {
+  const int64_t b = blockIdx.x / blocks_per_batch;
+  const int m = (blockIdx.x % blocks_per_batch) * kQueriesPerBlock + threadIdx.x;
+  if (m >= M) return;
+  const int nq = qlen ? int(min(max(qlen[b], int64_t(0)), int64_t(M))) : M;
+  const int nr = rlen ? int(min(max(rlen[b], int64_t(0)), int64_t(N))) : N;
+  const acc_t inf = std::numeric_limits<acc_t>::infinity();
+  acc_t* bd = dacc + (b * M + m) * int64_t(k);
+  int64_t* bi = iout + (b * M + m) * int64_t(k);
+  for (int s = 0; s < k; ++s) {
+    bd[s] = inf;
+    bi[s] = -1;
+  }
+  const scalar_t* qp = query + (b * M + m) * int64_t(D);
+  bool valid = m < nq;
+  for (int j = 0; j < D && valid; ++j) valid = is_finite_val(static_cast<acc_t>(qp[j]));
+  if (!valid) return;
+  const scalar_t* R = ref + b * int64_t(N) * D;
+  for (int n = 0; n < nr; ++n) {
+    const scalar_t* rp = R + int64_t(n) * D;
+    acc_t d0 = static_cast<acc_t>(qp[0]) - static_cast<acc_t>(rp[0]);
+    acc_t d = mul_rn(d0, d0);
+    for (int j = 1; j < D; ++j) {
+      acc_t dj = static_cast<acc_t>(qp[j]) - static_cast<acc_t>(rp[j]);
+      d = add_rn(d, mul_rn(dj, dj));
+    }
+    topk_insert_dyn(bd, bi, int64_t(k), d, int64_t(n));
+  }
+}
+
+template <typename acc_t, typename scalar_t>
+__global__ void finish_generic_kernel(const acc_t* __restrict__ dacc, const int64_t* __restrict__ idx,
+                                      scalar_t* __restrict__ dout, int64_t total) {
+  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (t >= total) return;
+  dout[t] = static_cast<scalar_t>(idx[t] >= 0 ? dacc[t] : std::numeric_limits<acc_t>::infinity());
+}
+
+template <typename scalar_t, typename acc_t, int D>
+void launch_reg(int kt, unsigned blocks, cudaStream_t stream, const scalar_t* q, const scalar_t* r,
+                const int64_t* ql, const int64_t* rl, scalar_t* d, int64_t* i, int M, int N, int Dr, int k,
+                int bpb) {
+#define FDR_KNN_CASE(KV)                                                                                  \
+  case KV:                                                                                               \
+    knn_reg_kernel<scalar_t, acc_t, D, KV><<<blocks, kQueriesPerBlock, 0, stream>>>(q, r, ql, rl, d, i, M, N, \
+                                                                                     Dr, k, bpb);         \
+    break;
+  switch (kt) {
+    FDR_KNN_CASE(1)
+    FDR_KNN_CASE(2)
+    FDR_KNN_CASE(3)
+    FDR_KNN_CASE(4)
+    FDR_KNN_CASE(8)
+    FDR_KNN_CASE(16)
+    FDR_KNN_CASE(32)
+  }
+#undef FDR_KNN_CASE
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+int register_k(int64_t k) {
+  for (int kt : {1, 2, 3, 4, 8, 16, 32})
+    if (k <= kt) return kt;
+  return 0;
+}
+
+std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query_in, const at::Tensor& ref_in, int64_t k,
+                                            const c10::optional<at::Tensor>& qlen,
+                                            const c10::optional<at::Tensor>& rlen) {
+  check_knn_args(query_in, ref_in, k, qlen, rlen);
+  c10::cuda::CUDAGuard guard(query_in.device());
+  const at::Tensor query = query_in.contiguous();
+  const at::Tensor ref = ref_in.contiguous();
+  const int64_t B = query.size(0), M = query.size(1), N = ref.size(1), D = query.size(2);
+  at::Tensor dist = at::empty({B, M, k}, query.options());
+  at::Tensor idx = at::empty({B, M, k}, query.options().dtype(at::kLong));
+  if (B == 0 || M == 0) return {dist, idx};
+  at::Tensor ql = qlen.has_value() ? qlen->contiguous() : at::Tensor();
+  at::Tensor rl = rlen.has_value() ? rlen->contiguous() : at::Tensor();
+  const int64_t* qlp = ql.defined() ? ql.data_ptr<int64_t>() : nullptr;
+  const int64_t* rlp = rl.defined() ? rl.data_ptr<int64_t>() : nullptr;
+  const int bpb = int(ceil_div<int64_t>(M, kQueriesPerBlock));
+  const unsigned blocks = unsigned(B * bpb);
+  auto stream = c10::cuda::getCurrentCUDAStream();
+  const int kt = register_k(k);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, query.scalar_type(), "knn_cuda", [&] {
+    using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
+    const scalar_t* qp = query.data_ptr<scalar_t>();
+    const scalar_t* rp = ref.data_ptr<scalar_t>();
+    if (kt > 0 && D <= kMaxRegD && D >= 1) {
+      if (D == 3) {
+        launch_reg<scalar_t, acc_t, 3>(kt, blocks, stream, qp, rp, qlp, rlp, dist.data_ptr<scalar_t>(),
+                                       idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
+      } else {
+        launch_reg<scalar_t, acc_t, 0>(kt, blocks, stream, qp, rp, qlp, rlp, dist.data_ptr<scalar_t>(),
+                                       idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
+      }
+    } else {
+      at::Tensor dacc = at::empty({B, M, k}, query.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+      knn_generic_kernel<scalar_t, acc_t><<<blocks, kQueriesPerBlock, 0, stream>>>(
+          qp, rp, qlp, rlp, dacc.data_ptr<acc_t>(), idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      const int64_t total = B * M * k;
+      finish_generic_kernel<acc_t, scalar_t><<<unsigned(ceil_div<int64_t>(total, 256)), 256, 0, stream>>>(
+          dacc.data_ptr<acc_t>(), idx.data_ptr<int64_t>(), dist.data_ptr<scalar_t>(), total);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  });
+  return {dist, idx};
+}
+
+// One thread per query row: its grad_query row is private; grad_ref gets atomics (or, when
+// `contrib` is given, the per-slot contributions are written out for the deterministic reduction).
+template <typename scalar_t, typename acc_t>
+__global__ void knn_backward_kernel(const scalar_t* __restrict__ grad, const scalar_t* __restrict__ query,
+                                    const scalar_t* __restrict__ ref, const int64_t* __restrict__ idx,
+                                    acc_t* __restrict__ gq, acc_t* __restrict__ gr, acc_t* __restrict__ contrib,
+                                    int64_t* __restrict__ dest, int64_t B, int64_t M, int64_t N, int D, int k) {
+  const int64_t row = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (row >= B * M) return;
+  const int64_t b = row / M;
+  for (int s = 0; s < k; ++s) {
+    const int64_t slot = row * k + s;
+    const int64_t n = idx[slot];
+    const bool ok = n >= 0 && n < N;
+    const acc_t c = ok ? acc_t(2) * static_cast<acc_t>(grad[slot]) : acc_t(0);
+    if (contrib) dest[slot] = (ok && c != acc_t(0)) ? b * N + n : -1;
+    if (!ok || c == acc_t(0)) {
+      if (contrib)
+        for (int j = 0; j < D; ++j) contrib[slot * D + j] = acc_t(0);
+      continue;
+    }
+    for (int j = 0; j < D; ++j) {
+      const acc_t diff = static_cast<acc_t>(query[row * D + j]) - static_cast<acc_t>(ref[(b * N + n) * D + j]);
+      gq[row * D + j] += c * diff;
+      if (contrib) {
+        contrib[slot * D + j] = -c * diff;
+      } else {
+        atomicAdd(&gr[(b * N + n) * D + j], -c * diff);
+      }
+    }
+  }
+}
+
+std::tuple<at::Tensor, at::Tensor> knn_backward_cuda(const at::Tensor& grad_in, const at::Tensor& query_in,
+                                                     const at::Tensor& ref_in, const at::Tensor& idx_in,
+                                                     bool deterministic) {
+  check_knn_backward_args(grad_in, query_in, ref_in, idx_in);
+  c10::cuda::CUDAGuard guard(query_in.device());
+  const at::Tensor grad = grad_in.contiguous(), query = query_in.contiguous(), ref = ref_in.contiguous(),
+                   idx = idx_in.contiguous();
+  const int64_t B = query.size(0), M = query.size(1), N = ref.size(1), D = query.size(2), k = idx.size(2);
+  if (!deterministic) at::globalContext().alertNotDeterministic("fourdrvo::_knn_backward (CUDA atomicAdd)");
+  at::Tensor grad_q, grad_r;
+  auto stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, query.scalar_type(), "knn_backward_cuda", [&] {
+    using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
+    const auto acc_type = c10::CppTypeToScalarType<acc_t>::value;
+    at::Tensor gq = at::zeros({B, M, D}, query.options().dtype(acc_type));
+    at::Tensor gr;
+    at::Tensor contrib, dest;
+    if (deterministic) {
+      contrib = at::empty({B * M * k, D}, query.options().dtype(acc_type));
+      dest = at::empty({B * M * k}, query.options().dtype(at::kLong));
+    } else {
+      gr = at::zeros({B, N, D}, query.options().dtype(acc_type));
+    }
+    const int64_t rows = B * M;
+    if (rows > 0) {
+      knn_backward_kernel<scalar_t, acc_t><<<unsigned(ceil_div<int64_t>(rows, 128)), 128, 0, stream>>>(
+          grad.data_ptr<scalar_t>(), query.data_ptr<scalar_t>(), ref.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(),
+          gq.data_ptr<acc_t>(), deterministic ? nullptr : gr.data_ptr<acc_t>(),
+          deterministic ? contrib.data_ptr<acc_t>() : nullptr, deterministic ? dest.data_ptr<int64_t>() : nullptr, B,
+          M, N, int(D), int(k));
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+    if (deterministic) gr = deterministic_scatter_add(dest, contrib, B * N).view({B, N, D});
+    grad_q = gq.to(query.scalar_type());
+    grad_r = gr.to(ref.scalar_type());
+  });
+  return {grad_q, grad_r};
+}
+
+}  // namespace
+}  // namespace cuda
+
+TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("knn", &cuda::knn_cuda);
+  m.impl("_knn_backward", &cuda::knn_backward_cuda);
+}
+
+}  // namespace fourdrvo

@@ -1,0 +1,167 @@
+"""furthest_point_sample: parity with the reference, tie rule, padding, dtypes, compile, bad input."""
+import pytest
+import torch
+
+import fourdrvo_ops
+from fourdrvo_ops import reference as R
+
+from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from helpers import non_contiguous, random_points
+
+fps = fourdrvo_ops.furthest_point_sample
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_matches_reference(device, dtype):
+    p = random_points(3, 97, dtype=dtype, device=device)
+    lengths = torch.tensor([97, 40, 5], device=device)
+    out = fps(p, 24, lengths)
+    ref = R.furthest_point_sample(p.cpu(), 24, lengths.cpu())
+    assert out.dtype == torch.int64 and out.shape == (3, 24)
+    assert torch.equal(out.cpu(), ref)
+    assert (out[2, 5:] == -1).all() and (out[2, :5] >= 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_zero_length_cloud_and_k_larger_than_points(device):
+    p = random_points(2, 8, device=device)
+    out = fps(p, 12, torch.tensor([0, 8], device=device))
+    assert (out[0] == -1).all()
+    assert sorted(out[1, :8].tolist()) == list(range(8))
+    assert (out[1, 8:] == -1).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_ties_go_to_smallest_index(device):
+    # From the origin, points 1, 2, 3 are equally far (1); after choosing 1, points 2 and 3 are both
+    # at distance 1 from the chosen set (3 is 2 away from point 1): the smaller index, 2, comes first.
+    p = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0]]], device=device)
+    assert fps(p, 4).tolist() == [[0, 1, 2, 3]]
+    # Exact duplicates: once all distinct points are taken, the smallest index among equals repeats.
+    d = torch.tensor([[[0.0, 0, 0], [0, 0, 0], [5, 0, 0], [5, 0, 0]]], device=device)
+    assert fps(d, 4).tolist() == R.furthest_point_sample(d.cpu(), 4).tolist() == [[0, 2, 0, 0]]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_start_idx_and_non_contiguous(device):
+    p = random_points(2, 50, device=device)
+    start = torch.tensor([7, 49], device=device)
+    out = fps(non_contiguous(p), 10, None, start)
+    assert out[:, 0].tolist() == [7, 49]
+    assert torch.equal(out.cpu(), R.furthest_point_sample(p.cpu(), 10, None, start.cpu()))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_other_dimensions(device):
+    for D in (1, 2, 5):
+        p = random_points(2, 33, D=D, device=device, seed=D)
+        assert torch.equal(fps(p, 9).cpu(), R.furthest_point_sample(p.cpu(), 9))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_non_finite_points_are_skipped(device):
+    """Documented behaviour: NaN/Inf points are never chosen while a finite point is left."""
+    p = random_points(1, 20, device=device)
+    p[0, 3, 1] = float("nan")
+    p[0, 11, 0] = float("inf")
+    out = fps(p, 20)
+    assert torch.equal(out.cpu(), R.furthest_point_sample(p.cpu(), 20))
+    first18 = set(out[0, :18].tolist())
+    assert 3 not in first18 and 11 not in first18  # the 18 finite points come first
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("B,N,k", [(1, 4096, 300), (1, 20000, 128), (1, 70000, 64), (8, 16384, 64), (3, 2049, 2049)])
+def test_cuda_cluster_and_large_paths_equal_cpu(B, N, k):
+    """Sizes that select every CUDA plan: CTA clusters of 2..16, all points-per-thread counts."""
+    p = random_points(B, N, seed=N)
+    lengths = torch.full((B,), N, dtype=torch.int64)
+    lengths[-1] = N - 3
+    cpu = fps(p, k, lengths)
+    gpu = fps(p.cuda(), k, lengths.cuda())
+    assert torch.equal(cpu, gpu.cpu())
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_cuda_equals_cpu_bitwise(dtype):
+    p = random_points(4, 1000, dtype=dtype, seed=5)
+    assert torch.equal(fps(p, 100), fps(p.cuda(), 100).cpu())
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_cuda_graph_capture_and_replay():
+    p = random_points(8, 256, device="cuda")
+    static_out = fps(p, 128)
+    g = torch.cuda.CUDAGraph()
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        fps(p, 128)
+        with torch.cuda.graph(g):
+            static_out = fps(p, 128)
+    torch.cuda.current_stream().wait_stream(s)
+    new = random_points(8, 256, device="cuda", seed=9)
+    p.copy_(new)
+    g.replay()
+    torch.cuda.synchronize()
+    assert torch.equal(static_out.cpu(), R.furthest_point_sample(new.cpu(), 128))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_opcheck(device):
+    p = random_points(2, 30, device=device)
+    torch.library.opcheck(torch.ops.fourdrvo.furthest_point_sample.default, (p, 8, torch.tensor([30, 11], device=device), None))
+    torch.library.opcheck(torch.ops.fourdrvo.furthest_point_sample.default, (p.requires_grad_(), 8, None, None))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_compile_fullgraph_equals_eager(device):
+    p = random_points(2, 64, device=device)
+    f = torch.compile(lambda x: fps(x, 16), fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
+    assert torch.equal(f(p), fps(p, 16))
+
+
+def test_export():
+    class M(torch.nn.Module):
+        def forward(self, x):
+            return fps(x, 4)
+
+    ep = torch.export.export(M(), (random_points(1, 16),))
+    assert "fourdrvo.furthest_point_sample" in str(ep.graph)
+
+
+class TestBadInput:
+    def test_wrong_rank(self):
+        with pytest.raises(ValueError, match="points"):
+            fps(torch.randn(10, 3), 4)
+
+    def test_integer_coordinates(self):
+        with pytest.raises(TypeError, match="points"):
+            fps(torch.randint(0, 5, (1, 10, 3)), 4)
+
+    def test_k_not_positive(self):
+        with pytest.raises(ValueError, match="k"):
+            fps(torch.randn(1, 10, 3), 0)
+
+    def test_lengths_out_of_range(self):
+        with pytest.raises(ValueError, match="lengths"):
+            fps(torch.randn(2, 10, 3), 4, torch.tensor([3, 11]))
+        with pytest.raises(ValueError, match="lengths"):
+            fps(torch.randn(2, 10, 3), 4, torch.tensor([3, -1]))
+
+    def test_lengths_wrong_dtype_or_shape(self):
+        with pytest.raises(TypeError, match="lengths"):
+            fps(torch.randn(2, 10, 3), 4, torch.tensor([3.0, 4.0]))
+        with pytest.raises(ValueError, match="lengths"):
+            fps(torch.randn(2, 10, 3), 4, torch.tensor([3, 4, 5]))
+
+    def test_start_idx_out_of_range(self):
+        with pytest.raises(ValueError, match="start_idx"):
+            fps(torch.randn(1, 10, 3), 4, None, torch.tensor([10]))
+
+    @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+    def test_lengths_on_other_device(self):
+        with pytest.raises(ValueError, match="lengths"):
+            fps(torch.randn(2, 10, 3, device="cuda"), 4, torch.tensor([3, 4]))

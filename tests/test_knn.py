@@ -1,0 +1,247 @@
+"""knn: parity with the reference, ties, padding, gradients, dtypes, compile, determinism, bad input."""
+import pytest
+import torch
+
+import fourdrvo_ops
+from fourdrvo_ops import reference as R
+
+from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from helpers import non_contiguous, random_points
+
+knn = fourdrvo_ops.knn
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize("k", [1, 3, 16, 40])
+def test_matches_reference(device, dtype, k):
+    q = random_points(3, 37, dtype=dtype, device=device, seed=1)
+    r = random_points(3, 70, dtype=dtype, device=device, seed=2)
+    ql = torch.tensor([37, 20, 0], device=device)
+    rl = torch.tensor([70, 5, 9], device=device)
+    d, i = knn(q, r, k, ql, rl)
+    dr, ir = R.knn(q.cpu(), r.cpu(), k, ql.cpu(), rl.cpu())
+    assert d.dtype == dtype and i.dtype == torch.int64 and d.shape == (3, 37, k)
+    assert torch.equal(i.cpu(), ir)
+    assert torch.equal(d.cpu(), dr)
+    # padding rules: k beyond the valid refs, padded queries
+    assert (i[1, :20, 5:] == -1).all() and torch.isinf(d[1, :20, 5:]).all()
+    assert (i[1, 20:] == -1).all() and (i[2] == -1).all()
+    # ascending distances on valid slots
+    valid = i[0] >= 0
+    dd = d[0].float().masked_fill(~valid, float("inf"))
+    assert (dd[:, 1:] >= dd[:, :-1]).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_other_dimensions_and_large_k(device):
+    for D in (1, 2, 6, 11):
+        q = random_points(2, 19, D=D, device=device, seed=D)
+        r = random_points(2, 50, D=D, device=device, seed=D + 100)
+        for k in (4, 33, 64):
+            d, i = knn(q, r, k)
+            dr, ir = R.knn(q.cpu(), r.cpu(), k)
+            assert torch.equal(i.cpu(), ir), (D, k)
+            assert torch.equal(d.cpu(), dr), (D, k)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_ties_go_to_smaller_index(device):
+    r = torch.tensor([[[2.0, 0, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, 0, 1]]], device=device)
+    q = torch.zeros(1, 1, 3, device=device)
+    d, i = knn(q, r, 3)
+    assert i.tolist() == [[[1, 2, 3]]] and d.tolist() == [[[1.0, 1.0, 1.0]]]
+    # duplicates in ref
+    r2 = torch.tensor([[[1.0, 0, 0], [1, 0, 0], [1, 0, 0]]], device=device)
+    assert knn(q, r2, 2)[1].tolist() == [[[0, 1]]]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_non_contiguous(device):
+    q = random_points(2, 17, device=device, seed=3)
+    r = random_points(2, 29, device=device, seed=4)
+    d, i = knn(non_contiguous(q), non_contiguous(r), 5)
+    dr, ir = R.knn(q.cpu(), r.cpu(), 5)
+    assert torch.equal(i.cpu(), ir) and torch.equal(d.cpu(), dr)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_non_finite_points(device):
+    """Documented behaviour: NaN/Inf refs are never neighbours, NaN queries get only padding."""
+    q = random_points(1, 4, device=device, seed=5)
+    r = random_points(1, 10, device=device, seed=6)
+    r[0, 2, 0] = float("nan")
+    r[0, 7, 2] = float("-inf")
+    q[0, 1, 1] = float("nan")
+    d, i = knn(q, r, 10)
+    dr, ir = R.knn(q.cpu(), r.cpu(), 10)
+    assert torch.equal(i.cpu(), ir) and torch.equal(d.cpu(), dr)
+    assert not ((i == 2) | (i == 7)).any()
+    assert (i[0, 0, 8:] == -1).all() and (i[0, 1] == -1).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_gradients_match_reference(device):
+    q = random_points(2, 12, device=device, dtype=torch.float64, seed=7).requires_grad_()
+    r = random_points(2, 20, device=device, dtype=torch.float64, seed=8).requires_grad_()
+    rl = torch.tensor([20, 3], device=device)
+    d, _ = knn(q, r, 5, None, rl)
+    w = torch.randn(d.shape, dtype=d.dtype, device=device)
+    gq, gr = torch.autograd.grad((torch.where(torch.isinf(d), 0, d) * w).sum(), (q, r))
+    qc, rc = q.detach().cpu().requires_grad_(), r.detach().cpu().requires_grad_()
+    d2, _ = R.knn(qc, rc, 5, None, rl.cpu())
+    gq2, gr2 = torch.autograd.grad((torch.where(torch.isinf(d2), 0, d2) * w.cpu()).sum(), (qc, rc))
+    torch.testing.assert_close(gq.cpu(), gq2)
+    torch.testing.assert_close(gr.cpu(), gr2)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_gradcheck_float64(device):
+    q = random_points(2, 6, device=device, dtype=torch.float64, seed=9).requires_grad_()
+    r = random_points(2, 9, device=device, dtype=torch.float64, seed=10).requires_grad_()
+    assert torch.autograd.gradcheck(lambda a, b: knn(a, b, 4)[0], (q, r), eps=1e-6, atol=1e-5)
+
+
+def test_double_backward_raises():
+    q = random_points(1, 4, dtype=torch.float64).requires_grad_()
+    r = random_points(1, 6, dtype=torch.float64).requires_grad_()
+    (g,) = torch.autograd.grad(knn(q, r, 2)[0].sum(), q, create_graph=True)
+    with pytest.raises(RuntimeError, match="double backward"):
+        g.sum().backward()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("requires_grad", [False, True])
+def test_opcheck(device, requires_grad):
+    q = random_points(2, 7, device=device, seed=11).requires_grad_(requires_grad)
+    r = random_points(2, 12, device=device, seed=12).requires_grad_(requires_grad)
+    torch.library.opcheck(torch.ops.fourdrvo.knn.default, (q, r, 4, None, torch.tensor([12, 6], device=device)))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_compile_fullgraph_equals_eager(device):
+    q = random_points(2, 16, device=device, seed=13)
+    r = random_points(2, 32, device=device, seed=14)
+
+    def f(a, b):
+        d, i = knn(a, b, 4)
+        return d.sqrt().sum(-1), i
+
+    cf = torch.compile(f, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
+    (a1, i1), (a2, i2) = cf(q, r), f(q, r)
+    assert torch.equal(i1, i2)
+    torch.testing.assert_close(a1, a2)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize("k", [3, 16, 32, 50])
+def test_cuda_equals_cpu_bitwise(dtype, k):
+    q = random_points(4, 600, dtype=dtype, seed=15)
+    r = random_points(4, 700, dtype=dtype, seed=16)
+    dc, ic = knn(q, r, k)
+    dg, ig = knn(q.cuda(), r.cuda(), k)
+    assert torch.equal(ic, ig.cpu()) and torch.equal(dc, dg.cpu())
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_cuda_deterministic_backward_is_bitwise_reproducible():
+    q = random_points(4, 300, device="cuda", seed=17).requires_grad_()
+    r = random_points(4, 40, device="cuda", seed=18).requires_grad_()  # many queries share refs
+    grads = []
+    torch.use_deterministic_algorithms(True)
+    try:
+        for _ in range(2):
+            d, _ = knn(q, r, 16)
+            grads.append(torch.autograd.grad(d.sum(), (q, r)))
+    finally:
+        torch.use_deterministic_algorithms(False)
+    assert torch.equal(grads[0][1], grads[1][1]) and torch.equal(grads[0][0], grads[1][0])
+    d, _ = knn(q, r, 16)
+    fast = torch.autograd.grad(d.sum(), (q, r))
+    torch.testing.assert_close(fast[1], grads[0][1])
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_cuda_atomic_backward_alerts_in_deterministic_mode():
+    q = random_points(1, 8, device="cuda").requires_grad_()
+    r = random_points(1, 8, device="cuda")
+    d, i = knn(q, r, 2)
+    torch.use_deterministic_algorithms(True)
+    try:
+        with pytest.raises(RuntimeError, match="_knn_backward"):
+            torch.ops.fourdrvo._knn_backward(torch.ones_like(d), q, r, i, False)
+    finally:
+        torch.use_deterministic_algorithms(False)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_cuda_graph_capture_and_replay():
+    q = random_points(8, 256, device="cuda", seed=19)
+    r = random_points(8, 256, device="cuda", seed=20)
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.stream(s):
+        knn(q, r, 16)
+        with torch.cuda.graph(g):
+            d, i = knn(q, r, 16)
+    torch.cuda.current_stream().wait_stream(s)
+    q2 = random_points(8, 256, device="cuda", seed=21)
+    q.copy_(q2)
+    g.replay()
+    torch.cuda.synchronize()
+    dr, ir = R.knn(q2.cpu(), r.cpu(), 16)
+    assert torch.equal(i.cpu(), ir) and torch.equal(d.cpu(), dr)
+
+
+class TestBadInput:
+    def test_wrong_rank(self):
+        with pytest.raises(ValueError, match="query"):
+            knn(torch.randn(5, 3), torch.randn(1, 5, 3), 2)
+        with pytest.raises(ValueError, match="ref"):
+            knn(torch.randn(1, 5, 3), torch.randn(5, 3), 2)
+
+    def test_dimension_mismatch(self):
+        with pytest.raises(ValueError, match="ref"):
+            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 2), 2)
+
+    def test_batch_mismatch(self):
+        with pytest.raises(ValueError, match="batch"):
+            knn(torch.randn(2, 5, 3), torch.randn(1, 5, 3), 2)
+
+    def test_k_not_positive(self):
+        with pytest.raises(ValueError, match="k"):
+            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3), 0)
+
+    def test_integer_coordinates(self):
+        with pytest.raises(TypeError, match="query"):
+            knn(torch.randint(0, 3, (1, 5, 3)), torch.randint(0, 3, (1, 5, 3)), 2)
+
+    def test_dtype_mismatch(self):
+        with pytest.raises(TypeError, match="ref"):
+            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3, dtype=torch.float64), 2)
+
+    def test_lengths(self):
+        with pytest.raises(ValueError, match="ref_lengths"):
+            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3), 2, None, torch.tensor([6]))
+        with pytest.raises(TypeError, match="query_lengths"):
+            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3), 2, torch.tensor([2], dtype=torch.int32))
+
+    @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+    def test_devices_differ(self):
+        with pytest.raises(ValueError, match="ref"):
+            knn(torch.randn(1, 5, 3, device="cuda"), torch.randn(1, 5, 3), 2)
+
+    def test_cuda_tensor_on_cpu_only_build(self):
+        if fourdrvo_ops.build_info()["cuda"]:
+            pytest.skip("this build has CUDA kernels")
+        fake_cuda = torch.empty(1, 5, 3, device="meta")
+        assert fake_cuda.device.type == "meta"  # no CUDA device here: check the message path directly
+        from fourdrvo_ops._loader import require_kernels
+
+        class T:
+            is_cuda = True
+
+        with pytest.raises(RuntimeError, match="no CUDA kernels"):
+            require_kernels(T(), "knn")
