@@ -1,0 +1,41 @@
+"""``fourdrvo baselines``: run the classical baselines over a frame source; same tables and plots.
+
+``fourdrvo baselines --data KIND:PATH [--methods icp-po2po,icp-po2pl,gicp,kiss-icp,doppler]``
+writes trajectories, ``table.md``/``table.json`` (with per-frame runtime) and plots to
+``<out>/<YYYYmmdd-HHMMSS>/``. Settings per method are documented in :mod:`fourdrvo.baselines`
+and recorded in ``table.json``.
+"""
+from __future__ import annotations
+
+import sys
+
+from fourdrvo.baselines import BASELINES
+from fourdrvo.evaluate_cli import _sequences, add_common_arguments, parse_lengths
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--data", required=True, help="frame source KIND:PATH, e.g. npz:clips/ (or a directory of .npz clips)")
+    parser.add_argument("--methods", default=",".join(BASELINES),
+                        help=f"comma-separated subset of {','.join(BASELINES)} (also: doppler-ackermann)")
+    add_common_arguments(parser, "results/baselines")
+
+
+def run(args) -> int:
+    from fourdrvo import evaluate as E
+    from fourdrvo.baselines import make_baseline
+
+    try:
+        lengths = parse_lengths(args.lengths)
+        names = [m for m in args.methods.split(",") if m]
+        if not names:
+            raise ValueError("--methods: empty")
+        predictors = [E.BaselinePredictor(make_baseline(m)) for m in names]
+        run_dir = E.evaluate_source(E.open_frame_source(args.data, _sequences(args)), predictors, args.out,
+                                    lengths, args.step, not args.no_plots, (), not args.no_progress,
+                                    reference={"command": " ".join(sys.argv), "data": args.data})
+    except (ValueError, OSError) as exc:
+        print(f"fourdrvo baselines: error: {exc}", file=sys.stderr)
+        return 2
+    print((run_dir / "table.md").read_text())
+    print(f"results: {run_dir}")
+    return 0

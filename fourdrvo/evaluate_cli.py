@@ -1,0 +1,103 @@
+"""``fourdrvo eval``: evaluate trajectory files or a checkpoint; tables (Table I) and plots.
+
+Two modes:
+
+* files: ``fourdrvo eval --gt GT_DIR --pred [NAME=]PRED_DIR [--pred ...]`` with one KITTI (12
+  numbers) or TUM (8 fields) file per sequence, ``<seq>.txt`` (also ``.kitti.txt``/``.tum.txt``);
+* model: ``fourdrvo eval --data KIND:PATH --checkpoint CKPT [--loader module:callable]`` runs the
+  predictor returned by the loader over every sequence of the frame source.
+
+Results go to ``<out>/<YYYYmmdd-HHMMSS>/`` with ``<out>/latest`` pointing at the newest run.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from fourdrvo import metrics as M
+
+DEFAULT_LOADER = "fourdrvo.model.predictor:load_predictor"
+
+
+def parse_lengths(text: str):
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--lengths: expected comma-separated metres, got {text!r}") from None
+    if not vals or any(v <= 0 for v in vals):
+        raise ValueError(f"--lengths: expected positive metres, got {text!r}")
+    return vals
+
+
+def parse_pred(items):
+    """``["a=dir1", "dir2"]`` -> ``{"a": "dir1", "dir2-name": "dir2"}`` (name defaults to the dir name)."""
+    out = {}
+    for it in items:
+        name, sep, path = it.partition("=")
+        if not sep:
+            name, path = Path(it.rstrip("/")).name or "pred", it
+        if not name or name == "gt" or name in out:
+            raise ValueError(f"--pred: method names must be unique, non-empty and not 'gt' ({it!r})")
+        out[name] = path
+    return out
+
+
+def add_common_arguments(parser, default_out: str) -> None:
+    parser.add_argument("--out", default=default_out, help=f"results root (default {default_out})")
+    parser.add_argument("--sequences", default=None, help="comma-separated subset of sequences")
+    parser.add_argument("--lengths", default=",".join(str(int(x)) for x in M.PAPER_LENGTHS),
+                        help="segment lengths in m (default 20..160 step 20; KITTI 100..800 is always reported too)")
+    parser.add_argument("--step", type=int, default=M.DEFAULT_STEP, help="start a segment every STEP frames (default 10)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--gt", help="directory of ground-truth trajectory files (files mode)")
+    parser.add_argument("--pred", action="append", default=[], metavar="[NAME=]DIR",
+                        help="directory of predicted trajectory files; repeat for several methods")
+    parser.add_argument("--format", choices=["auto", "kitti", "tum"], default="auto", help="trajectory file format")
+    parser.add_argument("--data", help="frame source KIND:PATH (model mode), e.g. npz:clips/")
+    parser.add_argument("--checkpoint", help="model checkpoint (model mode)")
+    parser.add_argument("--loader", default=DEFAULT_LOADER,
+                        help=f"module:callable building a predictor from (checkpoint, device) (default {DEFAULT_LOADER})")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--confidence-frames", default="0",
+                        help="comma-separated frame indices for the point-confidence overlay (model mode)")
+    add_common_arguments(parser, "results/eval")
+
+
+def _sequences(args):
+    return [s for s in args.sequences.split(",") if s] if args.sequences else None
+
+
+def run(args) -> int:
+    from fourdrvo import evaluate as E
+
+    try:
+        lengths = parse_lengths(args.lengths)
+        if args.pred:
+            if not args.gt:
+                raise ValueError("--gt: required with --pred")
+            if args.checkpoint:
+                raise ValueError("--checkpoint: use either --pred (files) or --checkpoint (model), not both")
+            run_dir = E.evaluate_prediction_dirs(args.gt, parse_pred(args.pred), args.out, args.format,
+                                                 _sequences(args), lengths, args.step, not args.no_plots,
+                                                 reference={"command": " ".join(sys.argv)})
+        elif args.checkpoint:
+            if not args.data:
+                raise ValueError("--data: required with --checkpoint")
+            predictor = E.load_checkpoint_predictor(args.checkpoint, args.loader, args.device)
+            frames = [int(x) for x in args.confidence_frames.split(",") if x.strip()]
+            run_dir = E.evaluate_source(E.open_frame_source(args.data, _sequences(args)), [predictor], args.out,
+                                        lengths, args.step, not args.no_plots, frames, not args.no_progress,
+                                        reference={"command": " ".join(sys.argv), "checkpoint": str(args.checkpoint),
+                                                   "data": args.data})
+        else:
+            raise ValueError("nothing to evaluate: give --gt DIR --pred DIR, or --data SPEC --checkpoint CKPT")
+    except (ValueError, OSError) as exc:
+        print(f"fourdrvo eval: error: {exc}", file=sys.stderr)
+        return 2
+    print((run_dir / "table.md").read_text())
+    print(f"results: {run_dir}")
+    return 0

@@ -1,0 +1,135 @@
+"""Evaluation plots (matplotlib, Agg backend): paper Fig. 6, Fig. 7 and Fig. 11.
+
+Every function draws one figure, saves it as PNG atomically (temp file in the target directory,
+then ``os.replace``) and returns the path. Nothing is shown on screen.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Dict, Mapping, Optional, Sequence, Union
+
+import numpy as np
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: evaluation runs on servers and in CI
+import matplotlib.pyplot as plt  # noqa: E402
+
+from fourdrvo.metrics import RelativeErrors  # noqa: E402
+from fourdrvo.trajectory import as_poses  # noqa: E402
+
+PathLike = Union[str, os.PathLike]
+
+
+def save_figure(fig, path: PathLike, dpi: int = 120) -> Path:
+    """Save ``fig`` to ``path`` (PNG) atomically and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        plt.close(fig)
+    return path
+
+
+def plot_trajectories_xy(gt, preds: Mapping[str, np.ndarray], path: PathLike, title: str = "") -> Path:
+    """Fig. 6: x-y projection of the ground truth and of each method's trajectory.
+
+    Args:
+        gt: ``[n, 4, 4]`` ground-truth absolute poses (radar frame of the first scan: x forward,
+            y left), drawn black dashed.
+        preds: method name -> ``[n, 4, 4]`` predicted absolute poses.
+        path: output PNG.
+    """
+    G = as_poses(gt, "gt")
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(G[:, 0, 3], G[:, 1, 3], "k--", lw=2, label="ground truth")
+    for name, P in preds.items():
+        P = as_poses(P, f"preds[{name!r}]")
+        ax.plot(P[:, 0, 3], P[:, 1, 3], lw=1.5, label=name)
+    ax.plot(G[0, 0, 3], G[0, 1, 3], "ko", ms=5)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title)
+    return save_figure(fig, path)
+
+
+def plot_errors_vs_length(results: Mapping[str, RelativeErrors], path: PathLike, title: str = "") -> Path:
+    """Fig. 7: average translational (%) and rotational (deg/m) error per segment length.
+
+    Args:
+        results: method name -> :class:`RelativeErrors` whose ``per_length`` holds the segment
+            means (use :func:`fourdrvo.metrics.pooled_relative_errors` to pool a test set).
+    """
+    fig, (at, ar) = plt.subplots(1, 2, figsize=(10, 4))
+    for name, res in results.items():
+        Ls = sorted(res.per_length)
+        t = [res.per_length[L][0] * 100.0 for L in Ls]
+        r = [res.per_length[L][1] for L in Ls]
+        at.plot(Ls, t, "o-", label=name)
+        ar.plot(Ls, r, "o-", label=name)
+    at.set_xlabel("path length [m]")
+    at.set_ylabel("translation error [%]")
+    ar.set_xlabel("path length [m]")
+    ar.set_ylabel("rotation error [deg/m]")
+    for a in (at, ar):
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+def plot_confidence_overlay(image, uv, confidence, path: PathLike, depth=None, title: str = "",
+                            point_size: float = 18.0) -> Path:
+    """Fig. 11: radar points projected on the image, coloured by the model's point confidence.
+
+    Args:
+        image: ``[H, W, 3]`` (uint8 0-255 or float 0-1) or ``[H, W]`` grey image.
+        uv: ``[N, 2]`` pixel coordinates (x right, y down), e.g. from
+            :func:`fourdrvo.geometry.project_points`.
+        confidence: ``[N]`` values in [0, 1].
+        depth: optional ``[N]`` camera depth; points with depth <= 0 are not drawn.
+    """
+    img = np.asarray(image)
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)):
+        raise ValueError(f"image: expected [H, W] or [H, W, 3], got {img.shape}")
+    uv = np.asarray(uv, dtype=np.float64)
+    c = np.asarray(confidence, dtype=np.float64).reshape(-1)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"uv: expected [N, 2], got {uv.shape}")
+    if c.shape[0] != uv.shape[0]:
+        raise ValueError(f"confidence: expected {uv.shape[0]} values (one per point), got {c.shape[0]}")
+    keep = np.isfinite(uv).all(1) & np.isfinite(c)
+    if depth is not None:
+        d = np.asarray(depth, dtype=np.float64).reshape(-1)
+        if d.shape[0] != uv.shape[0]:
+            raise ValueError(f"depth: expected {uv.shape[0]} values, got {d.shape[0]}")
+        keep &= d > 0
+    H, W = img.shape[:2]
+    keep &= (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    fig, ax = plt.subplots(figsize=(10, 10 * H / max(W, 1)))
+    ax.imshow(img if img.ndim == 3 else img, cmap=None if img.ndim == 3 else "gray")
+    sc = ax.scatter(uv[keep, 0], uv[keep, 1], c=c[keep], cmap="jet", vmin=0.0, vmax=1.0, s=point_size,
+                    edgecolors="k", linewidths=0.3)
+    fig.colorbar(sc, ax=ax, fraction=0.03, pad=0.01, label="point confidence")
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.axis("off")
+    if title:
+        ax.set_title(title)
+    return save_figure(fig, path)
