@@ -212,8 +212,13 @@ class Baseline(abc.ABC):
         """Return ``T_{k<-k+1}`` (4x4 float64) between frame k (``prev``) and k+1 (``cur``)."""
 
     def settings(self) -> dict:
-        """The parameters used (for the results JSON)."""
-        return {k: v for k, v in vars(self).items() if not k.startswith("_")}
+        """The parameters used (for the results JSON): public attributes, minus per-call state."""
+        out = {}
+        for k, v in vars(self).items():
+            if k.startswith("_") or k.startswith("last_"):
+                continue
+            out[k] = v.item() if isinstance(v, np.generic) else v
+        return out
 
 
 class SmallGicpBaseline(Baseline):
