@@ -83,7 +83,9 @@ def format_markdown(table: dict, digits: int = 3) -> str:
     """Render :func:`build_table`'s dict: Table I (t_rel / r_rel per sequence + Mean), then details."""
     seqs = table["sequences"]
     head = ["Method"] + [f"{s} {k}" for s in seqs for k in ("t_rel", "r_rel")] + ["Mean t_rel", "Mean r_rel"]
-    lines = ["## Relative errors (paper Table I): t_rel in m/m, r_rel in deg/m, segments 20..160 m", "",
+    Ls = table.get("reference", {}).get("lengths_m")
+    seg = f"segments {', '.join(f'{x:g}' for x in Ls)} m" if Ls else "segments 20..160 m"
+    lines = [f"## Relative errors (paper Table I): t_rel in m/m, r_rel in deg/m, {seg}", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, d in table["methods"].items():
         cells = [m]

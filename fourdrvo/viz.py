@@ -53,7 +53,8 @@ def plot_trajectories_xy(gt, preds: Mapping[str, np.ndarray], path: PathLike, ti
     """
     G = as_poses(gt, "gt")
     fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(G[:, 0, 3], G[:, 1, 3], "k--", lw=2, label="ground truth")
+    # drawn last-on-top (zorder) so a good estimate cannot hide the reference
+    ax.plot(G[:, 0, 3], G[:, 1, 3], "k--", lw=2, label="ground truth", zorder=5)
     for name, P in preds.items():
         P = as_poses(P, f"preds[{name!r}]")
         ax.plot(P[:, 0, 3], P[:, 1, 3], lw=1.5, label=name)

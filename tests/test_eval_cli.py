@@ -191,3 +191,16 @@ def test_run_dirs_are_unique_and_latest_moves(tmp_path):
     assert a != b and a.is_dir() and b.is_dir()
     assert (tmp_path / "latest").resolve() == b.resolve()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
+def test_confidence_overlay_checks_its_inputs(tmp_path):
+    from fourdrvo import viz
+
+    img = np.zeros((40, 60, 3), np.uint8)
+    with pytest.raises(ValueError, match="confidence: expected 3 values"):
+        viz.plot_confidence_overlay(img, np.zeros((3, 2)), np.zeros(2), tmp_path / "c.png")
+    with pytest.raises(ValueError, match="image: expected"):
+        viz.plot_confidence_overlay(np.zeros((4, 4, 5)), np.zeros((3, 2)), np.zeros(3), tmp_path / "c.png")
+    p = viz.plot_confidence_overlay(img, np.array([[10.0, 10], [500, 5], [20, 30]]), [0.1, 0.5, 0.9],
+                                    tmp_path / "c.png", depth=[1.0, 1.0, -1.0])
+    assert p.read_bytes()[:8] == PNG and sorted(os.listdir(tmp_path)) == ["c.png"]
