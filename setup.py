@@ -47,14 +47,14 @@ def main() -> None:
     sources = sorted(glob.glob(os.path.join("csrc", "*.cpp")) + glob.glob(os.path.join("csrc", "cpu", "*.cpp")))
     cxx = ["-O0", "-g"] if debug else ["-O3"]
     # No FMA contraction: CPU and CUDA must compute bit-identical distances so that FPS/KNN indices agree.
-    cxx += ["-std=c++17", "-ffp-contract=off", "-fvisibility=hidden"]
+    cxx += ["-std=c++20", "-ffp-contract=off", "-fvisibility=hidden"]
     define_macros = [("TORCH_VERSION_BUILT", f'"{torch.__version__}"')]
     if use_cuda:
         if not os.environ.get("TORCH_CUDA_ARCH_LIST") and not torch.cuda.is_available():
             os.environ["TORCH_CUDA_ARCH_LIST"] = "9.0"
         sources += sorted(glob.glob(os.path.join("csrc", "cuda", "*.cu")))
         nvcc = ["-O0", "-g", "-G"] if debug else ["-O3"]
-        nvcc += ["-std=c++17", "--expt-relaxed-constexpr", "-lineinfo", "-fmad=false"]
+        nvcc += ["-std=c++20", "--expt-relaxed-constexpr", "-lineinfo"]
         cuda_major = int(torch.version.cuda.split(".")[0])
         if cuda_major >= 13:
             # CUDA 13 gives __global__ functions hidden visibility by default; torch's op

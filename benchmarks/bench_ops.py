@@ -15,6 +15,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(1, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # in-place builds
 
 from common import count_kernel_launches, environment, markdown_table, save_results, time_fn  # noqa: E402
 import op_cases  # noqa: E402

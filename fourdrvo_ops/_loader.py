@@ -23,6 +23,8 @@ def load_extension() -> None:
             f"fourdrvo_ops: the compiled ops (fourdrvo_ops._C) could not be loaded with the installed "
             f"torch {torch.__version__}; they were built for another torch or not built at all; {_REBUILD} "
             f"(loader said: {msg})") from exc
+    global _HAS_CUDA_KERNELS
+    _HAS_CUDA_KERNELS = bool(build_info()["cuda"])
     built = build_info()["torch_built"]
     if built != torch.__version__:
         raise BuildMismatchError(
@@ -46,9 +48,12 @@ def build_info() -> Dict[str, object]:
     }
 
 
+_HAS_CUDA_KERNELS = False  # set once by load_extension; a plain bool so torch.compile treats it as a constant
+
+
 def require_kernels(t: torch.Tensor, op: str) -> None:
     """Raise a clear error before the dispatcher's cryptic one for a CUDA tensor on a CPU-only build."""
-    if t.is_cuda and not build_info()["cuda"]:
+    if t.is_cuda and not _HAS_CUDA_KERNELS:
         raise RuntimeError(
             f"fourdrvo_ops.{op}: got a CUDA tensor but this build of fourdrvo_ops has no CUDA kernels "
             f"(built against torch {build_info()['torch_built']} without CUDA). Install a CUDA build of torch "

@@ -159,7 +159,8 @@ def test_cuda_deterministic_backward_is_bitwise_reproducible():
     assert torch.equal(grads[0][1], grads[1][1]) and torch.equal(grads[0][0], grads[1][0])
     d, _ = knn(q, r, 16)
     fast = torch.autograd.grad(d.sum(), (q, r))
-    torch.testing.assert_close(fast[1], grads[0][1])
+    # The atomic path sums in another order: equal up to float32 rounding of ~100-term sums.
+    torch.testing.assert_close(fast[1], grads[0][1], rtol=1e-4, atol=1e-3)
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")

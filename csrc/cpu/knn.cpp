@@ -13,6 +13,7 @@
 
 #include <limits>
 #include <tuple>
+#include <type_traits>
 #include <vector>
 
 #include "common/distance.h"
@@ -49,33 +50,60 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
     int64_t* ip = idx.data_ptr<int64_t>();
     const acc_t inf = std::numeric_limits<acc_t>::infinity();
     const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, N));
-    at::parallel_for(0, B * M, grain, [&](int64_t i0, int64_t i1) {
-      std::vector<acc_t> bd(k);
-      std::vector<int64_t> bi(k);
-      for (int64_t bm = i0; bm < i1; ++bm) {
-        const int64_t b = bm / M, m = bm % M;
-        const int64_t nq = qlp ? qlp[b] : M;
-        const int64_t nr = rlp ? rlp[b] : N;
-        std::fill(bd.begin(), bd.end(), inf);
-        std::fill(bi.begin(), bi.end(), int64_t(-1));
-        const acc_t* qq = qp + (b * M + m) * D;
-        bool qfin = m < nq;
-        for (int64_t j = 0; j < D && qfin; ++j) qfin = is_finite_val(qq[j]);
-        if (qfin) {
-          const acc_t* rb = rp + b * N * D;
-          for (int64_t n = 0; n < nr; ++n) {
+    auto run = [&](auto kt_tag) {
+      constexpr int KT = decltype(kt_tag)::value;
+      at::parallel_for(0, B * M, grain, [&](int64_t i0, int64_t i1) {
+        // KT > 0: fixed-size sorted buffer (the same insertion as the CUDA register path);
+        // KT == 0: any k, buffers sized at run time once per chunk.
+        std::vector<acc_t> bdv(KT > 0 ? 0 : k);
+        std::vector<int64_t> biv(KT > 0 ? 0 : k);
+        for (int64_t bm = i0; bm < i1; ++bm) {
+          const int64_t b = bm / M, m = bm % M;
+          const int64_t nq = qlp ? qlp[b] : M;
+          const int64_t nr = rlp ? rlp[b] : N;
+          acc_t bdf[KT > 0 ? KT : 1];
+          int64_t bif[KT > 0 ? KT : 1];
+          acc_t* bd = KT > 0 ? bdf : bdv.data();
+          int64_t* bi = KT > 0 ? bif : biv.data();
+          const int64_t kb = KT > 0 ? KT : k;
+          for (int64_t s = 0; s < kb; ++s) {
+            bd[s] = inf;
+            bi[s] = -1;
+          }
+          const acc_t* qq = qp + (b * M + m) * D;
+          bool qfin = m < nq;
+          for (int64_t j = 0; j < D && qfin; ++j) qfin = is_finite_val(qq[j]);
+          if (qfin) {
+            const acc_t* rb = rp + b * N * D;
             // A non-finite reference point gives a non-finite distance, which topk rejects.
-            topk_insert_dyn(bd.data(), bi.data(), k, point_dist(qq, rb + n * D, D), n);
+            for (int64_t n = 0; n < nr; ++n) {
+              const acc_t d = point_dist(qq, rb + n * D, D);
+              if constexpr (KT > 0) {
+                topk_insert<KT>(bdf, bif, d, n);
+              } else {
+                topk_insert_dyn(bd, bi, k, d, n);
+              }
+            }
+          }
+          scalar_t* dout = dp + bm * k;
+          int64_t* iout = ip + bm * k;
+          for (int64_t s = 0; s < k; ++s) {
+            iout[s] = bi[s];
+            dout[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
           }
         }
-        scalar_t* dout = dp + bm * k;
-        int64_t* iout = ip + bm * k;
-        for (int64_t s = 0; s < k; ++s) {
-          iout[s] = bi[s];
-          dout[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
-        }
-      }
-    });
+      });
+    };
+    switch (k) {
+      case 1: run(std::integral_constant<int, 1>{}); break;
+      case 2: run(std::integral_constant<int, 2>{}); break;
+      case 3: run(std::integral_constant<int, 3>{}); break;
+      case 4: run(std::integral_constant<int, 4>{}); break;
+      case 8: run(std::integral_constant<int, 8>{}); break;
+      case 16: run(std::integral_constant<int, 16>{}); break;
+      case 32: run(std::integral_constant<int, 32>{}); break;
+      default: run(std::integral_constant<int, 0>{}); break;
+    }
   });
   return {dist, idx};
 }
