@@ -14,6 +14,7 @@ from typing import List, Optional
 # name -> (module, one-line help)
 SUBCOMMANDS = {
     "doctor": ("fourdrvo.doctor", "report the torch/CUDA build and whether the compiled ops load"),
+    "synth": ("fourdrvo.data.synthetic.cli", "generate a synthetic View-of-Delft-format dataset"),
 }
 
 

@@ -1,0 +1,37 @@
+"""``fourdrvo synth``: generate a synthetic View-of-Delft-format dataset."""
+from __future__ import annotations
+
+import time
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--out", required=True, help="output root (gets radar/, lidar/, clips/)")
+    parser.add_argument("--clips", type=int, default=4, help="number of clips (default 4)")
+    parser.add_argument("--frames", type=int, default=100, help="frames per clip (default 100)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed; output is a function of it")
+    parser.add_argument("--profile", default="vod", choices=["vod", "dense"],
+                        help="radar profile: vod (150-350 pts/frame) or dense (~512, the paper's in-house set)")
+    parser.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=None,
+                        help="image size (default VoD's 1936 1216); P2 is scaled to it")
+    parser.add_argument("--workers", type=int, default=1, help="processes (clips are split into chunks)")
+    parser.add_argument("--missing-start-poses", type=int, default=0,
+                        help="empty pose files at each clip start (reproduces a VoD quirk)")
+    parser.add_argument("--lidar-points", type=int, default=4096, help="size of the LiDAR stand-in scans")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from fourdrvo.data.synthetic import SynthConfig, generate_dataset
+    from fourdrvo.data.vod import VOD_IMAGE_SIZE
+
+    cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=args.seed, profile=args.profile,
+                      image_size=tuple(args.image_size) if args.image_size else VOD_IMAGE_SIZE,
+                      missing_start_poses=args.missing_start_poses, lidar_points=args.lidar_points)
+    t0 = time.perf_counter()
+    generate_dataset(args.out, cfg, workers=args.workers, progress=not args.no_progress)
+    dt = time.perf_counter() - t0
+    n = cfg.n_clips * cfg.n_frames
+    split = cfg.split_table()
+    print(f"wrote {cfg.n_clips} clips x {cfg.n_frames} frames to {args.out} in {dt:.1f} s "
+          f"({n / dt:.1f} frames/s); split: " + ", ".join(f"{k} {len(v)}" for k, v in split.items()))
+    return 0

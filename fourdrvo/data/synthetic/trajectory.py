@@ -1,0 +1,165 @@
+"""Ego trajectory: straight drives, stops and turns on flat ground, sampled at the frame rate.
+
+The vehicle is integrated at 100 Hz as a unicycle (arc length s, heading psi, speed v, path
+curvature kappa) driven by a random sequence of manoeuvres. Limits keep it VoD-like
+(notes/model-and-data.md 1.5: ~0.3 m/frame typical, <= 1.5 m/frame, yaw <= ~5 deg/frame):
+speed 0..15 m/s, acceleration -3..+2 m/s^2, lateral acceleration <= 3 m/s^2, yaw rate <= 0.85 rad/s
+(4.9 deg per 0.1 s frame). Small smooth roll/pitch (suspension) and a 1 cm bounce make the poses
+full 6-DoF.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fourdrvo.geometry import euler_to_matrix, make_pose
+
+FRAME_DT = 0.1          # s, VoD frames are treated as 10 Hz (notes section 8)
+SUBSTEPS = 10           # integration steps per frame
+V_MAX = 15.0            # m/s
+YAW_RATE_MAX = 0.85     # rad/s  (= 4.87 deg per frame)
+A_LAT_MAX = 3.0         # m/s^2
+A_MAX, A_MIN = 2.0, -3.0
+DKAPPA_DS = 0.04        # 1/m^2, curvature ramp (clothoid-like entry/exit)
+
+
+@dataclass
+class Trajectory:
+    """Ego motion of one clip.
+
+    Attributes:
+        T_world_body: float64 ``[M, 4, 4]`` body -> world per frame (body: x forward, y left,
+            z up, origin on the ground under the radar).
+        v_world: float64 ``[M, 3]`` world velocity of the body origin per frame.
+        s: float64 ``[M]`` arc length travelled along the road at each frame.
+        road_xy: float64 ``[R, 2]`` road centre line (the driven path, extended by straight roads
+            before the start and after the end) sampled every ``road_step`` metres.
+        road_s: float64 ``[R]`` arc length of ``road_xy`` (same origin as ``s``).
+        times: float64 ``[M]`` frame times (s).
+    """
+
+    T_world_body: np.ndarray
+    v_world: np.ndarray
+    s: np.ndarray
+    road_xy: np.ndarray
+    road_s: np.ndarray
+    times: np.ndarray
+
+
+def _maneuvers(rng: np.random.Generator):
+    """Endless random manoeuvre generator: (kind, parameter dict)."""
+    while True:
+        u = rng.random()
+        if u < 0.5:
+            v = rng.uniform(1.5, 6.5) if rng.random() < 0.8 else rng.uniform(6.5, V_MAX)
+            yield "straight", {"length": rng.uniform(15.0, 70.0), "speed": v}
+        elif u < 0.85:
+            yield "turn", {"angle": np.deg2rad(rng.uniform(20.0, 95.0)) * rng.choice([-1.0, 1.0]),
+                           "radius": rng.uniform(7.0, 30.0), "speed": rng.uniform(2.5, 7.0)}
+        else:
+            yield "stop", {"hold": rng.uniform(0.8, 3.5)}
+
+
+def simulate_trajectory(rng: np.random.Generator, n_frames: int, road_step: float = 0.5,
+                        road_extension: float = 250.0) -> Trajectory:
+    """Simulate ``n_frames`` frames of ego motion (deterministic given ``rng``)."""
+    h = FRAME_DT / SUBSTEPS
+    n_sub = (n_frames - 1) * SUBSTEPS + 1
+    x, y = rng.uniform(-200.0, 200.0, size=2)
+    psi = rng.uniform(-np.pi, np.pi)
+    v = rng.uniform(0.0, 8.0)
+    kappa = 0.0
+    s = 0.0
+    man = _maneuvers(rng)
+    kind, par = next(man)
+    prog = 0.0          # progress inside the manoeuvre (distance, heading or time)
+    hold_t = 0.0
+    stop_phase = 0
+    xs = np.empty(n_sub); ys = np.empty(n_sub); psis = np.empty(n_sub); vs = np.empty(n_sub); ss = np.empty(n_sub)
+    path_pts = [(x, y, s)]
+    for i in range(n_sub):
+        xs[i], ys[i], psis[i], vs[i], ss[i] = x, y, psi, v, s
+        # --- manoeuvre logic: target speed and curvature
+        if kind == "straight":
+            v_t, k_t = par["speed"], 0.0
+            if prog >= par["length"]:
+                kind, par = next(man); prog = 0.0; stop_phase = 0
+        if kind == "turn":
+            R = par["radius"]
+            v_t = min(par["speed"], np.sqrt(A_LAT_MAX * R), 0.95 * YAW_RATE_MAX * R)
+            k_t = np.sign(par["angle"]) / R
+            # leave enough heading for the curvature ramp-down
+            ramp = kappa * kappa / (2.0 * DKAPPA_DS)
+            if abs(prog) + ramp >= abs(par["angle"]):
+                kind, par = "straight", {"length": rng.uniform(10.0, 40.0), "speed": rng.uniform(2.0, 8.0)}
+                prog = 0.0
+                v_t, k_t = par["speed"], 0.0
+        if kind == "stop":
+            k_t = 0.0
+            if stop_phase == 0:
+                v_t = 0.0
+                if v < 0.05:
+                    stop_phase, hold_t = 1, 0.0
+            if stop_phase == 1:
+                v_t = 0.0
+                hold_t += h
+                if hold_t >= par["hold"]:
+                    kind, par = "straight", {"length": rng.uniform(15.0, 60.0), "speed": rng.uniform(2.0, 7.0)}
+                    prog = 0.0
+                    v_t = par["speed"]
+        # --- longitudinal control
+        a = np.clip(1.2 * (v_t - v), A_MIN, A_MAX)
+        v = float(np.clip(v + a * h, 0.0, V_MAX))
+        if kind == "stop" and v_t == 0.0 and v < 0.05:
+            v = 0.0
+        # --- lateral: ramp curvature, then respect the yaw-rate and lateral-acceleration limits
+        dk = np.clip(k_t - kappa, -DKAPPA_DS * max(v * h, 1e-3), DKAPPA_DS * max(v * h, 1e-3))
+        kappa += dk
+        k_lim = min(YAW_RATE_MAX / max(v, 1e-6), A_LAT_MAX / max(v * v, 1e-6))
+        k_eff = float(np.clip(kappa, -k_lim, k_lim))
+        ds = v * h
+        psi_new = psi + k_eff * ds
+        # midpoint integration of the unicycle
+        pm = 0.5 * (psi + psi_new)
+        x += ds * np.cos(pm)
+        y += ds * np.sin(pm)
+        if kind == "turn":
+            prog += k_eff * ds
+        else:
+            prog += ds
+        psi = psi_new
+        s += ds
+        if s - path_pts[-1][2] >= road_step:
+            path_pts.append((x, y, s))
+
+    idx = np.arange(n_frames) * SUBSTEPS
+    times = idx * h
+    # velocity of the body origin at each frame: derivative of the (smooth) integrated path
+    vx = vs[idx] * np.cos(psis[idx]); vy = vs[idx] * np.sin(psis[idx])
+    # small smooth roll/pitch (suspension) and bounce, plus pitch from acceleration
+    t = times
+    ph = rng.uniform(0, 2 * np.pi, size=6)
+    roll = np.deg2rad(0.35) * np.sin(2 * np.pi * 0.23 * t + ph[0]) + np.deg2rad(0.15) * np.sin(2 * np.pi * 0.71 * t + ph[1])
+    pitch = np.deg2rad(0.30) * np.sin(2 * np.pi * 0.19 * t + ph[2]) + np.deg2rad(0.12) * np.sin(2 * np.pi * 0.83 * t + ph[3])
+    acc = np.gradient(vs[idx], FRAME_DT) if n_frames > 1 else np.zeros(1)
+    pitch = pitch - np.deg2rad(0.25) * np.clip(acc, -3, 3)      # nose dives when braking
+    z = 0.01 * np.sin(2 * np.pi * 0.9 * t + ph[4])
+    vz = 0.01 * 2 * np.pi * 0.9 * np.cos(2 * np.pi * 0.9 * t + ph[4])
+    eul = np.stack([roll, pitch, psis[idx]], axis=1)
+    T = make_pose(euler_to_matrix(eul), np.stack([xs[idx], ys[idx], z], axis=1))
+    v_world = np.stack([vx, vy, vz], axis=1)
+
+    # road centre line = driven path extended with straight roads at both ends
+    P = np.array(path_pts)
+    if len(P) < 2:
+        P = np.array([[xs[0], ys[0], 0.0], [xs[0] + np.cos(psis[0]) * road_step, ys[0] + np.sin(psis[0]) * road_step, road_step]])
+    d0 = P[1, :2] - P[0, :2]; d0 /= np.linalg.norm(d0)
+    d1 = P[-1, :2] - P[-2, :2]; d1 /= np.linalg.norm(d1)
+    n_ext = int(road_extension / road_step)
+    k = np.arange(1, n_ext + 1) * road_step
+    before = P[0, :2][None] - k[::-1, None] * d0[None]
+    after = P[-1, :2][None] + k[:, None] * d1[None]
+    road_xy = np.concatenate([before, P[:, :2], after])
+    road_s = np.concatenate([P[0, 2] - k[::-1], P[:, 2], P[-1, 2] + k])
+    return Trajectory(T_world_body=T, v_world=v_world, s=ss[idx], road_xy=road_xy, road_s=road_s, times=times)
