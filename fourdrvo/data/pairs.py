@@ -1,0 +1,220 @@
+"""Frame-pair dataset (consecutive frames k, k+1 of a clip) for training and evaluation.
+
+Per sample (a dict; :func:`collate_pairs` stacks the tensors and passes the rest as lists):
+
+=================  =====================  ========================================================
+key                dtype / shape          meaning
+=================  =====================  ========================================================
+``pc1``, ``pc2``   float32 [N, 5]         (x, y, z, v_r, RCS) of frame k / k+1, radar frame
+                                          (x fwd, y left, z up); v_r = VoD column 4 (never the
+                                          ego-compensated column 5)
+``img1``, ``img2`` float32 [3, H, W]      RGB in [0, 1], resized to ``image_size`` (only with
+                                          ``image=True``)
+``K``              float32 [3, 3]         intrinsics of the resized image
+``T_cam_radar``    float32 [4, 4]         radar -> camera for ``pc1`` (project with ``K``)
+``T_cam_radar2``   float32 [4, 4]         radar -> camera for ``pc2``: equals ``T_cam_radar``
+                                          unless training augmentation moved ``pc2``, in which
+                                          case it is ``T_cam_radar @ inv(T_aug)``, so ``pc2``
+                                          still projects onto ``img2`` where it should
+``T_gt``           float32 [4, 4]         ``T_{k<-k+1}``: maps ``pc2`` points into frame k
+``euler_gt``       float32 [3]            (rx, ry, rz) of ``T_gt``, R = Rz Ry Rx (fourdrvo.geometry)
+``t_gt``           float32 [3]            translation of ``T_gt``
+``n1``, ``n2``     int64 []               points after the FOV / |z| filter, before sampling
+``sequence``       str                    clip name; ``frame1``, ``frame2``: int frame ids;
+                                          ``index``: int sample index
+=================  =====================  ========================================================
+
+Filtering is CMFlow's: keep points projecting inside the image (P2, T_cam_radar, original image
+size) and ``|z| <= z_max`` (3 m). Sampling to N: random without replacement when more points
+are left, all points plus random duplicates when fewer. In evaluation mode the choice is seeded by
+``(seed, index)`` (same sample every epoch, in every worker); in training mode it is drawn from
+torch's RNG, which DataLoader seeds differently per worker and epoch.
+
+Training augmentation (``augment``): a small random rigid transform ``T_aug`` (yaw within
++-``aug_rot_deg[2]``, roll/pitch within +-``aug_rot_deg[0/1]``, translation within
++-``aug_trans``) moves frame k+1's points, ``pc2 <- T_aug pc2``, and the ground truth follows:
+``T_gt <- T_gt @ inv(T_aug)``. v_r and RCS are kept (a small sensor displacement barely changes
+radial speeds).
+"""
+from __future__ import annotations
+
+import math
+import os
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from fourdrvo.data.vod import VOD_IMAGE_SIZE, VodReader, fov_mask, frame_stem
+from fourdrvo.geometry import euler_t_from_pose, euler_to_matrix, invert_pose, make_pose, transform_points
+
+FEATURE_COLUMNS = (0, 1, 2, 4, 3)      # VoD columns -> (x, y, z, v_r, RCS)
+FEATURE_NAMES = ("x", "y", "z", "v_r", "rcs")
+
+
+class NoPointsError(ValueError):
+    """A frame has no radar point left after the field-of-view / height filter."""
+
+
+class RadarPairDataset(Dataset):
+    """Consecutive frame pairs of View-of-Delft-format clips.
+
+    Args:
+        data: a VoD root folder or a :class:`~fourdrvo.data.vod.VodReader`.
+        split: "train" / "val" / "test" (CMFlow split for real VoD, ``clips/split.json`` for
+            synthetic sets); or ``sequences``: an explicit list of clip names. Neither: all clips.
+        num_points: N, points per frame after sampling (256 for VoD, 512 for the dense profile).
+        image: load and resize the two images (False for radar-only models and baselines).
+        image_size: model input ``(width, height)``; default 640 x 400.
+        augment: apply the training augmentation (see module doc); ``train`` selects random
+            (training) or seeded (evaluation) sampling. ``augment`` defaults to ``train``.
+        seed: base seed of the evaluation-mode sampling.
+        z_max: height filter (radar frame), None to disable.
+    """
+
+    def __init__(self, data: Union[str, os.PathLike, VodReader], split: Optional[str] = None,
+                 sequences: Optional[Sequence[str]] = None, num_points: int = 256, image: bool = True,
+                 image_size: Tuple[int, int] = (640, 400), train: bool = False, augment: Optional[bool] = None,
+                 seed: int = 0, z_max: Optional[float] = 3.0,
+                 aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0),
+                 aug_trans: Tuple[float, float, float] = (0.5, 0.3, 0.1)):
+        self.reader = data if isinstance(data, VodReader) else VodReader(os.fspath(data))
+        if sequences is not None and split is not None:
+            raise ValueError("give either split or sequences, not both")
+        seqs = list(sequences) if sequences is not None else self.reader.sequences(split)
+        present = set(self.reader.sequences())
+        for s in seqs:
+            if s not in present:
+                raise KeyError(f"sequence {s!r} is not on disk under {self.reader.root}")
+        if num_points < 1:
+            raise ValueError("num_points must be >= 1")
+        self.sequences = seqs
+        self.num_points = int(num_points)
+        self.image = bool(image)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.train = bool(train)
+        self.augment = self.train if augment is None else bool(augment)
+        self.seed = int(seed)
+        self.z_max = z_max
+        self.aug_rot = np.deg2rad(np.asarray(aug_rot_deg, dtype=np.float64))
+        self.aug_trans = np.asarray(aug_trans, dtype=np.float64)
+        # ground truth is computed once here (reads every pose file) and travels to the workers
+        self._pairs: List[Tuple[str, int, int, int]] = []
+        self._rel: Dict[str, np.ndarray] = {}
+        for s in seqs:
+            ids = self.reader.frame_ids(s)
+            if len(ids) < 2:
+                continue
+            self._rel[s] = self.reader.relative_poses(s)
+            self._pairs += [(s, k, ids[k], ids[k + 1]) for k in range(len(ids) - 1)]
+        self._size_cache: Dict[str, Tuple[int, int]] = {}
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def pair(self, index: int) -> Tuple[str, int, int]:
+        """``(sequence, frame_id_k, frame_id_k+1)`` of sample ``index``."""
+        s, _, a, b = self._pairs[index]
+        return s, a, b
+
+    # ------------------------------------------------------------------------------------------
+    def _orig_size(self, seq: str, frame_id: int) -> Tuple[int, int]:
+        # image size is constant within a clip; reading one JPEG header per clip is enough
+        if seq not in self._size_cache:
+            self._size_cache[seq] = self.reader.image_size(frame_id) if self.reader.image_dir else VOD_IMAGE_SIZE
+        return self._size_cache[seq]
+
+    def _points(self, seq: str, frame_id: int, calib, size) -> np.ndarray:
+        raw = self.reader.radar(frame_id)
+        keep = fov_mask(raw, calib, size, self.z_max)
+        if not keep.any():
+            raise NoPointsError(f"{self.reader.radar_path(frame_id)}: no radar point of frame {frame_stem(frame_id)} "
+                                f"({seq}, {len(raw)} points in the file) is inside the camera field of view"
+                                + (f" with |z| <= {self.z_max} m" if self.z_max is not None else ""))
+        return raw[keep][:, FEATURE_COLUMNS].astype(np.float32)
+
+    def _sample(self, pts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        n, N = len(pts), self.num_points
+        if n >= N:
+            idx = rng.choice(n, N, replace=False)
+        else:
+            idx = np.concatenate([rng.permutation(n), rng.integers(0, n, N - n)])
+        return pts[idx]
+
+    def _image(self, frame_id: int, orig: Tuple[int, int]) -> torch.Tensor:
+        img = self.reader.image(frame_id)
+        if (img.shape[1], img.shape[0]) != tuple(orig):
+            raise ValueError(f"{self.reader.image_path(frame_id)}: image is {img.shape[1]}x{img.shape[0]}, "
+                             f"but other frames of its clip are {orig[0]}x{orig[1]}")
+        if (img.shape[1], img.shape[0]) != self.image_size:
+            img = cv2.resize(img, self.image_size, interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+
+    def random_augmentation(self, rng: np.random.Generator) -> np.ndarray:
+        """float64 ``[4, 4]`` random small rigid transform (the training augmentation)."""
+        eul = rng.uniform(-1.0, 1.0, 3) * self.aug_rot
+        t = rng.uniform(-1.0, 1.0, 3) * self.aug_trans
+        return make_pose(euler_to_matrix(eul), t)
+
+    def __getitem__(self, index: int) -> Dict[str, object]:
+        if index < 0:
+            index += len(self)
+        seq, k, f1, f2 = self._pairs[index]
+        if self.train:
+            rng = np.random.default_rng([int(torch.randint(0, 2 ** 31 - 1, ()).item()), index])
+        else:
+            rng = np.random.default_rng([self.seed, index])
+        c1, c2 = self.reader.calib(f1), self.reader.calib(f2)
+        size = self._orig_size(seq, f1)
+        p1 = self._points(seq, f1, c1, size)
+        p2 = self._points(seq, f2, c2, size)
+        n1, n2 = len(p1), len(p2)
+        pc1, pc2 = self._sample(p1, rng), self._sample(p2, rng)
+        T_gt = self._rel[seq][k].copy()
+        T_cr1 = c1.T_img_radar
+        T_cr2 = c2.T_img_radar
+        if self.augment:
+            T_aug = self.random_augmentation(rng)
+            pc2 = pc2.copy()
+            pc2[:, :3] = transform_points(T_aug, pc2[:, :3].astype(np.float64)).astype(np.float32)
+            T_inv = invert_pose(T_aug)
+            T_gt = T_gt @ T_inv
+            T_cr2 = T_cr2 @ T_inv
+        euler, t = euler_t_from_pose(T_gt)
+        W, H = self.image_size
+        K = c1.K
+        K[0] *= W / size[0]
+        K[1] *= H / size[1]
+        out: Dict[str, object] = {
+            "pc1": torch.from_numpy(np.ascontiguousarray(pc1)),
+            "pc2": torch.from_numpy(np.ascontiguousarray(pc2)),
+            "K": torch.from_numpy(K.astype(np.float32)),
+            "T_cam_radar": torch.from_numpy(T_cr1.astype(np.float32)),
+            "T_cam_radar2": torch.from_numpy(T_cr2.astype(np.float32)),
+            "T_gt": torch.from_numpy(T_gt.astype(np.float32)),
+            "euler_gt": torch.from_numpy(np.asarray(euler, dtype=np.float32)),
+            "t_gt": torch.from_numpy(np.asarray(t, dtype=np.float32)),
+            "n1": torch.tensor(n1, dtype=torch.int64),
+            "n2": torch.tensor(n2, dtype=torch.int64),
+            "sequence": seq,
+            "frame1": int(f1),
+            "frame2": int(f2),
+            "index": int(index),
+        }
+        if self.image:
+            out["img1"] = self._image(f1, size)
+            out["img2"] = self._image(f2, size)
+        return out
+
+
+def collate_pairs(batch: Sequence[Dict[str, object]]) -> Dict[str, object]:
+    """Stack the tensor fields of samples into ``[B, ...]`` tensors; other fields become lists."""
+    if not batch:
+        raise ValueError("empty batch")
+    out: Dict[str, object] = {}
+    for key in batch[0]:
+        vals = [b[key] for b in batch]
+        out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else vals
+    return out
