@@ -7,6 +7,7 @@ bytes.
 """
 from __future__ import annotations
 
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -232,7 +233,8 @@ def generate_dataset(out: str, cfg: SynthConfig, workers: int = 1, progress: boo
         chunk = max(8, min(50, cfg.n_frames // max(1, workers) + 1))
         tasks = [(cfg, out, c, k0, min(k0 + chunk, cfg.n_frames))
                  for c in range(cfg.n_clips) for k0 in range(0, cfg.n_frames, chunk)]
-        with ProcessPoolExecutor(max_workers=workers) as ex:
+        # spawn, not fork: forking a process that already runs OpenCV / torch thread pools can deadlock
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
             for n in ex.map(_work, tasks):
                 bar.update(n)
         for c in range(cfg.n_clips):

@@ -35,7 +35,7 @@ class RadarProfile:
     camera field-of-view and |z| <= 3 m filter (VoD: about 180-230, notes 1.2)."""
 
     name: str = "vod"
-    n_fov: Tuple[int, int] = (175, 290)
+    n_fov: Tuple[int, int] = (185, 295)
     out_fov_ratio: float = 0.35        # detections outside that filter, relative to n_fov
     max_range: float = 95.0
     az_fov_deg: float = 75.0
@@ -55,7 +55,7 @@ class RadarProfile:
 PROFILES: Dict[str, RadarProfile] = {
     "vod": RadarProfile(),
     # the paper's in-house radar returns about twice as many points (sampled to N = 512)
-    "dense": RadarProfile(name="dense", n_fov=(450, 600), max_range=120.0, sigma_az_deg=0.4,
+    "dense": RadarProfile(name="dense", n_fov=(440, 580), max_range=100.0, sigma_az_deg=0.4,
                           sigma_el_deg=0.8, sigma_range=0.08),
 }
 

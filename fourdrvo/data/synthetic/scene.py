@@ -278,7 +278,7 @@ def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0
     sc_pos, sc_rcs, sc_kind = [], [], []
     for p0, p1, h, kind in zip(w_p0, w_p1, w_h, w_kind):
         L = np.linalg.norm(p1 - p0)
-        n = max(1, int(L / (0.3 if kind == FACADE else 0.45)))
+        n = max(1, int(L / (0.2 if kind == FACADE else 0.35)))
         u = (np.arange(n) + rng.random(n)) / n
         xy = p0[None] + u[:, None] * (p1 - p0)[None]
         # most returns come from the lower storey (the radar's elevation field is narrow)
