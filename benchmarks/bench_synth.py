@@ -1,0 +1,63 @@
+"""Synthetic data generation speed at full VoD resolution (1936 x 1216), end to end: trajectory,
+scene, radar, rendering, JPEG encoding and writing every file of both sensor folders.
+
+    python benchmarks/bench_synth.py [--clips 2] [--frames 50] [--workers 2] [--out DIR]
+
+Target (issue "Data"): >= 5 frames/s on 2 CPU cores. Prints frames/s for 1 and for ``--workers``
+processes, and a per-stage breakdown of one process.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fourdrvo.data.synthetic import ClipSimulator, SynthConfig, generate_dataset  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--clips", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--profile", default="vod")
+    ap.add_argument("--out", default=None, help="scratch folder (default: a temporary one, removed)")
+    args = ap.parse_args()
+    print(f"python {platform.python_version()}, opencv {cv2.__version__}, numpy {np.__version__}, "
+          f"cpus {os.cpu_count()}, image 1936x1216, profile {args.profile}")
+
+    cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=0, profile=args.profile)
+    # per-stage breakdown, one process
+    sim = ClipSimulator(SynthConfig(n_clips=1, n_frames=20, seed=0, profile=args.profile), 0)
+    stages = {"radar": 0.0, "render": 0.0, "jpeg": 0.0}
+    for k in range(20):
+        t = time.perf_counter(); sim.radar(k); stages["radar"] += time.perf_counter() - t
+        t = time.perf_counter(); img = sim.image(k); stages["render"] += time.perf_counter() - t
+        t = time.perf_counter(); cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90]); stages["jpeg"] += time.perf_counter() - t
+    print("per frame, one process: " + ", ".join(f"{k} {1000 * v / 20:.1f} ms" for k, v in stages.items()))
+
+    for workers in sorted({1, args.workers}):
+        out = args.out or tempfile.mkdtemp(prefix="bench_synth_")
+        try:
+            t = time.perf_counter()
+            generate_dataset(out, cfg, workers=workers, progress=False)
+            dt = time.perf_counter() - t
+        finally:
+            if args.out is None:
+                shutil.rmtree(out, ignore_errors=True)
+        n = cfg.n_clips * cfg.n_frames
+        print(f"workers={workers}: {n} frames in {dt:.1f} s = {n / dt:.1f} frames/s (incl. setup and writing)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
