@@ -230,7 +230,9 @@ def generate_dataset(out: str, cfg: SynthConfig, workers: int = 1, progress: boo
             truths.append(ClipTruth(cfg.clip_names()[c], [sim.frame_id(k) for k in range(cfg.n_frames)],
                                     sim.T_odom_radar.copy(), kinds))
     else:
-        chunk = max(8, min(50, cfg.n_frames // max(1, workers) + 1))
+        # as few tasks as keep every worker busy: each task pays a process start and a scene build
+        per_clip = max(1, -(-workers // cfg.n_clips))
+        chunk = -(-cfg.n_frames // per_clip)
         tasks = [(cfg, out, c, k0, min(k0 + chunk, cfg.n_frames))
                  for c in range(cfg.n_clips) for k0 in range(0, cfg.n_frames, chunk)]
         # spawn, not fork: forking a process that already runs OpenCV / torch thread pools can deadlock
