@@ -198,6 +198,7 @@ class NpzClipSource:
 
 FRAME_SOURCES: Dict[str, str] = {
     "npz": "fourdrvo.evaluate:NpzClipSource",
+    "vod": "fourdrvo.data.frame_source:open_vod_source",  # real View-of-Delft or a synthetic set
 }
 
 

@@ -1,0 +1,39 @@
+"""The VoD layout as an evaluation frame source (fourdrvo eval / baselines --data vod:DIR)."""
+import numpy as np
+import pytest
+
+from fourdrvo import geometry as G
+from fourdrvo.data.frame_source import open_vod_source
+from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset
+from fourdrvo.evaluate import open_frame_source
+
+
+@pytest.fixture(scope="module")
+def clip_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("syn")
+    truth = generate_dataset(str(out), SynthConfig(n_clips=1, n_frames=6, seed=11, image_size=(320, 200)),
+                             progress=False)
+    return str(out), truth
+
+
+def test_sequences_match_the_generator(clip_dir):
+    root, truth = clip_dir
+    seqs = list(open_frame_source(f"vod:{root}"))
+    assert len(seqs) == 1
+    seq = seqs[0].validate()
+    assert len(seq.frames) == 6 and seq.gt_rel.shape == (5, 4, 4)
+    T = truth[0].T_odom_radar
+    expected = np.stack([G.invert_pose(T[k]) @ T[k + 1] for k in range(5)])
+    np.testing.assert_allclose(seq.gt_rel, expected, atol=1e-6)
+    for f in seq.frames:
+        assert f.ndim == 2 and f.shape[1] == 5 and len(f) > 50
+        assert np.all(np.abs(f[:, 2]) <= 3.0)
+    img = seq.images[2]
+    assert img.shape == (200, 320, 3) and img.dtype == np.uint8
+    assert seq.K.shape[0] == 3 and seq.T_cam_radar.shape == (4, 4)
+
+
+def test_unknown_sequence_is_an_error(clip_dir):
+    root, _ = clip_dir
+    with pytest.raises(Exception, match="delft_99|not"):
+        list(open_vod_source(root, ["delft_99"]))
