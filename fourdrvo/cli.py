@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "doctor": ("fourdrvo.doctor", "report the torch/CUDA build and whether the compiled ops load"),
     "eval": ("fourdrvo.evaluate_cli", "evaluate trajectories or a checkpoint: tables and plots"),
     "baselines": ("fourdrvo.baselines_cli", "run the classical baselines (ICP, GICP, KISS-ICP, Doppler)"),
+    "train": ("fourdrvo.train", "train 4DRVO-Net (config file + overrides, resume, DDP via torchrun)"),
     "synth": ("fourdrvo.data.synthetic.cli", "generate a synthetic View-of-Delft-format dataset"),
 }
 

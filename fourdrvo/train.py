@@ -1,0 +1,552 @@
+"""``fourdrvo train``: supervised training of 4DRVO-Net on View-of-Delft-format data.
+
+Paper defaults (section IV-D): Adam, lr 1e-3 decayed x0.1 every 10 epochs, 40 epochs, batch 8,
+N = 256. One :class:`TrainConfig` holds every setting; a YAML/JSON file and ``--set key=value``
+overrides (``--set model.fusion=none``) change it.
+
+Run directory ``<out>/``:
+    config.json                 the resolved TrainConfig
+    log.csv, log.jsonl          one row per epoch (train loss terms, lr, validation metrics, time)
+    checkpoints/epoch_NNN.{safetensors,json}   weights + config (fourdrvo.model.checkpoint)
+    checkpoints/epoch_NNN.state.pt             optimizer, scheduler, RNG and loop state
+                                               (plain tensors/containers: loaded with weights_only=True)
+    checkpoints/last.json, best.json           pointers to the latest / best-on-validation epoch,
+                                               replaced atomically after all files of an epoch exist,
+                                               so an interrupted write never damages a previous checkpoint
+
+Resuming (``--resume RUN_DIR`` or a checkpoint path) restores weights, optimizer, scheduler, the
+epoch counter and every RNG, and the data order is a pure function of (seed, epoch), so the loss
+curve continues exactly as an uninterrupted run would (tested).
+
+Multi-GPU / multi-node: start with ``torchrun --nproc_per_node=G -m fourdrvo train ...``; the loop
+uses DistributedDataParallel (NCCL on GPUs, gloo on CPU) and a DistributedSampler; ``batch_size``
+is the global batch (each rank takes batch_size / world_size). BatchNorm statistics are per rank
+(standard DDP); ``sync_bn=True`` converts them to SyncBatchNorm on CUDA.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+STATE_FORMAT = "fourdrvo-train-state-v1"
+
+
+@dataclass
+class TrainConfig:
+    data: str = ""                      # VoD root (real or synthetic)
+    out: str = "runs/train"
+    train_split: str = "train"
+    val_split: str = "val"
+    epochs: int = 40
+    batch_size: int = 8                 # global batch
+    lr: float = 1e-3
+    lr_step: int = 10                   # epochs between decays
+    lr_gamma: float = 0.1
+    weight_decay: float = 0.0
+    grad_clip: float = 0.0              # 0 = off
+    workers: int = 2
+    seed: int = 0
+    device: str = "auto"                # auto | cpu | cuda
+    backend: str = "custom"             # op backend: custom | reference
+    bf16: bool = False                  # autocast to bfloat16 on CUDA
+    sync_bn: bool = False
+    augment: bool = True
+    max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
+    max_val_pairs: int = 0              # 0 = all validation pairs
+    val_every: int = 1
+    progress: bool = True
+    model: Dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"train config: unknown field(s) {unknown}; known: {sorted(names)}")
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------------------------------
+# Config files and overrides
+
+
+def load_config_file(path: str) -> Dict[str, Any]:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"config: {path} does not exist")
+    with open(path) as f:
+        text = f.read()
+    if path.endswith((".yaml", ".yml")):
+        import yaml
+
+        d = yaml.safe_load(text) or {}
+    else:
+        d = json.loads(text)
+    if not isinstance(d, dict):
+        raise ValueError(f"config: {path} must hold a mapping, got {type(d).__name__}")
+    return d
+
+
+def _parse_value(text: str) -> Any:
+    import yaml
+
+    return yaml.safe_load(text)  # numbers, bools, lists ([a, b]) and strings, as a user types them
+
+
+def apply_overrides(d: Dict[str, Any], overrides: Sequence[str]) -> Dict[str, Any]:
+    """``["epochs=2", "model.fusion=none"]`` applied to a nested dict (a copy)."""
+    out = json.loads(json.dumps(d))
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set: expected key=value, got {item!r}")
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {item!r}: {p!r} is not a section")
+        node[parts[-1]] = _parse_value(value)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Distributed helpers
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_type: str) -> DistInfo:
+    if "RANK" not in os.environ or int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return DistInfo()
+    backend = "nccl" if device_type == "cuda" else "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend=backend)
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def resolve_device(cfg: TrainConfig, info: DistInfo) -> torch.device:
+    if cfg.device == "auto":
+        kind = "cuda" if torch.cuda.is_available() else "cpu"
+    else:
+        kind = cfg.device
+    if kind == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError("device: cuda requested but no CUDA device is visible")
+        torch.cuda.set_device(info.local_rank)
+        return torch.device("cuda", info.local_rank)
+    return torch.device("cpu")
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def _model_config(cfg: TrainConfig):
+    from fourdrvo.model.config import ModelConfig
+
+    return ModelConfig.from_dict({**ModelConfig().to_dict(), **cfg.model})
+
+
+def build_datasets(cfg: TrainConfig, mcfg):
+    from fourdrvo.data.pairs import RadarPairDataset
+
+    if not cfg.data:
+        raise ValueError("data: give the dataset root (a View-of-Delft download or a synthetic set)")
+    H, W = mcfg.image_size
+    common = dict(num_points=mcfg.num_points, image=mcfg.uses_images, image_size=(W, H), seed=cfg.seed)
+    train = RadarPairDataset(cfg.data, split=cfg.train_split, train=True, augment=cfg.augment, **common)
+    val = None
+    if cfg.val_split:
+        try:
+            val = RadarPairDataset(cfg.data, split=cfg.val_split, train=False, **common)
+        except KeyError:
+            val = None
+        if val is not None and len(val) == 0:
+            val = None
+    if len(train) == 0:
+        raise ValueError(f"data: split {cfg.train_split!r} of {cfg.data} has no frame pairs")
+    return train, val
+
+
+def epoch_loader(ds, cfg: TrainConfig, info: DistInfo, epoch: int, device: torch.device):
+    """The loader of one epoch. Its order and the augmentation draws depend only on (seed, epoch),
+    which is what makes ``--resume`` reproduce an uninterrupted run exactly."""
+    from torch.utils.data import DataLoader
+    from torch.utils.data.distributed import DistributedSampler
+
+    from fourdrvo.data.pairs import collate_pairs
+
+    per_rank = cfg.batch_size // info.world
+    g = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
+    sampler = None
+    if info.world > 1:
+        sampler = DistributedSampler(ds, num_replicas=info.world, rank=info.rank, shuffle=True, seed=cfg.seed,
+                                     drop_last=True)
+        sampler.set_epoch(epoch)
+    return DataLoader(ds, batch_size=per_rank, shuffle=sampler is None, sampler=sampler, generator=g,
+                      num_workers=cfg.workers, collate_fn=collate_pairs, drop_last=True,
+                      pin_memory=device.type == "cuda", persistent_workers=False)
+
+
+def to_device(batch: Dict[str, Any], device: torch.device) -> Dict[str, Any]:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoint state (optimizer, scheduler, RNG) next to the model checkpoint
+
+
+def _rng_state() -> Dict[str, Any]:
+    py = random.getstate()
+    npst = np.random.get_state()
+    st = {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.from_numpy(np.asarray(npst[1], dtype=np.int64)),
+        "numpy_pos": int(npst[2]),
+        "numpy_gauss": [int(npst[3]), float(npst[4])],
+        "python": [py[0], list(py[1]), py[2]],
+    }
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def _set_rng_state(st: Dict[str, Any]) -> None:
+    torch.set_rng_state(st["torch"])
+    np.random.set_state(("MT19937", st["numpy_keys"].numpy().astype(np.uint32), st["numpy_pos"],
+                         st["numpy_gauss"][0], st["numpy_gauss"][1]))
+    v, internal, gauss = st["python"]
+    random.setstate((v, tuple(internal), gauss))
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def _atomic_json(path: str, obj: Any) -> None:
+    from fourdrvo.trajectory import atomic_write_text
+
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True))
+
+
+def _atomic_torch_save(path: str, obj: Any) -> None:
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-", suffix=".pt")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save_training_checkpoint(run_dir: str, model, optimizer, scheduler, epoch: int, metrics: Dict[str, Any],
+                             cfg: TrainConfig, best: Optional[Dict[str, Any]]) -> str:
+    from fourdrvo.model.checkpoint import save_checkpoint
+
+    ck = os.path.join(run_dir, "checkpoints")
+    os.makedirs(ck, exist_ok=True)
+    stem = os.path.join(ck, f"epoch_{epoch:03d}")
+    save_checkpoint(model, stem + ".safetensors", extra={"epoch": epoch, "metrics": metrics,
+                                                          "train_config": cfg.to_dict()})
+    _atomic_torch_save(stem + ".state.pt", {
+        "format": STATE_FORMAT, "epoch": epoch, "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(), "rng": _rng_state(), "best": best or {}})
+    # The pointer moves only after every file of this epoch is complete.
+    _atomic_json(os.path.join(ck, "last.json"), {"epoch": epoch, "checkpoint": os.path.basename(stem)})
+    return stem
+
+
+def find_checkpoint(path: str) -> str:
+    """A run directory, its checkpoints/ folder, ``last.json`` / ``best.json`` or a checkpoint stem/file
+    -> the checkpoint stem (without extension)."""
+    if os.path.isdir(path):
+        ck = path if os.path.basename(path.rstrip("/")) == "checkpoints" else os.path.join(path, "checkpoints")
+        path = os.path.join(ck, "last.json")
+    if path.endswith(".json") and os.path.basename(path) in ("last.json", "best.json"):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"resume: {path} not found (no completed epoch in that run?)")
+        with open(path) as f:
+            return os.path.join(os.path.dirname(path), json.load(f)["checkpoint"])
+    for suffix in (".safetensors", ".state.pt", ".json"):
+        if path.endswith(suffix):
+            return path[: -len(suffix)]
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+
+
+@torch.inference_mode()
+def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> Dict[str, Any]:
+    """Per-frame errors and the paper's t_rel / r_rel over the validation clips (model.eval())."""
+    from torch.utils.data import DataLoader
+
+    from fourdrvo import metrics as M
+    from fourdrvo.data.pairs import collate_pairs
+    from fourdrvo.trajectory import relative_to_absolute
+
+    n = len(ds) if not cfg.max_val_pairs else min(len(ds), cfg.max_val_pairs)
+    subset = torch.utils.data.Subset(ds, list(range(n)))
+    loader = DataLoader(subset, batch_size=max(1, cfg.batch_size), shuffle=False, num_workers=cfg.workers,
+                        collate_fn=collate_pairs)
+    was_training = model.training
+    model.eval()
+    pred: Dict[str, List[np.ndarray]] = {}
+    gt: Dict[str, List[np.ndarray]] = {}
+    le, lt = [], []
+    for batch in loader:
+        b = to_device(batch, device)
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+            out = model(b)
+        terms = model.loss(out, b)
+        le.append(float(terms["L_e_final"]))
+        lt.append(float(terms["L_t_final"]))
+        T = out["T"].double().cpu().numpy()
+        Tg = b["T_gt"].double().cpu().numpy()
+        for i, seq in enumerate(batch["sequence"]):
+            pred.setdefault(seq, []).append(T[i])
+            gt.setdefault(seq, []).append(Tg[i])
+    model.train(was_training)
+    res: Dict[str, Any] = {"val_L_e": float(np.mean(le)), "val_L_t": float(np.mean(lt))}
+    t_rel, r_rel, rte, rae = [], [], [], []
+    for seq in pred:
+        fe = M.frame_errors_relative(np.stack(gt[seq]), np.stack(pred[seq]))
+        rte.append(fe.rte)
+        rae.append(fe.rae)
+        re = M.relative_errors(relative_to_absolute(np.stack(gt[seq])), relative_to_absolute(np.stack(pred[seq])))
+        if math.isfinite(re.t_rel):
+            t_rel.append(re.t_rel)
+            r_rel.append(re.r_rel)
+    res["val_rte"] = float(np.mean(rte))
+    res["val_rae"] = float(np.mean(rae))
+    res["val_t_rel"] = float(np.mean(t_rel)) if t_rel else None
+    res["val_r_rel"] = float(np.mean(r_rel)) if r_rel else None
+    # Model selection: the paper's metrics when the clips are long enough, per-frame errors otherwise
+    # (t in m, r in deg; a 1 deg/frame rotation error weighs like 0.1 m of translation error).
+    res["val_score"] = (res["val_t_rel"] + res["val_r_rel"] if t_rel
+                        else res["val_rte"] + 0.1 * res["val_rae"])
+    return res
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+
+
+class _Log:
+    def __init__(self, run_dir: str, start_fresh: bool):
+        self.csv = os.path.join(run_dir, "log.csv")
+        self.jsonl = os.path.join(run_dir, "log.jsonl")
+        if start_fresh:
+            for p in (self.csv, self.jsonl):
+                if os.path.exists(p):
+                    os.remove(p)
+
+    def write(self, row: Dict[str, Any]) -> None:
+        with open(self.jsonl, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        exists = os.path.exists(self.csv)
+        with open(self.csv, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if not exists:
+                w.writeheader()
+            w.writerow(row)
+
+
+def _truncate_log(run_dir: str, epoch: int) -> None:
+    """On resume from epoch E, drop log rows after E (a crashed run may have logged a later epoch)."""
+    p = os.path.join(run_dir, "log.jsonl")
+    if not os.path.exists(p):
+        return
+    rows = [json.loads(line) for line in open(p) if line.strip()]
+    rows = [r for r in rows if r.get("epoch", 0) <= epoch]
+    os.remove(p)
+    c = os.path.join(run_dir, "log.csv")
+    if os.path.exists(c):
+        os.remove(c)
+    log = _Log(run_dir, start_fresh=False)
+    for r in rows:
+        log.write(r)
+
+
+def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
+    """Run training; returns the history (a list of per-epoch rows) and the run directory."""
+    from tqdm import tqdm
+
+    from fourdrvo.model.checkpoint import load_checkpoint
+    from fourdrvo.model.net import build_model
+
+    device_type = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())) else "cpu"
+    info = init_distributed(device_type)
+    device = resolve_device(cfg, info)
+    if cfg.batch_size % info.world:
+        raise ValueError(f"batch_size: {cfg.batch_size} is not divisible by the {info.world} processes")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    mcfg = _model_config(cfg)
+    train_ds, val_ds = build_datasets(cfg, mcfg)
+    model = build_model(mcfg, cfg.backend).to(device)
+    start_epoch, best = 0, {}
+    state = None
+    if resume:
+        stem = find_checkpoint(resume)
+        load_checkpoint(stem + ".safetensors", model=model, device=device)
+        if not os.path.isfile(stem + ".state.pt"):
+            raise FileNotFoundError(f"resume: {stem}.state.pt (optimizer/scheduler state) is missing")
+        state = torch.load(stem + ".state.pt", map_location="cpu", weights_only=True)
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(f"resume: {stem}.state.pt is not a {STATE_FORMAT} file")
+        start_epoch = int(state["epoch"])
+        best = dict(state.get("best") or {})
+    if cfg.sync_bn and device.type == "cuda" and info.world > 1:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"])
+    net = model
+    if info.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
+    run_dir = cfg.out
+    if info.main:
+        os.makedirs(run_dir, exist_ok=True)
+        _atomic_json(os.path.join(run_dir, "config.json"), cfg.to_dict())
+        if resume:
+            _truncate_log(run_dir, start_epoch)
+    log = _Log(run_dir, start_fresh=not resume) if info.main else None
+    bf16 = cfg.bf16 and device.type == "cuda"
+    history: List[Dict[str, Any]] = []
+    for epoch in range(start_epoch + 1, cfg.epochs + 1):
+        net.train()
+        loader = epoch_loader(train_ds, cfg, info, epoch, device)
+        steps = len(loader) if not cfg.max_steps_per_epoch else min(len(loader), cfg.max_steps_per_epoch)
+        lr = optimizer.param_groups[0]["lr"]
+        bar = tqdm(total=steps, desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=not (cfg.progress and info.main),
+                   dynamic_ncols=True)
+        sums = {"loss": 0.0, "L_e": 0.0, "L_t": 0.0}
+        t0 = time.perf_counter()
+        samples = 0
+        for step, batch in enumerate(loader):
+            if step >= steps:
+                break
+            b = to_device(batch, device)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+                out = net(b)
+            terms = model.loss({k: v.float() if torch.is_floating_point(v) else v for k, v in out.items()}, b)
+            optimizer.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            vals = {"loss": float(terms["loss"]), "L_e": float(terms["L_e_final"]), "L_t": float(terms["L_t_final"])}
+            for k in sums:
+                sums[k] += vals[k]
+            samples += cfg.batch_size
+            bar.set_postfix(loss=f"{vals['loss']:.4f}", L_t=f"{vals['L_t']:.4f}", lr=f"{lr:.2e}")
+            bar.update(1)
+        bar.close()
+        scheduler.step()
+        elapsed = time.perf_counter() - t0
+        row: Dict[str, Any] = {"epoch": epoch, "lr": lr, "steps": steps, "time_s": round(elapsed, 3),
+                               "samples_per_s": round(samples / max(elapsed, 1e-9), 3)}
+        row.update({f"train_{k}": v / max(steps, 1) for k, v in sums.items()})
+        if val_ds is not None and info.main and (epoch % cfg.val_every == 0 or epoch == cfg.epochs):
+            row.update(validate(model, val_ds, device, cfg, bf16))
+        if info.main:
+            score = row.get("val_score")
+            is_best = score is not None and (not best or score < best["val_score"])
+            if is_best:
+                best = {"epoch": epoch, "val_score": score}
+            stem = save_training_checkpoint(run_dir, model, optimizer, scheduler, epoch, row, cfg, best)
+            if is_best:
+                _atomic_json(os.path.join(run_dir, "checkpoints", "best.json"),
+                             {"epoch": epoch, "checkpoint": os.path.basename(stem), "val_score": score})
+            log.write(row)
+            history.append(row)
+        if info.world > 1:
+            dist.barrier()
+    return {"history": history, "run_dir": run_dir, "model": model}
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--config", help="YAML or JSON file with TrainConfig fields (model: {...} for ModelConfig)")
+    parser.add_argument("--data", help="dataset root (View-of-Delft layout)")
+    parser.add_argument("--out", help="run directory (default runs/train)")
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--batch-size", type=int, dest="batch_size")
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"])
+    parser.add_argument("--backend", choices=["custom", "reference"])
+    parser.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast (CUDA)")
+    parser.add_argument("--workers", type=int)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any field, e.g. --set model.fusion=none --set max_steps_per_epoch=10")
+    parser.add_argument("--resume", help="run directory or checkpoint to continue from (exactly)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def config_from_args(args) -> TrainConfig:
+    d = TrainConfig().to_dict()
+    if args.config:
+        file_d = load_config_file(args.config)
+        model_over = file_d.pop("model", {}) or {}
+        d.update(file_d)
+        d["model"] = {**d["model"], **model_over}
+    if args.resume and not args.config:
+        run_cfg = os.path.join(os.path.dirname(os.path.dirname(find_checkpoint(args.resume))), "config.json")
+        if os.path.isfile(run_cfg):
+            d.update(load_config_file(run_cfg))
+    for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed"):
+        v = getattr(args, name, None)
+        if v is not None:
+            d[name] = v
+    if args.no_progress:
+        d["progress"] = False
+    d = apply_overrides(d, args.set)
+    return TrainConfig.from_dict(d)
+
+
+def run(args) -> int:
+    cfg = config_from_args(args)
+    res = train(cfg, resume=args.resume)
+    if res["history"]:
+        last = res["history"][-1]
+        print(f"trained to epoch {last['epoch']}: " + ", ".join(
+            f"{k}={v:.4g}" for k, v in last.items() if isinstance(v, float)))
+    print(f"run directory: {res['run_dir']} (checkpoints/last.json, best.json, log.csv)")
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
