@@ -134,7 +134,9 @@ def weighted_gather_sum(features: torch.Tensor, idx: torch.Tensor, weights: torc
     w = weights.to(acc)
     if w.dim() == 3:
         w = w[..., None]
-    return (g * w).sum(2).to(features.dtype)
+    # Padding slots contribute exactly zero, also for an Inf/NaN weight (and give it zero gradient).
+    gw = torch.where((idx >= 0)[..., None], g * w, torch.zeros((), dtype=acc, device=g.device))
+    return gw.sum(2).to(features.dtype)
 
 
 def deform_sample(value: torch.Tensor, spatial_shapes: torch.Tensor, level_start_index: torch.Tensor,
@@ -198,7 +200,14 @@ def knn_interpolate(src_xyz: torch.Tensor, src_features: torch.Tensor, dst_xyz: 
 
 
 def _idw_weights(dist2: torch.Tensor, idx: torch.Tensor, eps: float) -> torch.Tensor:
-    d = torch.sqrt(torch.clamp(torch.where(idx >= 0, dist2, torch.ones_like(dist2)).float(), min=eps * eps))
+    """Normalised inverse-distance weights: ``w_k = (1 / max(d_k, eps)) / sum_valid``, ``d = sqrt(dist2)``.
+
+    Padding slots (``idx == -1``) get weight 0; a neighbour at distance 0 gets ``1 / eps`` and so
+    dominates (no NaN, and the clamp gives it zero gradient); all-padding rows get all-zero weights.
+    Computed in float32 (float64 for float64 distances).
+    """
+    acc = _acc_dtype(dist2.dtype)
+    d = torch.sqrt(torch.clamp(torch.where(idx >= 0, dist2, torch.ones_like(dist2)).to(acc), min=eps * eps))
     w = torch.where(idx >= 0, 1.0 / d, torch.zeros_like(d))
     return w / w.sum(-1, keepdim=True).clamp(min=1e-30)
 
