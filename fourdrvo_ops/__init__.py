@@ -12,7 +12,10 @@ from ._loader import BuildMismatchError, build_info, load_extension
 load_extension()
 
 from . import reference  # noqa: E402
+from .composites import knn_interpolate, sample_and_group  # noqa: E402
+from .grouping import gather, weighted_gather_sum  # noqa: E402
 from .neighbors import knn  # noqa: E402
 from .sampling import furthest_point_sample  # noqa: E402
 
-__all__ = ["build_info", "BuildMismatchError", "furthest_point_sample", "knn", "reference"]
+__all__ = ["build_info", "BuildMismatchError", "furthest_point_sample", "gather", "knn", "knn_interpolate",
+           "reference", "sample_and_group", "weighted_gather_sum"]
