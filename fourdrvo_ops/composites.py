@@ -67,6 +67,8 @@ def knn_interpolate(src_xyz: torch.Tensor, src_features: torch.Tensor, dst_xyz: 
     """
     V.tensor("src_features", src_features, dim=3, floating=True)
     V.tensor("src_xyz", src_xyz, dim=3, floating=True)
+    V.tensor("dst_xyz", dst_xyz, dim=3, floating=True)
+    V.same_dtype(src_xyz=src_xyz, dst_xyz=dst_xyz)
     if tuple(src_features.shape[:2]) != tuple(src_xyz.shape[:2]):
         raise ValueError(f"src_features: expected shape [B={src_xyz.shape[0]}, N={src_xyz.shape[1]}, C] to match "
                          f"src_xyz, got {tuple(src_features.shape)}")
