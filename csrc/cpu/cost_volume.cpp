@@ -1,0 +1,313 @@
+// cost_volume_preact, softmax_aggregate and their backward passes on the CPU.
+//
+// cost_volume_preact: parallel over points (b, i); every neighbour row is formed straight into the
+// output: (feat1[i] + feat2[j]) + geo(p_i, q_j) @ geo_weight^T + bias, with geo_weight transposed
+// once to [10, C] so each of the 10 terms is a contiguous, vectorisable pass over the channels.
+// Its backward is parallel over the batch: every gradient row of a cloud (feat1, feat2, xyz1, xyz2)
+// and the cloud's partial sums of grad_geo_weight / grad_bias belong to one thread, and the
+// partials are added over the batch in index order, so the result is deterministic by construction.
+//
+// softmax_aggregate: parallel over (b, n); per channel a max pass and an exp/sum pass over the K
+// neighbours (padded neighbours skipped), all in the accumulation dtype; the backward recomputes
+// the softmax the same way and needs no scatter (everything is per (b, n, c)).
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <limits>
+#include <tuple>
+#include <vector>
+
+#include "common/cost_volume_checks.h"
+
+namespace fourdrvo {
+namespace {
+
+template <typename T>
+using acc_type_t = std::conditional_t<std::is_same<T, double>::value, double, float>;
+
+[[noreturn]] void bad_index(int64_t j, int64_t M) {
+  TORCH_CHECK_INDEX(false, "idx: values must lie in [-1, ", M, ") (M = feat2.shape[1]; -1 marks padding), got ", j);
+}
+
+at::Tensor cost_volume_preact_cpu(const at::Tensor& feat1_in, const at::Tensor& feat2_in, const at::Tensor& xyz1_in,
+                                  const at::Tensor& xyz2_in, const at::Tensor& idx_in, const at::Tensor& w_in,
+                                  const at::Tensor& bias_in) {
+  check_cost_volume_args(feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in, &bias_in);
+  const int64_t B = feat1_in.size(0), N = feat1_in.size(1), C = feat1_in.size(2), M = feat2_in.size(1);
+  const int64_t K = idx_in.size(2);
+  at::Tensor out = at::empty({B, N, K, C}, feat1_in.options());
+  if (out.numel() == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat1_in.scalar_type(), "cost_volume_preact_cpu", [&] {
+    using acc_t = acc_type_t<scalar_t>;
+    const auto at_acc = c10::CppTypeToScalarType<acc_t>::value;
+    // One conversion pass each (also makes strided inputs contiguous); these are per-point
+    // tensors, small next to the [B, N, K, C] output.
+    const at::Tensor f1 = feat1_in.to(at_acc).contiguous(), f2 = feat2_in.to(at_acc).contiguous();
+    const at::Tensor x1 = xyz1_in.to(at_acc).contiguous(), x2 = xyz2_in.to(at_acc).contiguous();
+    const at::Tensor wt = w_in.to(at_acc).t().contiguous();  // [10, C]
+    const at::Tensor bs = bias_in.to(at_acc).contiguous();
+    const at::Tensor idx = idx_in.contiguous();
+    const acc_t *f1p = f1.data_ptr<acc_t>(), *f2p = f2.data_ptr<acc_t>(), *x1p = x1.data_ptr<acc_t>(),
+                *x2p = x2.data_ptr<acc_t>(), *wp = wt.data_ptr<acc_t>(), *bp = bs.data_ptr<acc_t>();
+    const int64_t* ip = idx.data_ptr<int64_t>();
+    scalar_t* op = out.data_ptr<scalar_t>();
+    const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
+    at::parallel_for(0, B * N, grain, [&](int64_t p0, int64_t p1) {
+      std::vector<acc_t> tmp(C);
+      for (int64_t bn = p0; bn < p1; ++bn) {
+        const int64_t b = bn / N;
+        const acc_t* p = x1p + bn * 3;
+        const acc_t* f1r = f1p + bn * C;
+        for (int64_t k = 0; k < K; ++k) {
+          const int64_t r = bn * K + k;
+          const int64_t j = ip[r];
+          scalar_t* orow = op + r * C;
+          if (j < 0 || j >= M) {
+            if (j != -1) bad_index(j, M);
+            for (int64_t c = 0; c < C; ++c) orow[c] = scalar_t(0);
+            continue;
+          }
+          const GeoCode<acc_t> g = geo_code(p, x2p + (b * M + j) * 3);
+          const acc_t* f2r = f2p + (b * M + j) * C;
+          for (int64_t c = 0; c < C; ++c) tmp[c] = g.g[0] * wp[c];
+          for (int m = 1; m < 10; ++m) {
+            const acc_t gm = g.g[m];
+            const acc_t* wm = wp + m * C;
+            for (int64_t c = 0; c < C; ++c) tmp[c] += gm * wm[c];
+          }
+          for (int64_t c = 0; c < C; ++c) orow[c] = static_cast<scalar_t>(((f1r[c] + f2r[c]) + tmp[c]) + bp[c]);
+        }
+      }
+    });
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> cost_volume_preact_backward_cpu(
+    const at::Tensor& grad_in, const at::Tensor& feat1_in, const at::Tensor& feat2_in, const at::Tensor& xyz1_in,
+    const at::Tensor& xyz2_in, const at::Tensor& idx_in, const at::Tensor& w_in, bool /*deterministic: always*/) {
+  check_cost_volume_backward_args(grad_in, feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in);
+  const int64_t B = feat1_in.size(0), N = feat1_in.size(1), C = feat1_in.size(2), M = feat2_in.size(1);
+  const int64_t K = idx_in.size(2);
+  at::Tensor g_f1, g_f2, g_x1, g_x2, g_w, g_b;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat1_in.scalar_type(), "cost_volume_backward_cpu", [&] {
+    using acc_t = acc_type_t<scalar_t>;
+    const auto at_acc = c10::CppTypeToScalarType<acc_t>::value;
+    const auto opts = feat1_in.options().dtype(at_acc);
+    const at::Tensor g = grad_in.to(at_acc).contiguous();
+    const at::Tensor x1 = xyz1_in.to(at_acc).contiguous(), x2 = xyz2_in.to(at_acc).contiguous();
+    const at::Tensor wt = w_in.to(at_acc).t().contiguous();  // [10, C]
+    const at::Tensor idx = idx_in.contiguous();
+    at::Tensor gf1 = at::zeros({B, N, C}, opts), gf2 = at::zeros({B, M, C}, opts);
+    at::Tensor gx1 = at::zeros({B, N, 3}, opts), gx2 = at::zeros({B, M, 3}, opts);
+    at::Tensor part = at::zeros({B, 11, C}, opts);  // per cloud: rows 0..9 grad_geo_weight^T, row 10 grad_bias
+    const acc_t *gp = g.data_ptr<acc_t>(), *x1p = x1.data_ptr<acc_t>(), *x2p = x2.data_ptr<acc_t>(),
+                *wp = wt.data_ptr<acc_t>();
+    const int64_t* ip = idx.data_ptr<int64_t>();
+    acc_t *gf1p = gf1.data_ptr<acc_t>(), *gf2p = gf2.data_ptr<acc_t>(), *gx1p = gx1.data_ptr<acc_t>(),
+          *gx2p = gx2.data_ptr<acc_t>(), *pp = part.data_ptr<acc_t>();
+    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      for (int64_t b = b0; b < b1; ++b) {
+        acc_t* pw = pp + b * 11 * C;
+        acc_t* pb = pw + 10 * C;
+        for (int64_t i = 0; i < N; ++i) {
+          const int64_t bn = b * N + i;
+          const acc_t* p = x1p + bn * 3;
+          acc_t* gf1r = gf1p + bn * C;
+          for (int64_t k = 0; k < K; ++k) {
+            const int64_t r = bn * K + k;
+            const int64_t j = ip[r];
+            if (j < 0 || j >= M) {
+              if (j != -1) bad_index(j, M);
+              continue;  // padding: no gradient
+            }
+            const int64_t bj = b * M + j;
+            const GeoCode<acc_t> gc = geo_code(p, x2p + bj * 3);
+            const acc_t* gr = gp + r * C;
+            acc_t* gf2r = gf2p + bj * C;
+            for (int64_t c = 0; c < C; ++c) {
+              gf1r[c] += gr[c];
+              gf2r[c] += gr[c];
+              pb[c] += gr[c];
+            }
+            acc_t ggeo[10];
+            for (int m = 0; m < 10; ++m) {
+              const acc_t gm = gc.g[m];
+              const acc_t* wm = wp + m * C;
+              acc_t* pwm = pw + m * C;
+              acc_t dot = acc_t(0);
+              for (int64_t c = 0; c < C; ++c) {
+                pwm[c] += gm * gr[c];
+                dot += gr[c] * wm[c];
+              }
+              ggeo[m] = dot;
+            }
+            acc_t dp[3], dq[3];
+            geo_code_backward(ggeo, gc, dp, dq);
+            for (int d = 0; d < 3; ++d) {
+              gx1p[bn * 3 + d] += dp[d];
+              gx2p[bj * 3 + d] += dq[d];
+            }
+          }
+        }
+      }
+    });
+    // Fixed-order sum of the per-cloud partials.
+    at::Tensor gw = at::empty({C, 10}, opts), gb = at::empty({C}, opts);
+    acc_t *gwp = gw.data_ptr<acc_t>(), *gbp = gb.data_ptr<acc_t>();
+    for (int64_t c = 0; c < C; ++c) {
+      for (int m = 0; m < 11; ++m) {
+        acc_t s = acc_t(0);
+        for (int64_t b = 0; b < B; ++b) s += pp[(b * 11 + m) * C + c];
+        if (m < 10) {
+          gwp[c * 10 + m] = s;
+        } else {
+          gbp[c] = s;
+        }
+      }
+    }
+    const auto st = feat1_in.scalar_type();
+    g_f1 = gf1.to(st);
+    g_f2 = gf2.to(st);
+    g_x1 = gx1.to(st);
+    g_x2 = gx2.to(st);
+    g_w = gw.to(st);
+    g_b = gb.to(st);
+  });
+  return {g_f1, g_f2, g_x1, g_x2, g_w, g_b};
+}
+
+// Per (b, n): max over the valid neighbours of each channel, then exp-sum and the weighted sum.
+// A channel whose neighbours are all padded (or all -inf) gets l = 0 and output 0.
+template <typename scalar_t, typename acc_t>
+void softmax_stats(const scalar_t* s, const scalar_t* v, const int64_t* ip, int64_t K, int64_t C, acc_t* mx,
+                   acc_t* l, acc_t* acc) {
+  const acc_t ninf = -std::numeric_limits<acc_t>::infinity();
+  for (int64_t c = 0; c < C; ++c) {
+    mx[c] = ninf;
+    l[c] = acc_t(0);
+    acc[c] = acc_t(0);
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    if (ip && ip[k] < 0) continue;
+    const scalar_t* sk = s + k * C;
+    for (int64_t c = 0; c < C; ++c) {
+      const acc_t x = static_cast<acc_t>(sk[c]);
+      mx[c] = x > mx[c] ? x : mx[c];
+    }
+  }
+  for (int64_t c = 0; c < C; ++c) mx[c] = mx[c] == ninf ? acc_t(0) : mx[c];  // all -inf: every exp is 0
+  for (int64_t k = 0; k < K; ++k) {
+    if (ip && ip[k] < 0) continue;
+    const scalar_t* sk = s + k * C;
+    const scalar_t* vk = v + k * C;
+    for (int64_t c = 0; c < C; ++c) {
+      const acc_t e = std::exp(static_cast<acc_t>(sk[c]) - mx[c]);
+      l[c] += e;
+      acc[c] += e * static_cast<acc_t>(vk[c]);
+    }
+  }
+}
+
+at::Tensor softmax_aggregate_cpu(const at::Tensor& scores_in, const at::Tensor& values_in,
+                                 const c10::optional<at::Tensor>& idx_in) {
+  check_softmax_aggregate_args(scores_in, values_in, idx_in);
+  const int64_t B = scores_in.size(0), N = scores_in.size(1), K = scores_in.size(2), C = scores_in.size(3);
+  at::Tensor out = at::empty({B, N, C}, scores_in.options());
+  if (out.numel() == 0) return out;
+  const at::Tensor scores = scores_in.contiguous(), values = values_in.contiguous();
+  const at::Tensor idx = idx_in.has_value() ? idx_in->contiguous() : at::Tensor();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, scores.scalar_type(), "softmax_aggregate_cpu", [&] {
+    using acc_t = acc_type_t<scalar_t>;
+    const scalar_t *sp = scores.data_ptr<scalar_t>(), *vp = values.data_ptr<scalar_t>();
+    const int64_t* ip = idx.defined() ? idx.data_ptr<int64_t>() : nullptr;
+    scalar_t* op = out.data_ptr<scalar_t>();
+    const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
+    at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
+      std::vector<acc_t> buf(3 * C);
+      acc_t *mx = buf.data(), *l = mx + C, *acc = l + C;
+      for (int64_t bn = r0; bn < r1; ++bn) {
+        softmax_stats(sp + bn * K * C, vp + bn * K * C, ip ? ip + bn * K : nullptr, K, C, mx, l, acc);
+        scalar_t* o = op + bn * C;
+        for (int64_t c = 0; c < C; ++c) o[c] = static_cast<scalar_t>(l[c] > acc_t(0) ? acc[c] / l[c] : acc_t(0));
+      }
+    });
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tensor& grad_in,
+                                                                  const at::Tensor& scores_in,
+                                                                  const at::Tensor& values_in,
+                                                                  const c10::optional<at::Tensor>& idx_in) {
+  check_softmax_aggregate_args(scores_in, values_in, idx_in);
+  const int64_t B = scores_in.size(0), N = scores_in.size(1), K = scores_in.size(2), C = scores_in.size(3);
+  check_float(grad_in, "grad_out");
+  check_same_device(scores_in, "scores", grad_in, "grad_out");
+  check_same_dtype(scores_in, "scores", grad_in, "grad_out");
+  TORCH_CHECK_VALUE(grad_in.dim() == 3 && grad_in.size(0) == B && grad_in.size(1) == N && grad_in.size(2) == C,
+                    "grad_out: expected shape [", B, ", ", N, ", ", C, "], got ", describe(grad_in));
+  at::Tensor gs = at::empty_like(scores_in, at::MemoryFormat::Contiguous);
+  at::Tensor gv = at::empty_like(values_in, at::MemoryFormat::Contiguous);
+  if (gs.numel() == 0) return {gs, gv};
+  const at::Tensor scores = scores_in.contiguous(), values = values_in.contiguous(), grad = grad_in.contiguous();
+  const at::Tensor idx = idx_in.has_value() ? idx_in->contiguous() : at::Tensor();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, scores.scalar_type(), "softmax_aggregate_bwd_cpu", [&] {
+    using acc_t = acc_type_t<scalar_t>;
+    const scalar_t *sp = scores.data_ptr<scalar_t>(), *vp = values.data_ptr<scalar_t>(),
+                   *gp = grad.data_ptr<scalar_t>();
+    const int64_t* ip = idx.defined() ? idx.data_ptr<int64_t>() : nullptr;
+    scalar_t *gsp = gs.data_ptr<scalar_t>(), *gvp = gv.data_ptr<scalar_t>();
+    const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
+    at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
+      std::vector<acc_t> buf(4 * C);
+      acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *go = acc + C;
+      for (int64_t bn = r0; bn < r1; ++bn) {
+        const scalar_t* s = sp + bn * K * C;
+        const scalar_t* v = vp + bn * K * C;
+        const int64_t* ik = ip ? ip + bn * K : nullptr;
+        softmax_stats(s, v, ik, K, C, mx, l, acc);
+        // d out / d v_k = w_k, d out / d s_k = w_k (v_k - out); l[c] becomes 1/l, acc[c] the output.
+        for (int64_t c = 0; c < C; ++c) {
+          const acc_t inv = l[c] > acc_t(0) ? acc_t(1) / l[c] : acc_t(0);
+          acc[c] = acc[c] * inv;
+          l[c] = inv;
+          go[c] = static_cast<acc_t>(gp[bn * C + c]);
+        }
+        for (int64_t k = 0; k < K; ++k) {
+          scalar_t* gsk = gsp + (bn * K + k) * C;
+          scalar_t* gvk = gvp + (bn * K + k) * C;
+          if (ik && ik[k] < 0) {
+            for (int64_t c = 0; c < C; ++c) gsk[c] = gvk[c] = scalar_t(0);
+            continue;
+          }
+          const scalar_t* sk = s + k * C;
+          const scalar_t* vk = v + k * C;
+          for (int64_t c = 0; c < C; ++c) {
+            const acc_t w = std::exp(static_cast<acc_t>(sk[c]) - mx[c]) * l[c];
+            const acc_t wg = w * go[c];
+            gvk[c] = static_cast<scalar_t>(wg);
+            gsk[c] = static_cast<scalar_t>(wg * (static_cast<acc_t>(vk[c]) - acc[c]));
+          }
+        }
+      }
+    });
+  });
+  return {gs, gv};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
+  m.impl("cost_volume_preact", &cost_volume_preact_cpu);
+  m.impl("_cost_volume_preact_backward", &cost_volume_preact_backward_cpu);
+  m.impl("softmax_aggregate", &softmax_aggregate_cpu);
+  m.impl("_softmax_aggregate_backward", &softmax_aggregate_backward_cpu);
+}
+
+}  // namespace fourdrvo
