@@ -12,7 +12,10 @@ from ._loader import BuildMismatchError, build_info, load_extension
 load_extension()
 
 from . import reference  # noqa: E402
+from .cost_volume import (AttentiveCostVolume, cost_volume_linear, cost_volume_preact,  # noqa: E402
+                          geometric_code, softmax_aggregate)
 from .neighbors import knn  # noqa: E402
 from .sampling import furthest_point_sample  # noqa: E402
 
-__all__ = ["build_info", "BuildMismatchError", "furthest_point_sample", "knn", "reference"]
+__all__ = ["build_info", "BuildMismatchError", "furthest_point_sample", "knn", "reference",
+           "cost_volume_preact", "softmax_aggregate", "geometric_code", "cost_volume_linear", "AttentiveCostVolume"]

@@ -347,6 +347,31 @@ void launch_backward(unsigned blocks, cudaStream_t stream, const scalar_t* g, co
   }
 }
 
+template <typename scalar_t, typename acc_t>
+void launch_backward_any(int cpt, unsigned blocks, cudaStream_t stream, const scalar_t* g, const scalar_t* x1,
+                         const scalar_t* x2, const int64_t* idx, const scalar_t* w, acc_t* gf1, acc_t* gf2a,
+                         acc_t* gx1, acc_t* gx2a, acc_t* contrib, int64_t* dest, acc_t* partial, acc_t* gw,
+                         acc_t* gb, int64_t BN, int N, int M, int K, int C) {
+  switch (cpt) {
+    case 1:
+      launch_backward<scalar_t, acc_t, 1>(blocks, stream, g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, dest,
+                                          partial, gw, gb, BN, N, M, K, C);
+      break;
+    case 2:
+      launch_backward<scalar_t, acc_t, 2>(blocks, stream, g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, dest,
+                                          partial, gw, gb, BN, N, M, K, C);
+      break;
+    case 4:
+      launch_backward<scalar_t, acc_t, 4>(blocks, stream, g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, dest,
+                                          partial, gw, gb, BN, N, M, K, C);
+      break;
+    default:
+      launch_backward<scalar_t, acc_t, 8>(blocks, stream, g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, dest,
+                                          partial, gw, gb, BN, N, M, K, C);
+      break;
+  }
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> cost_volume_preact_backward_cuda(
     const at::Tensor& grad_in, const at::Tensor& feat1_in, const at::Tensor& feat2_in, const at::Tensor& xyz1_in,
     const at::Tensor& xyz2_in, const at::Tensor& idx_in, const at::Tensor& w_in, bool deterministic) {
@@ -391,18 +416,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
       acc_t* gx2a = deterministic ? nullptr : gx2.data_ptr<acc_t>();
       acc_t* cp = deterministic ? contrib.data_ptr<acc_t>() : nullptr;
       int64_t* dp = deterministic ? dest.data_ptr<int64_t>() : nullptr;
-#define FDR_CV_BWD(CPTV)                                                                                         \
-  launch_backward<scalar_t, acc_t, CPTV>(blocks, stream, gp, x1p, x2p, ip, wp, gf1.data_ptr<acc_t>(), gf2a,        \
-                                         gx1.data_ptr<acc_t>(), gx2a, cp, dp, partial.data_ptr<acc_t>(),          \
-                                         gw.data_ptr<acc_t>(), gb.data_ptr<acc_t>(), BN, int(N), int(M), int(K), \
-                                         int(C))
-      switch (cpt) {
-        case 1: FDR_CV_BWD(1); break;
-        case 2: FDR_CV_BWD(2); break;
-        case 4: FDR_CV_BWD(4); break;
-        default: FDR_CV_BWD(8); break;
-      }
-#undef FDR_CV_BWD
+      launch_backward_any<scalar_t, acc_t>(cpt, blocks, stream, gp, x1p, x2p, ip, wp, gf1.data_ptr<acc_t>(), gf2a,
+                                           gx1.data_ptr<acc_t>(), gx2a, cp, dp, partial.data_ptr<acc_t>(),
+                                           gw.data_ptr<acc_t>(), gb.data_ptr<acc_t>(), BN, int(N), int(M), int(K),
+                                           int(C));
     } else if (BN > 0) {
       gx1.zero_();
     }

@@ -1,0 +1,333 @@
+"""Attentive cost volume (PWCLO-Net / PointPWC): fused first cost layer and softmax aggregation.
+
+The first layer of the cost MLP, ``Linear(concat(f1_i, f2_k, geo(p_i, q_k)))`` over every point i
+and its K neighbours k, splits exactly into per-point projections of each frame's features plus a
+projection of the 10-channel geometric code; ``cost_volume_preact`` gathers and sums those per
+neighbour in one kernel, so the ``B*N*K*(C1+C2+10)`` concatenation is never materialised.
+``softmax_aggregate`` is the per-channel softmax over the K neighbours followed by the weighted sum,
+also one kernel (and one for its backward). ``AttentiveCostVolume`` is the PWCLO-Net module built on
+them; it can run on the reference ops instead (``backend=fourdrvo_ops.reference``).
+"""
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from . import _validate as V
+from ._loader import require_kernels
+
+__all__ = ["cost_volume_preact", "softmax_aggregate", "geometric_code", "cost_volume_linear",
+           "AttentiveCostVolume"]
+
+
+# --------------------------------------------------------------------------------------------
+# cost_volume_preact
+
+def cost_volume_preact(feat1: torch.Tensor, feat2: torch.Tensor, xyz1: torch.Tensor, xyz2: torch.Tensor,
+                       idx: torch.Tensor, geo_weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """Pre-activation of the cost MLP's first layer for every point and neighbour, fused.
+
+    ``out[b, i, k] = feat1[b, i] + feat2[b, idx[b, i, k]] + geo(p_i, q_k) @ geo_weight.T + bias`` with
+    ``p_i = xyz1[b, i]``, ``q_k = xyz2[b, idx[b, i, k]]`` and the geometric code
+    ``geo = [p_i (3), q_k (3), q_k - p_i (3), |q_k - p_i| (1)]`` (10 channels, in this order). With
+    ``feat1 = f1 @ W1.T`` and ``feat2 = f2 @ W2.T`` computed per point by the caller, this equals
+    ``Linear(concat(f1_i, f2_k, geo))`` with weight ``[W1 | W2 | geo_weight]`` (see
+    ``cost_volume_linear``), without materialising the concatenation.
+
+    Args:
+        feat1: ``[B, N, C]`` float16/bfloat16/float32/float64, per-point projection of frame 1.
+        feat2: ``[B, M, C]``, per-point projection of frame 2 (same dtype and device everywhere).
+        xyz1: ``[B, N, 3]`` query points (frame 1).
+        xyz2: ``[B, M, 3]`` points of frame 2.
+        idx: int64 ``[B, N, K]`` neighbours of each query in xyz2 (e.g. from ``fourdrvo_ops.knn``);
+            -1 marks padding. On CPU a value outside ``[-1, M)`` raises IndexError; on CUDA (no host
+            synchronisation allowed) it is treated as padding.
+        geo_weight: ``[C, 10]`` weight of the geometric code (a Linear weight, any strides).
+        bias: ``[C]``.
+
+    Returns:
+        ``[B, N, K, C]`` of the input dtype. Padded neighbours give zero rows and no gradient.
+        ``|q - p|`` is ``sqrt(max(|q - p|^2, 1e-20))``: finite gradient 0 at zero distance, as in
+        ``fourdrvo_ops.reference.geometric_code``.
+
+    Accumulation is float32 for float16/bfloat16/float32 (float64 for float64). Differentiable with
+    respect to every floating input. The CUDA backward scatters into feat2's and xyz2's gradients
+    with atomics unless ``torch.use_deterministic_algorithms(True)`` is set, which selects a
+    sort-based deterministic path; the gradients of geo_weight and bias are reduced in a fixed order
+    on every path (bitwise reproducible). Double backward is not supported.
+    """
+    require_kernels(feat1, "cost_volume_preact")
+    return torch.ops.fourdrvo.cost_volume_preact.default(feat1, feat2, xyz1, xyz2, idx, geo_weight, bias)
+
+
+def _contiguous_empty(t: torch.Tensor, shape=None) -> torch.Tensor:
+    return torch.empty(tuple(t.shape) if shape is None else shape, dtype=t.dtype, device=t.device)
+
+
+@torch.library.register_fake("fourdrvo::cost_volume_preact")
+def _cost_volume_preact_fake(feat1, feat2, xyz1, xyz2, idx, geo_weight, bias):
+    V.cost_volume_args(feat1, feat2, xyz1, xyz2, idx, geo_weight, bias)
+    B, N, C = feat1.shape
+    return feat1.new_empty((B, N, idx.shape[2], C))
+
+
+@torch.library.register_fake("fourdrvo::_cost_volume_preact_backward")
+def _cost_volume_preact_backward_fake(grad_out, feat1, feat2, xyz1, xyz2, idx, geo_weight, deterministic):
+    return (_contiguous_empty(feat1), _contiguous_empty(feat2), _contiguous_empty(xyz1), _contiguous_empty(xyz2),
+            _contiguous_empty(geo_weight), _contiguous_empty(feat1, (feat1.shape[2],)))
+
+
+def _cv_setup_context(ctx, inputs, output):
+    feat1, feat2, xyz1, xyz2, idx, geo_weight, _bias = inputs
+    ctx.save_for_backward(feat1, feat2, xyz1, xyz2, idx, geo_weight)
+
+
+def _cv_backward(ctx, grad_out):
+    feat1, feat2, xyz1, xyz2, idx, geo_weight = ctx.saved_tensors
+    need = ctx.needs_input_grad
+    if not any(need):
+        return (None,) * 7
+    grads = torch.ops.fourdrvo._cost_volume_preact_backward.default(
+        grad_out, feat1, feat2, xyz1, xyz2, idx, geo_weight, torch.are_deterministic_algorithms_enabled())
+    g1, g2, gx1, gx2, gw, gb = grads
+    return (g1 if need[0] else None, g2 if need[1] else None, gx1 if need[2] else None, gx2 if need[3] else None,
+            None, gw if need[5] else None, gb if need[6] else None)
+
+
+# --------------------------------------------------------------------------------------------
+# softmax_aggregate
+
+def softmax_aggregate(scores: torch.Tensor, values: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Per-channel softmax of ``scores`` over the K neighbours, then the weighted sum of ``values``.
+
+    ``out[b, n, c] = sum_k softmax_k(scores[b, n, :, c])[k] * values[b, n, k, c]``, in one kernel.
+
+    Args:
+        scores: ``[B, N, K, C]`` float16/bfloat16/float32/float64 attention logits.
+        values: ``[B, N, K, C]``, same dtype and device.
+        idx: optional int64 ``[B, N, K]``: neighbours with ``idx < 0`` (padding) are excluded from
+            the softmax. Only the sign is read.
+
+    Returns:
+        ``[B, N, C]`` of the input dtype. Where every neighbour of (b, n) is padded (or every score of
+        a channel is -inf) the output is 0 and the gradient is 0. The softmax is max-subtracted and
+        accumulated in float32 (float64 for float64 input). NaN scores give NaN (undefined).
+
+    Differentiable with respect to scores and values; the backward is one kernel with no atomics
+    (deterministic). Double backward is not supported.
+    """
+    require_kernels(scores, "softmax_aggregate")
+    return torch.ops.fourdrvo.softmax_aggregate.default(scores, values, idx)
+
+
+@torch.library.register_fake("fourdrvo::softmax_aggregate")
+def _softmax_aggregate_fake(scores, values, idx=None):
+    V.softmax_aggregate_args(scores, values, idx)
+    B, N, _, C = scores.shape
+    return scores.new_empty((B, N, C))
+
+
+@torch.library.register_fake("fourdrvo::_softmax_aggregate_backward")
+def _softmax_aggregate_backward_fake(grad_out, scores, values, idx):
+    return _contiguous_empty(scores), _contiguous_empty(values)
+
+
+def _sa_setup_context(ctx, inputs, output):
+    scores, values, idx = inputs
+    ctx.save_for_backward(scores, values, idx)
+
+
+def _sa_backward(ctx, grad_out):
+    scores, values, idx = ctx.saved_tensors
+    if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]):
+        return None, None, None
+    gs, gv = torch.ops.fourdrvo._softmax_aggregate_backward.default(grad_out, scores, values, idx)
+    return (gs if ctx.needs_input_grad[0] else None, gv if ctx.needs_input_grad[1] else None, None)
+
+
+def _no_double_backward_cv(ctx, *grads):
+    raise RuntimeError("fourdrvo::cost_volume_preact: double backward (gradients of gradients) is not supported")
+
+
+def _no_double_backward_sa(ctx, *grads):
+    raise RuntimeError("fourdrvo::softmax_aggregate: double backward (gradients of gradients) is not supported")
+
+
+def _save_nothing(ctx, inputs, output):
+    pass
+
+
+torch.library.register_autograd("fourdrvo::cost_volume_preact", _cv_backward, setup_context=_cv_setup_context)
+torch.library.register_autograd("fourdrvo::_cost_volume_preact_backward", _no_double_backward_cv,
+                                setup_context=_save_nothing)
+torch.library.register_autograd("fourdrvo::softmax_aggregate", _sa_backward, setup_context=_sa_setup_context)
+torch.library.register_autograd("fourdrvo::_softmax_aggregate_backward", _no_double_backward_sa,
+                                setup_context=_save_nothing)
+
+
+# --------------------------------------------------------------------------------------------
+# composites
+
+def _gather_rows(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``features[b, idx[b, ...]]`` -> ``[B, ..., C]`` with zero rows for idx -1 (plain torch, no sync)."""
+    B, _, C = features.shape
+    flat = idx.reshape(B, -1)
+    g = torch.gather(features, 1, flat.clamp(min=0)[..., None].expand(-1, -1, C))
+    g = torch.where((flat >= 0)[..., None], g, torch.zeros((), dtype=g.dtype, device=g.device))
+    return g.reshape(*idx.shape, C)
+
+
+def geometric_code(xyz1: torch.Tensor, xyz2: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """The 10-channel geometric code ``[p_i, q_k, q_k - p_i, |q_k - p_i|]`` -> ``[B, N, K, 10]``.
+
+    ``xyz1 [B, N, 3]``, ``xyz2 [B, M, 3]``, ``idx`` int64 ``[B, N, K]`` into xyz2 (-1 = padding, giving
+    a zero row). ``|q - p| = sqrt(max(|q - p|^2, 1e-20))`` like ``cost_volume_preact``. Plain torch,
+    differentiable, no host synchronisation; the same contract as ``reference.geometric_code``.
+    """
+    q = _gather_rows(xyz2, idx)
+    p = xyz1[:, :, None, :].expand_as(q)
+    diff = q - p
+    dist = torch.sqrt((diff * diff).sum(-1, keepdim=True).clamp(min=1e-20))
+    code = torch.cat([p, q, diff, dist], -1)
+    return torch.where((idx >= 0)[..., None], code, torch.zeros((), dtype=code.dtype, device=code.device))
+
+
+def cost_volume_linear(linear: nn.Linear, feat1: torch.Tensor, feat2: torch.Tensor, xyz1: torch.Tensor,
+                       xyz2: torch.Tensor, idx: torch.Tensor, backend: Optional[ModuleType] = None) -> torch.Tensor:
+    """``linear(concat(feat1_i, feat2_k, geo(p_i, q_k)))`` for every point and neighbour, fused.
+
+    ``linear`` is an ``nn.Linear(C1 + C2 + 10, C)`` whose input is ordered ``[f1 (C1), f2 (C2), geo (10)]``
+    (geo as in ``geometric_code``); ``feat1 [B, N, C1]``, ``feat2 [B, M, C2]``, ``idx [B, N, K]`` into frame 2.
+    The weight splits into ``[W1 | W2 | Wg]``: ``feat1 @ W1.T`` and ``feat2 @ W2.T`` are computed per
+    point and ``cost_volume_preact`` adds them per neighbour with ``geo @ Wg.T + bias``. The result is
+    the same function as the concatenated layer (the same parameters and state dict), ``[B, N, K, C]``,
+    with zero rows for padded neighbours. ``backend``: a module with ``cost_volume_preact``
+    (default ``fourdrvo_ops``; ``fourdrvo_ops.reference`` for the reference).
+    """
+    c1, c2 = feat1.shape[-1], feat2.shape[-1]
+    if linear.in_features != c1 + c2 + 10:
+        raise ValueError(f"linear: expected in_features = C1 + C2 + 10 = {c1 + c2 + 10}, got {linear.in_features}")
+    if linear.bias is None:
+        raise ValueError("linear: expected a Linear with a bias")
+    be = _resolve_backend(backend)
+    w = linear.weight
+    p1 = F.linear(feat1, w[:, :c1])
+    p2 = F.linear(feat2, w[:, c1:c1 + c2])
+    return be.cost_volume_preact(p1, p2, xyz1, xyz2, idx, w[:, c1 + c2:], linear.bias)
+
+
+def _resolve_backend(backend: Optional[ModuleType]) -> ModuleType:
+    if backend is None:
+        import fourdrvo_ops
+
+        return fourdrvo_ops
+    return backend
+
+
+class AttentiveCostVolume(nn.Module):
+    """PWCLO-Net attentive cost volume (point-to-patch across frames, then patch-to-patch in frame 1).
+
+    1. Point-to-patch: ``idx_q = knn(xyz1 -> xyz2, nsample_q)``;
+       ``h = MLP1(concat(f1_i, f2_k, geo(p_i, q_k)))`` where the first layer is ``cost_volume_linear``
+       (fused, exact) and every layer is Linear + ReLU; attention scores
+       ``MLP2a(concat(ReLU(FC(geo)) -> mlp1[-1] channels, h))``; ``e_i = softmax_aggregate(scores, h)``.
+    2. Patch-to-patch: ``idx = knn(xyz1 -> xyz1, nsample)``; scores
+       ``MLP2b(concat(ReLU(FC(geo(p_i, p_k))), f1_i, e_k))``; ``out_i = softmax_aggregate(scores, e_k)``.
+
+    As in the original, every MLP layer (the last of MLP2 too, before the softmax) is followed by a
+    ReLU. No normalisation layers (plain Linear + ReLU: deterministic, batch-size independent); the
+    geometric code uses ``sqrt(max(d^2, 1e-20))`` where the TF code has ``sqrt(d^2 + 1e-20)``.
+
+    Args:
+        in_channels1, in_channels2: feature widths C1 (frame 1) and C2 (frame 2).
+        mlp1: widths of the cost MLP; the output width is ``mlp1[-1]``.
+        mlp2: widths of the attention MLPs; ``mlp2[-1]`` must equal ``mlp1[-1]`` (per-channel weights).
+        nsample: K of the patch-to-patch knn (within frame 1).
+        nsample_q: K of the point-to-patch knn (frame 1 queries into frame 2).
+        backend: module providing ``knn``, ``cost_volume_preact`` and ``softmax_aggregate``
+            (default ``fourdrvo_ops``, the custom ops; ``fourdrvo_ops.reference`` runs the same model
+            on the pure-PyTorch reference). Not a parameter: switch with ``module.backend = ...``.
+
+    Forward:
+        ``forward(xyz1 [B, N, 3], xyz2 [B, M, 3], feat1 [B, N, C1], feat2 [B, M, C2],
+        lengths1=None, lengths2=None) -> [B, N, mlp1[-1]]``. Optional int64 ``[B]`` lengths mark padded
+        clouds (padded points get no neighbours and output 0). All floating inputs share the module's
+        dtype and device.
+    """
+
+    def __init__(self, in_channels1: int, in_channels2: int, mlp1: Sequence[int] = (128, 64, 64),
+                 mlp2: Sequence[int] = (128, 64), nsample: int = 4, nsample_q: int = 32,
+                 backend: Optional[ModuleType] = None):
+        super().__init__()
+        mlp1, mlp2 = list(mlp1), list(mlp2)
+        if not mlp1 or not mlp2:
+            raise ValueError("mlp1 and mlp2: expected at least one layer each")
+        if mlp2[-1] != mlp1[-1]:
+            raise ValueError(f"mlp2: the last width ({mlp2[-1]}) must equal mlp1's last width ({mlp1[-1]}): the "
+                             f"attention weights multiply the cost features channel by channel")
+        V.positive_int("nsample", nsample)
+        V.positive_int("nsample_q", nsample_q)
+        self.in_channels1, self.in_channels2 = in_channels1, in_channels2
+        self.nsample, self.nsample_q = nsample, nsample_q
+        self.out_channels = mlp1[-1]
+        self.backend = backend
+        d = mlp1[-1]
+        # mlp1[0] consumes concat(f1_i, f2_k, geo) and is evaluated fused by cost_volume_linear.
+        self.mlp1 = nn.ModuleList([nn.Linear(in_channels1 + in_channels2 + 10, mlp1[0])] +
+                                  [nn.Linear(a, b) for a, b in zip(mlp1[:-1], mlp1[1:])])
+        self.geo_fc1 = nn.Linear(10, d)
+        self.mlp2a = nn.ModuleList([nn.Linear(2 * d, mlp2[0])] + [nn.Linear(a, b) for a, b in zip(mlp2[:-1], mlp2[1:])])
+        self.geo_fc2 = nn.Linear(10, d)
+        self.mlp2b = nn.ModuleList([nn.Linear(d + in_channels1 + d, mlp2[0])] +
+                                   [nn.Linear(a, b) for a, b in zip(mlp2[:-1], mlp2[1:])])
+
+    # The backend is kept by name so the module stays deep-copyable and picklable (modules are not).
+    @property
+    def backend(self) -> ModuleType:
+        return importlib.import_module(self._backend_name)
+
+    @backend.setter
+    def backend(self, value) -> None:
+        if isinstance(value, str):
+            name = value
+        else:
+            name = _resolve_backend(value).__name__
+        for fn in ("knn", "cost_volume_preact", "softmax_aggregate"):
+            if not hasattr(importlib.import_module(name), fn):
+                raise ValueError(f"backend: module {name} has no function {fn}")
+        self._backend_name = name
+
+    @staticmethod
+    def _mlp(layers: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
+        for layer in layers:
+            x = F.relu(layer(x))
+        return x
+
+    def forward(self, xyz1: torch.Tensor, xyz2: torch.Tensor, feat1: torch.Tensor, feat2: torch.Tensor,
+                lengths1: Optional[torch.Tensor] = None, lengths2: Optional[torch.Tensor] = None) -> torch.Tensor:
+        be = self.backend
+        gather = getattr(be, "gather", _gather_rows)
+        geo = getattr(be, "geometric_code", geometric_code)
+        # point-to-patch (frame-1 points into frame 2)
+        _, idx_q = be.knn(xyz1, xyz2, self.nsample_q, lengths1, lengths2)
+        h = F.relu(cost_volume_linear(self.mlp1[0], feat1, feat2, xyz1, xyz2, idx_q, be))
+        h = self._mlp(self.mlp1[1:], h)
+        enc = F.relu(self.geo_fc1(geo(xyz1, xyz2, idx_q)))
+        wq = self._mlp(self.mlp2a, torch.cat([enc, h], -1))
+        e = be.softmax_aggregate(wq, h, idx_q)  # [B, N, D]
+        # patch-to-patch (within frame 1)
+        _, idx_p = be.knn(xyz1, xyz1, self.nsample, lengths1, lengths1)
+        enc2 = F.relu(self.geo_fc2(geo(xyz1, xyz1, idx_p)))
+        e_k = gather(e, idx_p)  # [B, N, nsample, D]
+        f1_t = feat1[:, :, None, :].expand(-1, -1, idx_p.shape[2], -1)
+        wp = self._mlp(self.mlp2b, torch.cat([enc2, f1_t, e_k], -1))
+        return be.softmax_aggregate(wp, e_k, idx_p)
+
+    def extra_repr(self) -> str:
+        return (f"in_channels1={self.in_channels1}, in_channels2={self.in_channels2}, out={self.out_channels}, "
+                f"nsample={self.nsample}, nsample_q={self.nsample_q}, backend={self._backend_name}")
