@@ -1,0 +1,549 @@
+"""cost_volume_preact / softmax_aggregate / AttentiveCostVolume: parity with the reference (values and
+gradients), the exact Linear(concat) split, padding, dtypes, strides, gradcheck, opcheck, compile,
+CUDA determinism, alerts, graphs, CPU == CUDA, bad input."""
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+import fourdrvo_ops
+from fourdrvo_ops import reference as R
+
+from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from helpers import non_contiguous
+
+cvp = fourdrvo_ops.cost_volume_preact
+sagg = fourdrvo_ops.softmax_aggregate
+
+TOL = {torch.float64: dict(atol=1e-10, rtol=1e-10), torch.float32: dict(atol=2e-5, rtol=2e-5),
+       torch.float16: dict(atol=3e-2, rtol=2e-2), torch.bfloat16: dict(atol=2e-1, rtol=3e-2)}
+
+
+def cv_inputs(B=2, N=9, M=13, K=5, C=7, device="cpu", dtype=torch.float32, seed=0, pad=True):
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*s, scale=1.0):
+        return (torch.randn(*s, generator=g, dtype=torch.float64) * scale).to(dtype).to(device)
+
+    idx = torch.randint(0, M, (B, N, K), generator=g)
+    if pad:
+        idx[torch.rand(B, N, K, generator=g) < 0.25] = -1
+        idx[0, 1] = -1  # a point with no neighbour at all
+    return dict(feat1=r(B, N, C), feat2=r(B, M, C), xyz1=r(B, N, 3, scale=2.0), xyz2=r(B, M, 3, scale=2.0),
+                idx=idx.to(device), geo_weight=r(C, 10, scale=0.3), bias=r(C))
+
+
+FLOAT_KEYS = ["feat1", "feat2", "xyz1", "xyz2", "geo_weight", "bias"]
+
+
+def call_cv(fn, a):
+    return fn(a["feat1"], a["feat2"], a["xyz1"], a["xyz2"], a["idx"], a["geo_weight"], a["bias"])
+
+
+def grads_of(fn, a, w):
+    leaves = {k: a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS}
+    out = call_cv(fn, {**a, **leaves})
+    gs = torch.autograd.grad((out.float() * w).sum(), [leaves[k] for k in FLOAT_KEYS])
+    return out.detach(), dict(zip(FLOAT_KEYS, gs))
+
+
+def to_cpu(a):
+    return {k: v.cpu() for k, v in a.items()}
+
+
+# ------------------------------------------------------------------------------------------ preact
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_preact_matches_reference(device, dtype):
+    a = cv_inputs(device=device, dtype=dtype)
+    out = call_cv(cvp, a)
+    ref = call_cv(R.cost_volume_preact, to_cpu(a))
+    assert out.dtype == dtype and out.shape == (2, 9, 5, 7) and out.is_contiguous()
+    torch.testing.assert_close(out.cpu(), ref, **TOL[dtype])
+    assert (out[a["idx"] < 0] == 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_preact_gradients_match_reference(device, dtype):
+    a = cv_inputs(device=device, dtype=dtype, seed=1)
+    w = torch.randn(2, 9, 5, 7, generator=torch.Generator().manual_seed(5)).to(device)
+    _, g = grads_of(cvp, a, w)
+    _, gr = grads_of(R.cost_volume_preact, to_cpu(a), w.cpu())
+    for k in FLOAT_KEYS:
+        assert g[k].dtype == dtype and g[k].shape == a[k].shape
+        tol = TOL[dtype] if dtype in (torch.float32, torch.float64) else dict(atol=1e-1, rtol=5e-2)
+        torch.testing.assert_close(g[k].cpu(), gr[k], **tol, msg=lambda m, k=k: f"grad {k}: {m}")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("C,K", [(1, 1), (33, 3), (64, 16), (130, 4), (300, 2)])
+def test_preact_channel_and_k_sizes(device, C, K):
+    """Every CUDA backward specialisation (1/2/4/8 channels per lane) and the >256-channel slices."""
+    a = cv_inputs(B=2, N=6, M=8, K=K, C=C, device=device, dtype=torch.float64, seed=C)
+    w = torch.randn(2, 6, K, C, dtype=torch.float64, generator=torch.Generator().manual_seed(C)).to(device)
+    out, g = grads_of(cvp, a, w)
+    ref, gr = grads_of(R.cost_volume_preact, to_cpu(a), w.cpu())
+    torch.testing.assert_close(out.cpu(), ref)
+    for k in FLOAT_KEYS:
+        torch.testing.assert_close(g[k].cpu(), gr[k], msg=lambda m, k=k: f"grad {k}: {m}")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_preact_non_contiguous(device):
+    a = cv_inputs(device=device, seed=2)
+    nc = {k: non_contiguous(v) for k, v in a.items()}
+    nc["geo_weight"] = a["geo_weight"].t().contiguous().t()  # column-major, like a slice of a Linear weight
+    w = torch.randn(2, 9, 5, 7).to(device)
+    out, g = grads_of(cvp, nc, w)
+    ref, gr = grads_of(R.cost_volume_preact, to_cpu(a), w.cpu())
+    torch.testing.assert_close(out.cpu(), ref)
+    for k in FLOAT_KEYS:
+        torch.testing.assert_close(g[k].cpu(), gr[k], atol=5e-5, rtol=5e-5)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_preact_padding_gives_zero_rows_and_no_gradient(device):
+    a = cv_inputs(device=device, dtype=torch.float64, seed=3)
+    a["idx"][:, :, 2:] = -1
+    a["idx"][1] = -1  # a whole cloud padded
+    w = torch.randn(2, 9, 5, 7, dtype=torch.float64).to(device)
+    out, g = grads_of(cvp, a, w)
+    assert (out[:, :, 2:] == 0).all() and (out[1] == 0).all()
+    assert (g["feat1"][1] == 0).all() and (g["feat2"][1] == 0).all() and (g["xyz1"][1] == 0).all()
+    assert (g["xyz2"][1] == 0).all()
+    # the gradient only sees valid rows: weights on padded rows change nothing
+    w2 = w.clone()
+    w2[:, :, 2:] = 123.0
+    w2[1] = -7.0
+    _, g2 = grads_of(cvp, a, w2)
+    for k in FLOAT_KEYS:
+        assert torch.equal(g[k], g2[k]), k
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_preact_zero_distance_has_finite_gradient(device):
+    a = cv_inputs(device=device, dtype=torch.float64, seed=4, pad=False)
+    a["xyz2"][:, 0] = a["xyz1"][:, 0]
+    a["idx"][:, 0, 0] = 0
+    w = torch.randn(2, 9, 5, 7, dtype=torch.float64).to(device)
+    _, g = grads_of(cvp, a, w)
+    _, gr = grads_of(R.cost_volume_preact, to_cpu(a), w.cpu())
+    for k in FLOAT_KEYS:
+        assert torch.isfinite(g[k]).all(), k
+        torch.testing.assert_close(g[k].cpu(), gr[k])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("pad", [False, True])
+def test_linear_concat_split_is_exact(device, pad):
+    """Linear(concat(f1_i, f2_k, geo)) == the fused form, values and gradients (inputs, weight, bias)."""
+    B, N, M, K, C1, C2, C = 2, 7, 11, 4, 5, 6, 8
+    g = torch.Generator().manual_seed(6)
+    d = torch.float64
+    lin = nn.Linear(C1 + C2 + 10, C).to(d).to(device)
+    x1 = torch.randn(B, N, 3, generator=g, dtype=d).to(device).requires_grad_()
+    x2 = torch.randn(B, M, 3, generator=g, dtype=d).to(device).requires_grad_()
+    f1 = torch.randn(B, N, C1, generator=g, dtype=d).to(device).requires_grad_()
+    f2 = torch.randn(B, M, C2, generator=g, dtype=d).to(device).requires_grad_()
+    idx = torch.randint(0, M, (B, N, K), generator=g)
+    if pad:
+        idx[:, :, -1] = -1
+    idx = idx.to(device)
+    valid = (idx >= 0)[..., None]
+    w = torch.randn(B, N, K, C, generator=g, dtype=d).to(device)
+
+    fused = fourdrvo_ops.cost_volume_linear(lin, f1, f2, x1, x2, idx)
+    cat = torch.cat([f1[:, :, None].expand(-1, -1, K, -1), R.gather(f2, idx), R.geometric_code(x1, x2, idx)], -1)
+    unfused = torch.where(valid, lin(cat), torch.zeros((), dtype=d, device=device))
+    torch.testing.assert_close(fused, unfused)
+    params = [f1, f2, x1, x2, lin.weight, lin.bias]
+    gf = torch.autograd.grad((fused * w).sum(), params)
+    gu = torch.autograd.grad((unfused * w).sum(), params)
+    for name, a, b in zip(["f1", "f2", "x1", "x2", "weight", "bias"], gf, gu):
+        torch.testing.assert_close(a, b, msg=lambda m, name=name: f"grad {name}: {m}")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_preact_gradcheck_float64(device):
+    a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, dtype=torch.float64, seed=7)
+    leaves = [a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS]
+    idx = a["idx"]
+
+    def f(f1, f2, x1, x2, w, b):
+        return cvp(f1, f2, x1, x2, idx, w, b)
+
+    assert torch.autograd.gradcheck(f, leaves, eps=1e-6, atol=1e-6)
+
+
+def test_preact_double_backward_raises():
+    a = cv_inputs(dtype=torch.float64)
+    f1 = a["feat1"].requires_grad_()
+    out = call_cv(cvp, a)
+    (g,) = torch.autograd.grad((out * out).sum(), f1, create_graph=True)
+    with pytest.raises(RuntimeError, match="double backward"):
+        g.sum().backward()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("requires_grad", [False, True])
+def test_preact_opcheck(device, requires_grad):
+    a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, seed=8)
+    args = [a[k].requires_grad_(requires_grad) if k in FLOAT_KEYS else a[k]
+            for k in ["feat1", "feat2", "xyz1", "xyz2", "idx", "geo_weight", "bias"]]
+    torch.library.opcheck(torch.ops.fourdrvo.cost_volume_preact.default, tuple(args))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_compile_fullgraph_equals_eager(device):
+    a = cv_inputs(device=device, seed=9)
+
+    def f(f1, f2, x1, x2, idx, w, b):
+        h = cvp(f1, f2, x1, x2, idx, w, b)
+        return sagg(h * 0.5, torch.relu(h), idx)
+
+    cf = torch.compile(f, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
+    args = [a[k] for k in ["feat1", "feat2", "xyz1", "xyz2", "idx", "geo_weight", "bias"]]
+    torch.testing.assert_close(cf(*args), f(*args))
+    # and through backward
+    l1 = [t.detach().clone().requires_grad_() if t.is_floating_point() else t for t in args]
+    l2 = [t.detach().clone().requires_grad_() if t.is_floating_point() else t for t in args]
+    cf(*l1).sum().backward()
+    f(*l2).sum().backward()
+    for x, y in zip(l1, l2):
+        if x.is_floating_point():
+            torch.testing.assert_close(x.grad, y.grad)
+
+
+# ------------------------------------------------------------------------------------------ softmax
+
+def sa_inputs(B=2, N=6, K=5, C=7, device="cpu", dtype=torch.float32, seed=0, pad=True):
+    g = torch.Generator().manual_seed(seed)
+    s = (torch.randn(B, N, K, C, generator=g, dtype=torch.float64) * 3).to(dtype).to(device)
+    v = torch.randn(B, N, K, C, generator=g, dtype=torch.float64).to(dtype).to(device)
+    idx = torch.randint(0, 10, (B, N, K), generator=g)
+    if pad:
+        idx[torch.rand(B, N, K, generator=g) < 0.3] = -1
+        idx[1, 2] = -1  # all neighbours padded
+    return s, v, idx.to(device)
+
+
+def sa_grads(fn, s, v, idx, w):
+    s = s.detach().clone().requires_grad_()
+    v = v.detach().clone().requires_grad_()
+    out = fn(s, v, idx)
+    gs, gv = torch.autograd.grad((out.float() * w).sum(), (s, v))
+    return out.detach(), gs, gv
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize("with_idx", [False, True])
+def test_softmax_aggregate_matches_reference(device, dtype, with_idx):
+    s, v, idx = sa_inputs(device=device, dtype=dtype)
+    idx = idx if with_idx else None
+    w = torch.randn(2, 6, 7).to(device)
+    out, gs, gv = sa_grads(sagg, s, v, idx, w)
+    ref, gsr, gvr = sa_grads(R.softmax_aggregate, s.cpu(), v.cpu(), None if idx is None else idx.cpu(), w.cpu())
+    assert out.dtype == dtype and out.shape == (2, 6, 7)
+    tol = TOL[dtype] if dtype in (torch.float32, torch.float64) else dict(atol=5e-2, rtol=5e-2)
+    torch.testing.assert_close(out.cpu(), ref, **tol)
+    torch.testing.assert_close(gs.cpu(), gsr, **tol)
+    torch.testing.assert_close(gv.cpu(), gvr, **tol)
+    if with_idx:
+        assert (out[1, 2] == 0).all() and (gs[1, 2] == 0).all() and (gv[1, 2] == 0).all()
+        assert (gs[idx < 0] == 0).all() and (gv[idx < 0] == 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_softmax_aggregate_stable_and_minus_inf(device):
+    s, v, idx = sa_inputs(device=device, dtype=torch.float32, seed=1, pad=False)
+    s = s + 1e4  # exp would overflow without the max subtraction
+    s[0, 0, :, 0] = float("-inf")  # a channel with every score -inf: output 0 (reference: nan_to_num)
+    s[0, 1, 0, :] = float("-inf")  # one neighbour ignored
+    out, gs, gv = sa_grads(sagg, s, v, idx, torch.ones(2, 6, 7, device=device))
+    ref, gsr, gvr = sa_grads(R.softmax_aggregate, s.cpu(), v.cpu(), idx.cpu(), torch.ones(2, 6, 7))
+    assert torch.isfinite(out).all() and out[0, 0, 0] == 0
+    torch.testing.assert_close(out.cpu(), ref)
+    torch.testing.assert_close(gv.cpu(), gvr)
+    assert torch.isfinite(gs).all() and (gs[0, 0, :, 0] == 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_softmax_aggregate_non_contiguous(device):
+    s, v, idx = sa_inputs(device=device, seed=2)
+    out = sagg(non_contiguous(s), non_contiguous(v), non_contiguous(idx))
+    torch.testing.assert_close(out.cpu(), R.softmax_aggregate(s.cpu(), v.cpu(), idx.cpu()))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("with_idx", [False, True])
+def test_softmax_aggregate_gradcheck_float64(device, with_idx):
+    s, v, idx = sa_inputs(B=2, N=3, K=4, C=3, device=device, dtype=torch.float64, seed=3)
+    idx = idx if with_idx else None
+    assert torch.autograd.gradcheck(lambda a, b: sagg(a, b, idx), (s.requires_grad_(), v.requires_grad_()))
+
+
+def test_softmax_aggregate_double_backward_raises():
+    s, v, idx = sa_inputs(dtype=torch.float64)
+    s.requires_grad_()
+    (g,) = torch.autograd.grad((sagg(s, v, idx) ** 2).sum(), s, create_graph=True)
+    with pytest.raises(RuntimeError, match="double backward"):
+        g.sum().backward()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("requires_grad", [False, True])
+@pytest.mark.parametrize("with_idx", [False, True])
+def test_softmax_aggregate_opcheck(device, requires_grad, with_idx):
+    s, v, idx = sa_inputs(B=2, N=3, K=4, C=5, device=device, seed=4)
+    torch.library.opcheck(torch.ops.fourdrvo.softmax_aggregate.default,
+                          (s.requires_grad_(requires_grad), v.requires_grad_(requires_grad),
+                           idx if with_idx else None))
+
+
+# ------------------------------------------------------------------------------------------ module
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("lengths", [False, True])
+def test_attentive_cost_volume_custom_equals_reference(device, lengths):
+    torch.manual_seed(10)
+    m = fourdrvo_ops.AttentiveCostVolume(6, 5, mlp1=(16, 8), mlp2=(12, 8), nsample=3, nsample_q=6)
+    m = m.to(torch.float64).to(device)
+    g = torch.Generator().manual_seed(11)
+    x1 = torch.randn(2, 20, 3, generator=g, dtype=torch.float64).to(device)
+    x2 = torch.randn(2, 25, 3, generator=g, dtype=torch.float64).to(device)
+    f1 = torch.randn(2, 20, 6, generator=g, dtype=torch.float64).to(device)
+    f2 = torch.randn(2, 25, 5, generator=g, dtype=torch.float64).to(device)
+    l1 = torch.tensor([20, 12], device=device) if lengths else None
+    l2 = torch.tensor([25, 4], device=device) if lengths else None  # fewer frame-2 points than nsample_q
+    results = []
+    for backend in (fourdrvo_ops, R):
+        m.backend = backend
+        leaves = [t.clone().requires_grad_() for t in (x1, x2, f1, f2)]
+        out = m(*leaves, l1, l2)
+        w = torch.randn(out.shape, generator=torch.Generator().manual_seed(12), dtype=out.dtype).to(device)
+        grads = torch.autograd.grad((out * w).sum(), leaves + list(m.parameters()))
+        results.append((out, grads))
+    assert results[0][0].shape == (2, 20, 8)
+    torch.testing.assert_close(results[0][0], results[1][0])
+    names = ["xyz1", "xyz2", "feat1", "feat2"] + [n for n, _ in m.named_parameters()]
+    for n, a, b in zip(names, results[0][1], results[1][1]):
+        torch.testing.assert_close(a, b, msg=lambda msg, n=n: f"grad {n}: {msg}")
+    if lengths:
+        assert (results[0][0][1, 12:] == 0).all()
+
+
+def test_attentive_cost_volume_config_and_copy():
+    with pytest.raises(ValueError, match="mlp2"):
+        fourdrvo_ops.AttentiveCostVolume(4, 4, mlp1=(8, 16), mlp2=(8, 8))
+    with pytest.raises(ValueError, match="backend"):
+        fourdrvo_ops.AttentiveCostVolume(4, 4, backend=torch)
+    m = fourdrvo_ops.AttentiveCostVolume(4, 4, backend=R)
+    m2 = copy.deepcopy(m)
+    assert m2.backend is R and m.out_channels == 64
+    assert sum(1 for _ in m.parameters()) == 2 * (3 + 1 + 2 + 1 + 2)
+
+
+# ------------------------------------------------------------------------------------------ CUDA only
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_cuda_equals_cpu(dtype):
+    a = cv_inputs(B=3, N=50, M=40, K=16, C=64, dtype=dtype, seed=13)
+    w = torch.randn(3, 50, 16, 64)
+    out_c, g_c = grads_of(cvp, a, w)
+    out_g, g_g = grads_of(cvp, {k: v.cuda() for k, v in a.items()}, w.cuda())
+    torch.testing.assert_close(out_g.cpu(), out_c, **TOL[dtype])
+    tol = TOL[dtype] if dtype in (torch.float32, torch.float64) else dict(atol=2e-1, rtol=5e-2)
+    for k in FLOAT_KEYS:
+        torch.testing.assert_close(g_g[k].cpu(), g_c[k], **({"atol": 1e-3, "rtol": 1e-4} if dtype == torch.float32
+                                                             else tol))
+    s, v, idx = sa_inputs(B=3, N=50, K=16, C=64, dtype=dtype, seed=14)
+    wc = torch.randn(3, 50, 64)
+    rc = sa_grads(sagg, s, v, idx, wc)
+    rg = sa_grads(sagg, s.cuda(), v.cuda(), idx.cuda(), wc.cuda())
+    for x, y in zip(rg, rc):
+        torch.testing.assert_close(x.cpu(), y, **tol)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("C", [64, 300])
+def test_cuda_deterministic_backward_is_bitwise_reproducible(C):
+    # few frame-2 points shared by many neighbours: heavy scatter contention
+    a = cv_inputs(B=4, N=300, M=20, K=16, C=C, device="cuda", seed=15)
+    w = torch.randn(4, 300, 16, C, device="cuda")
+    runs = []
+    torch.use_deterministic_algorithms(True)
+    try:
+        for _ in range(2):
+            runs.append(grads_of(cvp, a, w)[1])
+    finally:
+        torch.use_deterministic_algorithms(False)
+    for k in FLOAT_KEYS:
+        assert torch.equal(runs[0][k], runs[1][k]), k
+    fast = grads_of(cvp, a, w)[1]
+    for k in FLOAT_KEYS:
+        torch.testing.assert_close(fast[k], runs[0][k], atol=1e-3, rtol=1e-4)
+    # grad_geo_weight / grad_bias are reduced in a fixed order on the atomic path too
+    fast2 = grads_of(cvp, a, w)[1]
+    assert torch.equal(fast["geo_weight"], fast2["geo_weight"]) and torch.equal(fast["bias"], fast2["bias"])
+    assert torch.equal(fast["feat1"], fast2["feat1"]) and torch.equal(fast["xyz1"], fast2["xyz1"])
+    # softmax_aggregate has no atomics at all
+    s, v, idx = sa_inputs(B=4, N=300, K=16, C=64, device="cuda", seed=16)
+    wo = torch.randn(4, 300, 64, device="cuda")
+    r1, r2 = sa_grads(sagg, s, v, idx, wo), sa_grads(sagg, s, v, idx, wo)
+    assert all(torch.equal(x, y) for x, y in zip(r1, r2))
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_cuda_atomic_backward_alerts_in_deterministic_mode():
+    a = cv_inputs(device="cuda")
+    g = torch.ones(2, 9, 5, 7, device="cuda")
+    torch.use_deterministic_algorithms(True)
+    try:
+        with pytest.raises(RuntimeError, match="_cost_volume_preact_backward"):
+            torch.ops.fourdrvo._cost_volume_preact_backward(g, a["feat1"], a["feat2"], a["xyz1"], a["xyz2"],
+                                                             a["idx"], a["geo_weight"], False)
+        # the deterministic path raises nothing
+        torch.ops.fourdrvo._cost_volume_preact_backward(g, a["feat1"], a["feat2"], a["xyz1"], a["xyz2"],
+                                                         a["idx"], a["geo_weight"], True)
+    finally:
+        torch.use_deterministic_algorithms(False)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_cuda_out_of_range_index_is_padding():
+    a = cv_inputs(device="cuda", seed=17)
+    a["idx"][0, 0, 0] = 13  # == M
+    a["idx"][0, 0, 1] = -5
+    out = call_cv(cvp, a)
+    assert (out[0, 0, :2] == 0).all()
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_cuda_graph_capture_and_replay():
+    a = cv_inputs(B=8, N=256, M=256, K=16, C=64, device="cuda", seed=18, pad=False)
+    s_ = torch.cuda.Stream()
+    s_.wait_stream(torch.cuda.current_stream())
+    graph = torch.cuda.CUDAGraph()
+    leaves = {k: a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS}
+    args = {**a, **leaves}
+    with torch.cuda.stream(s_):
+        for _ in range(2):  # warm-up outside the capture
+            h = call_cv(cvp, args)
+            out = sagg(h, h, a["idx"])
+            torch.autograd.grad(out.sum(), [leaves[k] for k in FLOAT_KEYS])
+        with torch.cuda.graph(graph):
+            h = call_cv(cvp, args)
+            out = sagg(h, h, a["idx"])
+            gs = torch.autograd.grad(out.sum(), [leaves[k] for k in FLOAT_KEYS])
+    torch.cuda.current_stream().wait_stream(s_)
+    new = cv_inputs(B=8, N=256, M=256, K=16, C=64, device="cuda", seed=19, pad=True)
+    for k in FLOAT_KEYS:
+        leaves[k].data.copy_(new[k])
+    a["idx"].copy_(new["idx"])
+    graph.replay()
+    torch.cuda.synchronize()
+    ref_leaves = {k: new[k].detach().clone().requires_grad_() for k in FLOAT_KEYS}
+    h2 = call_cv(cvp, {**new, **ref_leaves})
+    out2 = sagg(h2, h2, new["idx"])
+    g2 = torch.autograd.grad(out2.sum(), [ref_leaves[k] for k in FLOAT_KEYS])
+    torch.testing.assert_close(out, out2)
+    for x, y in zip(gs, g2):
+        torch.testing.assert_close(x, y, atol=1e-3, rtol=1e-4)
+
+
+# ------------------------------------------------------------------------------------------ bad input
+
+class TestBadInput:
+    def test_feat2_channels(self):
+        a = cv_inputs()
+        a["feat2"] = torch.randn(2, 13, 8)
+        with pytest.raises(ValueError, match="feat2"):
+            call_cv(cvp, a)
+
+    def test_xyz_shapes(self):
+        a = cv_inputs()
+        a["xyz1"] = torch.randn(2, 9, 2)
+        with pytest.raises(ValueError, match="xyz1"):
+            call_cv(cvp, a)
+        a = cv_inputs()
+        a["xyz2"] = torch.randn(2, 12, 3)
+        with pytest.raises(ValueError, match="xyz2"):
+            call_cv(cvp, a)
+
+    def test_idx_shape_and_dtype(self):
+        a = cv_inputs()
+        a["idx"] = a["idx"][:, :5]
+        with pytest.raises(ValueError, match="idx"):
+            call_cv(cvp, a)
+        for bad in (torch.int32, torch.float32):
+            a = cv_inputs()
+            a["idx"] = a["idx"].to(bad)
+            with pytest.raises(TypeError, match="idx"):
+                call_cv(cvp, a)
+
+    def test_idx_out_of_range_cpu(self):
+        a = cv_inputs()
+        a["idx"][1, 3, 2] = 13
+        with pytest.raises(IndexError, match="idx"):
+            call_cv(cvp, a)
+        with pytest.raises(IndexError, match="idx"):
+            call_cv(R.cost_volume_preact, a)
+
+    def test_geo_weight_and_bias_shape(self):
+        a = cv_inputs()
+        a["geo_weight"] = torch.randn(7, 9)
+        with pytest.raises(ValueError, match="geo_weight"):
+            call_cv(cvp, a)
+        a = cv_inputs()
+        a["geo_weight"] = torch.randn(6, 10)
+        with pytest.raises(ValueError, match="geo_weight"):
+            call_cv(cvp, a)
+        a = cv_inputs()
+        a["bias"] = torch.randn(8)
+        with pytest.raises(ValueError, match="bias"):
+            call_cv(cvp, a)
+
+    def test_dtype_mismatch_and_integer_features(self):
+        a = cv_inputs()
+        a["xyz2"] = a["xyz2"].double()
+        with pytest.raises(TypeError, match="xyz2"):
+            call_cv(cvp, a)
+        a = cv_inputs()
+        a["feat1"] = torch.ones(2, 9, 7, dtype=torch.int64)
+        with pytest.raises(TypeError, match="feat1"):
+            call_cv(cvp, a)
+
+    def test_fake_kernel_checks_name_the_argument(self):
+        a = cv_inputs()
+        a["geo_weight"] = torch.randn(7, 3)
+        # dynamo wraps the fake kernel's ValueError in its own error type; the message is kept
+        with pytest.raises((ValueError, RuntimeError), match="geo_weight: expected shape"):
+            torch.compile(lambda a: call_cv(cvp, a), fullgraph=True, backend="aot_eager")(a)
+
+    def test_softmax_aggregate_shapes(self):
+        s, v, idx = sa_inputs()
+        with pytest.raises(ValueError, match="values"):
+            sagg(s, v[:, :, :3])
+        with pytest.raises(ValueError, match="idx"):
+            sagg(s, v, idx[:, :, :3])
+        with pytest.raises(TypeError, match="idx"):
+            sagg(s, v, idx.int())
+        with pytest.raises(TypeError, match="values"):
+            sagg(s, v.double())
+        with pytest.raises(ValueError, match="scores"):
+            sagg(s[0], v[0])
+
+    @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+    def test_devices_differ(self):
+        a = cv_inputs(device="cuda")
+        a["xyz2"] = a["xyz2"].cpu()
+        with pytest.raises(ValueError, match="xyz2"):
+            call_cv(cvp, a)
+        s, v, idx = sa_inputs(device="cuda")
+        with pytest.raises(ValueError, match="idx"):
+            sagg(s, v, idx.cpu())
