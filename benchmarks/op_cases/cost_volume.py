@@ -40,9 +40,14 @@ def _fwd_bwd(fn, leaves, grad_out_box):
 
 
 def cases(device):
+    return _scale_cases(device, "radar", 8, 256, 16) + _scale_cases(device, "large", 8, 16384, 16)
+
+
+def _scale_cases(device, scale, B, N, K):
+    # one function call per scale so that every lambda closes over its own scale's tensors
     out = []
     C1 = C2 = C = 64
-    for scale, (B, N, K) in (("radar", (8, 256, 16)), ("large", (8, 16384, 16))):
+    if True:
         size = f"B={B} N=M={N} K={K} C={C}"
         g = torch.Generator().manual_seed(0)
         x1 = (torch.randn(B, N, 3, generator=g) * 10).to(device)

@@ -101,13 +101,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     const auto opts = feat1_in.options().dtype(at_acc);
     const at::Tensor g = grad_in.to(at_acc).contiguous();
     const at::Tensor x1 = xyz1_in.to(at_acc).contiguous(), x2 = xyz2_in.to(at_acc).contiguous();
-    const at::Tensor wt = w_in.to(at_acc).t().contiguous();  // [10, C]
+    const at::Tensor wr = w_in.to(at_acc).contiguous();  // [C, 10]
     const at::Tensor idx = idx_in.contiguous();
     at::Tensor gf1 = at::zeros({B, N, C}, opts), gf2 = at::zeros({B, M, C}, opts);
     at::Tensor gx1 = at::zeros({B, N, 3}, opts), gx2 = at::zeros({B, M, 3}, opts);
     at::Tensor part = at::zeros({B, 11, C}, opts);  // per cloud: rows 0..9 grad_geo_weight^T, row 10 grad_bias
     const acc_t *gp = g.data_ptr<acc_t>(), *x1p = x1.data_ptr<acc_t>(), *x2p = x2.data_ptr<acc_t>(),
-                *wp = wt.data_ptr<acc_t>();
+                *wrp = wr.data_ptr<acc_t>();
     const int64_t* ip = idx.data_ptr<int64_t>();
     acc_t *gf1p = gf1.data_ptr<acc_t>(), *gf2p = gf2.data_ptr<acc_t>(), *gx1p = gx1.data_ptr<acc_t>(),
           *gx2p = gx2.data_ptr<acc_t>(), *pp = part.data_ptr<acc_t>();
@@ -135,17 +135,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
               gf2r[c] += gr[c];
               pb[c] += gr[c];
             }
-            acc_t ggeo[10];
             for (int m = 0; m < 10; ++m) {
               const acc_t gm = gc.g[m];
-              const acc_t* wm = wp + m * C;
               acc_t* pwm = pw + m * C;
-              acc_t dot = acc_t(0);
-              for (int64_t c = 0; c < C; ++c) {
-                pwm[c] += gm * gr[c];
-                dot += gr[c] * wm[c];
-              }
-              ggeo[m] = dot;
+              for (int64_t c = 0; c < C; ++c) pwm[c] += gm * gr[c];
+            }
+            // d(loss)/d(geo) = grad_row . geo_weight: ten independent accumulators (no serial chain).
+            acc_t ggeo[10] = {};
+            for (int64_t c = 0; c < C; ++c) {
+              const acc_t gv = gr[c];
+              const acc_t* wc = wrp + c * 10;
+              for (int m = 0; m < 10; ++m) ggeo[m] += gv * wc[m];
             }
             acc_t dp[3], dq[3];
             geo_code_backward(ggeo, gc, dp, dq);
@@ -184,9 +184,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
 
 // Per (b, n): max over the valid neighbours of each channel, then exp-sum and the weighted sum.
 // A channel whose neighbours are all padded (or all -inf) gets l = 0 and output 0.
+// `keep` (optional, [K, C]) receives the exps so the backward need not recompute them.
 template <typename scalar_t, typename acc_t>
 void softmax_stats(const scalar_t* s, const scalar_t* v, const int64_t* ip, int64_t K, int64_t C, acc_t* mx,
-                   acc_t* l, acc_t* acc) {
+                   acc_t* l, acc_t* acc, acc_t* keep = nullptr) {
   const acc_t ninf = -std::numeric_limits<acc_t>::infinity();
   for (int64_t c = 0; c < C; ++c) {
     mx[c] = ninf;
@@ -208,6 +209,7 @@ void softmax_stats(const scalar_t* s, const scalar_t* v, const int64_t* ip, int6
     const scalar_t* vk = v + k * C;
     for (int64_t c = 0; c < C; ++c) {
       const acc_t e = std::exp(static_cast<acc_t>(sk[c]) - mx[c]);
+      if (keep) keep[k * C + c] = e;
       l[c] += e;
       acc[c] += e * static_cast<acc_t>(vk[c]);
     }
@@ -265,13 +267,13 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tens
     scalar_t *gsp = gs.data_ptr<scalar_t>(), *gvp = gv.data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
     at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
-      std::vector<acc_t> buf(4 * C);
-      acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *go = acc + C;
+      std::vector<acc_t> buf((4 + K) * C);
+      acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *go = acc + C, *ex = go + C;
       for (int64_t bn = r0; bn < r1; ++bn) {
         const scalar_t* s = sp + bn * K * C;
         const scalar_t* v = vp + bn * K * C;
         const int64_t* ik = ip ? ip + bn * K : nullptr;
-        softmax_stats(s, v, ik, K, C, mx, l, acc);
+        softmax_stats(s, v, ik, K, C, mx, l, acc, ex);
         // d out / d v_k = w_k, d out / d s_k = w_k (v_k - out); l[c] becomes 1/l, acc[c] the output.
         for (int64_t c = 0; c < C; ++c) {
           const acc_t inv = l[c] > acc_t(0) ? acc_t(1) / l[c] : acc_t(0);
@@ -286,10 +288,10 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tens
             for (int64_t c = 0; c < C; ++c) gsk[c] = gvk[c] = scalar_t(0);
             continue;
           }
-          const scalar_t* sk = s + k * C;
           const scalar_t* vk = v + k * C;
+          const acc_t* ek = ex + k * C;
           for (int64_t c = 0; c < C; ++c) {
-            const acc_t w = std::exp(static_cast<acc_t>(sk[c]) - mx[c]) * l[c];
+            const acc_t w = ek[c] * l[c];
             const acc_t wg = w * go[c];
             gvk[c] = static_cast<scalar_t>(wg);
             gsk[c] = static_cast<scalar_t>(wg * (static_cast<acc_t>(vk[c]) - acc[c]));
