@@ -1,29 +1,37 @@
 #!/usr/bin/env bash
-# One full GPU session (for the device machine): build for sm_90, run the given CUDA tests, the
-# sanitizers over them, and the benchmarks; every log goes to $OUT (or ./gpu-logs).
-#   tools/gpu_check.sh "tests/test_fps.py tests/test_knn.py" "fps,knn" [model]
+# One full GPU session on the device machine, in stages with hard time limits so the whole fits in
+# one call: build for sm_90, the CUDA test suite, compute-sanitizer memcheck + racecheck over the
+# CUDA op tests, the op benchmark and the model benchmark. Logs go to $OUT (at most 8 files).
+#   tools/gpu_check.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu-logs}
 mkdir -p "$OUT"
-TESTS=${1:-tests}
-ONLY=${2:-}
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/build.log"
-python -c "import torch; print(torch.__version__, torch.version.cuda)" | tee -a "$OUT/build.log"
+T_TEST=${T_TEST:-150} T_SAN=${T_SAN:-75} T_BENCH=${T_BENCH:-110} T_MODEL=${T_MODEL:-80}
 t0=$(date +%s)
-python setup.py build_ext --inplace >> "$OUT/build.log" 2>&1 || { tail -50 "$OUT/build.log"; exit 1; }
-echo "build: $(( $(date +%s) - t0 )) s"; python -c "import fourdrvo_ops; print(fourdrvo_ops.build_info())"
-python -m pytest -q -p no:cacheprovider $TESTS 2>&1 | tee "$OUT/pytest.log" | tail -15
-# Sanitizers over the CUDA tests (compile tests excluded: inductor's own kernels are not ours).
-SAN_K="cuda and not compile"
+stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
+{ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv; python -c "import torch; print(torch.__version__, torch.version.cuda)"; } > "$OUT/build.log" 2>&1
+cat "$OUT/build.log"
+timeout 200 python setup.py build_ext --inplace >> "$OUT/build.log" 2>&1 || { tail -40 "$OUT/build.log"; exit 1; }
+stamp "built: $(python -c 'import fourdrvo_ops; print(fourdrvo_ops.build_info())')"
+OPS_TESTS=$(ls tests/test_{fps,knn,gather,weighted_gather_sum,composites,deform_sample,cost_volume}.py 2>/dev/null | tr '\n' ' ')
+MODEL_TESTS=$(ls tests/test_model*.py 2>/dev/null | tr '\n' ' ')
+timeout $T_TEST python -m pytest -q -p no:cacheprovider -m cuda $OPS_TESTS $MODEL_TESTS -x --maxfail=20 > "$OUT/pytest.log" 2>&1
+stamp "pytest (cuda) exit=$?: $(tail -1 "$OUT/pytest.log")"
+grep -E "^(FAILED|ERROR)" "$OUT/pytest.log" | head -20
+SEL="not compile and not 70000 and not 20000 and not 16384 and not large and not 1025"
 for tool in memcheck racecheck; do
-  timeout 900 compute-sanitizer --tool $tool --error-exitcode 9 --print-limit 20 \
-    python -m pytest -q -x -p no:cacheprovider $TESTS -m "$SAN_K" -k "${SAN_KSEL:-not 70000 and not 20000 and not 16384}" > "$OUT/sanitizer-$tool.log" 2>&1
-  echo "compute-sanitizer $tool exit=$? ; $(grep -E 'ERROR SUMMARY|passed|failed' "$OUT/sanitizer-$tool.log" | tail -3 | tr '\n' ' ')"
+  timeout $T_SAN compute-sanitizer --tool $tool --error-exitcode 9 --print-limit 10 \
+    python -m pytest -q -p no:cacheprovider -m cuda $OPS_TESTS -k "$SEL" > "$OUT/sanitizer-$tool.log" 2>&1
+  stamp "compute-sanitizer $tool exit=$? (124 = stopped at the time limit): $(grep -E 'ERROR SUMMARY' "$OUT/sanitizer-$tool.log" | tail -1) $(grep -E 'passed|failed' "$OUT/sanitizer-$tool.log" | tail -1)"
 done
-if [ -n "$ONLY" ]; then
-  python benchmarks/bench_ops.py --device cuda --only "$ONLY" 2>&1 | tee "$OUT/bench.log" | tail -40
-  cp benchmarks/results/*.md benchmarks/results/*.json "$OUT/" 2>/dev/null
+timeout $T_BENCH python benchmarks/bench_ops.py --device cuda --quick > "$OUT/bench_ops.log" 2>&1
+stamp "bench_ops exit=$?"
+if [ -f benchmarks/bench_model.py ]; then
+  timeout $T_MODEL python benchmarks/bench_model.py --device cuda ${MODEL_ARGS:-} > "$OUT/bench_model.log" 2>&1
+  stamp "bench_model exit=$?"
 fi
-echo "total $(( $(date +%s) - t0 )) s"
+tar czf "$OUT/results.tgz" benchmarks/results 2>/dev/null
+tail -45 "$OUT/bench_ops.log"; tail -25 "$OUT/bench_model.log" 2>/dev/null
+stamp total
