@@ -32,7 +32,7 @@ def all_cases(device, only):
             yield c
 
 
-def run_device(device: str, runs: int, only, quick: bool):
+def run_device(device: str, runs: int, only, quick: bool, on_case=None):
     rows = []
     for case in all_cases(device, only):
         if device == "cpu" and not case.cpu:
@@ -64,6 +64,8 @@ def run_device(device: str, runs: int, only, quick: bool):
             if row["impl"] == "ours" and base and ours:
                 row["speedup_vs_baseline"] = f"{base['median_ms'] / ours['median_ms']:.1f}x vs {case.baseline}"
         print(markdown_table(rows[-len(case.impls):], COLUMNS).split("\n", 2)[-1], flush=True)
+        if on_case is not None:
+            on_case(rows)  # results survive a run stopped at a time limit
     return rows
 
 
@@ -83,10 +85,14 @@ def main():
         env = environment(dev)
         print(f"\n## {env['device']} (torch {env['torch']}, CUDA {env['cuda']}, commit {env['commit']})")
         print("| " + " | ".join(COLUMNS) + " |")
-        rows = run_device(dev, args.runs, only, args.quick)
-        if not args.no_save:
-            path = save_results("ops" + ("-" + "-".join(only) if only else ""), env, rows, COLUMNS)
-            print(f"wrote {path}.md / .json")
+        name = "ops" + ("-" + "-".join(only) if only else "")
+        notes = ("Median/p90 over >= 100 runs after warm-up for our ops; slow baselines stop after a time "
+                 "budget (>= 10 runs). " + ("Quick mode (short budgets). " if args.quick else "")
+                 + "launches = CUDA kernels one call of ours starts (torch profiler).")
+        save = None if args.no_save else (lambda rows, env=env, name=name: save_results(name, env, rows, COLUMNS, notes))
+        rows = run_device(dev, args.runs, only, args.quick, save)
+        if save is not None:
+            print(f"wrote {save(rows)}.md / .json")
 
 
 if __name__ == "__main__":
