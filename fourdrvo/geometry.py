@@ -76,6 +76,30 @@ def matrix_to_euler(R: Array) -> Array:
     return _stack([rx, ry, rz], -1, R)
 
 
+def matrix_to_euler_traceable(R: torch.Tensor) -> torch.Tensor:
+    """Torch-only ``matrix_to_euler`` without data-dependent control flow (for the model's forward).
+
+    Same convention and values as ``matrix_to_euler``; the gimbal-lock branch is always computed
+    and selected with ``torch.where`` (no ``.any()`` host sync), so it runs under CUDA-graph capture
+    and ``torch.compile(fullgraph=True)``. ``sin(ry)`` is clamped just inside [-1, 1] so the
+    gradient of ``asin`` stays finite.
+    """
+    _check_last(R, (3, 3), "R")
+    eps = 1e-6 if R.dtype != torch.float64 else 1e-12
+    ry = torch.asin((-R[..., 2, 0]).clamp(-1.0 + eps, 1.0 - eps))
+    cy2 = R[..., 0, 0] ** 2 + R[..., 1, 0] ** 2
+    locked = cy2 < 1e-18
+    one, zero = torch.ones_like(ry), torch.zeros_like(ry)
+    # The unselected branch gets harmless arguments (1, 0): atan2(0, 0) has a NaN gradient that
+    # torch.where would otherwise propagate (0 * NaN).
+    rx = torch.where(locked, zero, torch.atan2(torch.where(locked, zero, R[..., 2, 1]),
+                                               torch.where(locked, one, R[..., 2, 2])))
+    rz_free = torch.atan2(torch.where(locked, zero, R[..., 1, 0]), torch.where(locked, one, R[..., 0, 0]))
+    rz_lock = torch.atan2(torch.where(locked, -R[..., 0, 1], zero), torch.where(locked, R[..., 1, 1], one))
+    rz = torch.where(locked, rz_lock, rz_free)
+    return torch.stack([rx, ry, rz], -1)
+
+
 def orthonormalize(R: Array) -> Array:
     """Nearest rotation matrix (SVD projection, det = +1) to each ``R[..., 3, 3]``.
 

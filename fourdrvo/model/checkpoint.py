@@ -1,0 +1,134 @@
+"""Checkpoints: safetensors weights + a JSON sidecar that carries the ``ModelConfig``.
+
+``save_checkpoint(model, "run/best.safetensors", extra={"epoch": 3})`` writes
+``run/best.safetensors`` (weights; the config JSON is also in its metadata) and ``run/best.json``
+(``{"format", "version", "config", "extra", "weights_sha256", "torch"}``). Each file is written to a
+temporary file in the same folder and moved into place with ``os.replace``, so a crash never
+leaves a half-written file; the sidecar records the SHA-256 of the weights, so a weights file and
+a sidecar from different saves are detected at load time.
+
+``load_checkpoint`` rebuilds the model from the sidecar's config, or checks a given model against
+it and refuses a checkpoint of another configuration with a ``CheckpointMismatchError`` naming the
+mismatching config field or parameter.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from typing import Any, Dict, Optional, Tuple, Union
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from .backend import OpBackend
+from .config import ModelConfig
+
+FORMAT = "fourdrvo-4drvo-net"
+VERSION = 1
+
+
+class CheckpointMismatchError(ValueError):
+    """The checkpoint holds a network of another configuration than the one asked for."""
+
+
+def _paths(path: str) -> Tuple[str, str]:
+    path = os.fspath(path)
+    stem = path[:-len(".safetensors")] if path.endswith(".safetensors") else path
+    return stem + ".safetensors", stem + ".json"
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _tmp_in(folder: str, suffix: str) -> str:
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=suffix)
+    os.close(fd)
+    return tmp
+
+
+def save_checkpoint(model: torch.nn.Module, path: str, extra: Optional[Dict[str, Any]] = None) -> Tuple[str, str]:
+    """Write weights and config of ``model`` (a ``FourDRVONet``); returns (weights_path, sidecar_path)."""
+    weights_path, meta_path = _paths(path)
+    folder = os.path.dirname(os.path.abspath(weights_path))
+    os.makedirs(folder, exist_ok=True)
+    cfg_json = json.dumps(model.cfg.to_dict(), sort_keys=True)
+    state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    tmp_w, tmp_m = _tmp_in(folder, ".safetensors"), _tmp_in(folder, ".json")
+    try:
+        save_file(state, tmp_w, metadata={"format": FORMAT, "config": cfg_json})
+        meta = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(), "extra": extra or {},
+                "weights_sha256": _sha256(tmp_w), "torch": torch.__version__}
+        with open(tmp_m, "w") as f:
+            json.dump(meta, f, indent=2, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp_w, weights_path)
+        os.replace(tmp_m, meta_path)
+    finally:
+        for tmp in (tmp_w, tmp_m):
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    return weights_path, meta_path
+
+
+def read_checkpoint_meta(path: str) -> Dict[str, Any]:
+    """The sidecar of a checkpoint (config, extra, hash); raises if it is not ours."""
+    _, meta_path = _paths(path)
+    if not os.path.exists(meta_path):
+        raise FileNotFoundError(f"checkpoint sidecar {meta_path} not found (expected next to the weights)")
+    with open(meta_path) as f:
+        meta = json.load(f)
+    if meta.get("format") != FORMAT:
+        raise CheckpointMismatchError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    return meta
+
+
+def load_checkpoint(path: str, model: Optional[torch.nn.Module] = None, device: Union[str, torch.device] = "cpu",
+                    backend: Union[str, OpBackend] = "custom") -> Tuple[torch.nn.Module, Dict[str, Any]]:
+    """Load a checkpoint into ``model`` (checked against its config) or into a new ``FourDRVONet``.
+
+    Returns ``(model, meta)`` with ``meta["extra"]`` as saved. Raises ``CheckpointMismatchError``
+    naming the first differing config field, or the missing / unexpected / wrongly shaped
+    parameter, and ``ValueError`` when the weights do not belong to the sidecar (hash mismatch).
+    """
+    from .net import FourDRVONet
+
+    weights_path, meta_path = _paths(path)
+    meta = read_checkpoint_meta(path)
+    if _sha256(weights_path) != meta["weights_sha256"]:
+        raise ValueError(f"{weights_path} does not match its sidecar {meta_path} (SHA-256 differs): "
+                         "the two files come from different saves")
+    ckpt_cfg = ModelConfig.from_dict(meta["config"])
+    if model is None:
+        model = FourDRVONet(ckpt_cfg, backend)
+    else:
+        diff = model.cfg.diff(ckpt_cfg)
+        if diff:
+            name, (mine, theirs) = next(iter(diff.items()))
+            raise CheckpointMismatchError(
+                f"checkpoint {weights_path} was saved from another config: field {name!r} is {theirs!r} in the "
+                f"checkpoint but {mine!r} in the model" + (f" (and {len(diff) - 1} more field(s): "
+                                                            f"{sorted(diff)[:8]})" if len(diff) > 1 else ""))
+    state = load_file(weights_path, device="cpu")
+    own = model.state_dict()
+    for k, v in own.items():
+        if k not in state:
+            raise CheckpointMismatchError(f"checkpoint {weights_path} lacks parameter/buffer {k!r}")
+        if tuple(state[k].shape) != tuple(v.shape):
+            raise CheckpointMismatchError(f"parameter {k!r}: shape {tuple(state[k].shape)} in the checkpoint, "
+                                          f"{tuple(v.shape)} in the model")
+    extra_keys = sorted(set(state) - set(own))
+    if extra_keys:
+        raise CheckpointMismatchError(f"checkpoint {weights_path} has unexpected parameter(s) {extra_keys[:5]}")
+    model.load_state_dict(state, strict=True)
+    return model.to(device), meta
+
+
+__all__ = ["save_checkpoint", "load_checkpoint", "read_checkpoint_meta", "CheckpointMismatchError"]

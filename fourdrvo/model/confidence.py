@@ -1,0 +1,41 @@
+"""Velocity-guided point confidence (section III-B.2, eq. 4 and eq. 8).
+
+Velocity input per point (2 channels): ``[|v_r|, | |v_r| - median(|v_r|) |]`` where v_r is the
+relative radial velocity (VoD column 4) of the point and the median is taken over the whole
+input frame-1 cloud (all N points; the data layer fills clouds by duplication, so every slot is a
+real point). ``torch.median`` along a dim: no host sync.
+
+``C = sigmoid(MLP(F_PC1 (+) V))`` (eq. 4) at level 4; at the refinement levels the KNN-interpolated
+coarser confidence is appended: ``C^l = sigmoid(MLP(F_PC1^l (+) V^l (+) C^{l,knn}))`` (eq. 8).
+F_PC1 is the Radar-PointNet++ feature of frame 1 at that level (before fusion).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .layers import LBR
+
+
+def velocity_features(v_r: torch.Tensor, v_r_cloud: torch.Tensor) -> torch.Tensor:
+    """``v_r [B, n]`` of the level's points, ``v_r_cloud [B, N]`` of the full cloud -> ``[B, n, 2]``."""
+    a = v_r.abs()
+    med = torch.median(v_r_cloud.abs(), dim=1, keepdim=True).values
+    return torch.stack([a, (a - med).abs()], -1)
+
+
+class PointConfidence(nn.Module):
+    """``(f_pc [B,n,c], vel [B,n,2], prior [B,n,1] or None) -> C [B,n,1]`` in (0, 1)."""
+
+    def __init__(self, c_feat: int, hidden: int, with_prior: bool) -> None:
+        super().__init__()
+        self.with_prior = with_prior
+        self.hidden = LBR(c_feat + 2 + int(with_prior), hidden)
+        self.out = nn.Linear(hidden, 1)
+
+    def forward(self, f_pc: torch.Tensor, vel: torch.Tensor, prior: torch.Tensor = None) -> torch.Tensor:
+        parts = [f_pc, vel] + ([prior] if self.with_prior else [])
+        return torch.sigmoid(self.out(self.hidden(torch.cat(parts, -1))))
+
+
+__all__ = ["PointConfidence", "velocity_features"]

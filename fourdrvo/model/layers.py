@@ -1,0 +1,53 @@
+"""Small building blocks shared by the model's modules (channels-last throughout)."""
+from __future__ import annotations
+
+import contextlib
+from typing import Sequence
+
+import torch
+from torch import nn
+
+
+def region(name: str):
+    """``torch.profiler.record_function(name)`` while a profiler runs, else a no-op context.
+
+    The per-module breakdown of the benchmark comes from these labels. Outside profiling (and
+    always under ``torch.compile``, where the label would only add graph noise) it costs one
+    Python check, so CUDA-graph capture and ``fullgraph=True`` compilation are unaffected.
+    """
+    if torch.compiler.is_compiling() or not torch.autograd._profiler_enabled():
+        return contextlib.nullcontext()
+    return torch.profiler.record_function(name)
+
+
+class LBR(nn.Module):
+    """Linear -> BatchNorm -> ReLU on channels-last input ``[..., C_in] -> [..., C_out]``.
+
+    BatchNorm statistics are taken over every leading dimension (batch, points, neighbours),
+    which is what a 1x1 Conv2d + BatchNorm2d over ``[B, C, N, K]`` does in PointNet++.
+    """
+
+    def __init__(self, c_in: int, c_out: int, relu: bool = True, bn: bool = True) -> None:
+        super().__init__()
+        self.linear = nn.Linear(c_in, c_out, bias=not bn)
+        self.bn = nn.BatchNorm1d(c_out) if bn else None
+        self.relu = relu
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.linear(x)
+        if self.bn is not None:
+            y = self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)
+        return torch.relu(y) if self.relu else y
+
+
+def mlp(c_in: int, channels: Sequence[int], last_relu: bool = True) -> nn.Sequential:
+    """A stack of ``LBR`` layers; the last one is a plain Linear when ``last_relu`` is False."""
+    layers = []
+    for i, c in enumerate(channels):
+        last = i == len(channels) - 1
+        layers.append(LBR(c_in, c) if (not last or last_relu) else nn.Linear(c_in, c))
+        c_in = c
+    return nn.Sequential(*layers)
+
+
+__all__ = ["LBR", "mlp", "region"]

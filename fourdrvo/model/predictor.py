@@ -1,0 +1,128 @@
+"""Inference API: load a checkpoint, feed consecutive (radar, image) frames, get ``T_{k<-k+1}``.
+
+    pred = load_predictor("runs/best.safetensors", "cuda")
+    T, conf = pred.predict_pair(frame_k, frame_k1)        # T: 4x4 float64 numpy, maps k+1 into k
+    traj = pred.run_sequence(frames)                      # [F, 4, 4]: P_0 = I, P_{k+1} = P_k T_{k<-k+1}
+
+A *frame* is a mapping with
+    ``points``: ``[M, >=5]`` array (x, y, z, v_r, RCS, ...) in the radar frame (any M >= 1);
+    ``image``: ``[H, W, 3]`` uint8 / float in [0, 1], or ``[3, H, W]`` float in [0, 1] (not needed
+        by a radar-only checkpoint);
+    ``K``: ``[3, 3]`` (or ``[3, 4]`` P) intrinsics of *that* image; ``T_cam_radar``: ``[4, 4]``.
+Points are brought to the network's N by a seeded random choice (without replacement when
+M >= N, all points plus duplicates otherwise), so a prediction is deterministic; the image is
+resized to ``cfg.image_size`` and K scaled with it. Everything runs under ``torch.inference_mode``
+in eval mode, on CPU or CUDA. Rotations are orthonormalised before they are returned or composed.
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..geometry import orthonormalize
+from .backend import OpBackend, get_backend
+from .checkpoint import load_checkpoint
+from .net import FourDRVONet
+
+
+class Predictor:
+    """Wraps a trained ``FourDRVONet`` for frame-pair and sequence inference."""
+
+    name = "4drvo-net"
+
+    def __init__(self, model: FourDRVONet, device: Union[str, torch.device] = "cpu", seed: int = 0) -> None:
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.cfg = model.cfg
+        self.seed = seed
+
+    # ---- preprocessing -------------------------------------------------------------------------
+    def _points(self, pts: Any) -> torch.Tensor:
+        pts = np.asarray(pts, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] < 5 or pts.shape[0] < 1:
+            raise ValueError(f"frame['points']: expected [M >= 1, >= 5] (x, y, z, v_r, RCS), got {pts.shape}")
+        N, M = self.cfg.num_points, pts.shape[0]
+        rng = np.random.default_rng(self.seed)
+        if M >= N:
+            idx = np.sort(rng.choice(M, N, replace=False))
+        else:
+            idx = np.concatenate([np.arange(M), rng.choice(M, N - M, replace=True)])
+        return torch.from_numpy(pts[idx, :5].copy())
+
+    def _image(self, img: Any, K: Any) -> Tuple[torch.Tensor, torch.Tensor]:
+        t = torch.as_tensor(np.asarray(img))
+        if t.ndim != 3:
+            raise ValueError(f"frame['image']: expected [H, W, 3] or [3, H, W], got {tuple(t.shape)}")
+        if t.shape[-1] == 3 and t.shape[0] != 3:
+            t = t.permute(2, 0, 1)
+        t = t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
+        H0, W0 = t.shape[-2:]
+        H, W = self.cfg.image_size
+        if (H0, W0) != (H, W):
+            t = F.interpolate(t[None], size=(H, W), mode="bilinear", align_corners=False, antialias=True)[0]
+        Km = torch.as_tensor(np.asarray(K, dtype=np.float64))[:3, :3].clone()
+        # Continuous pixel coordinates scale exactly with the image (align_corners=False).
+        Km[0] *= W / W0
+        Km[1] *= H / H0
+        return t.clamp(0, 1), Km.float()
+
+    def prepare_frame(self, frame: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+        out = {"pc": self._points(frame["points"])}
+        if self.cfg.uses_images:
+            out["img"], out["K"] = self._image(frame["image"], frame["K"])
+            out["T_cam_radar"] = torch.as_tensor(np.asarray(frame["T_cam_radar"], dtype=np.float32))
+        return out
+
+    def _batch(self, a: Dict[str, torch.Tensor], b: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        dev = self.device
+        batch = {"pc1": a["pc"][None].to(dev), "pc2": b["pc"][None].to(dev)}
+        if self.cfg.uses_images:
+            batch.update(img1=a["img"][None].to(dev), img2=b["img"][None].to(dev), K=a["K"][None].to(dev),
+                         T_cam_radar=a["T_cam_radar"][None].to(dev))
+        return batch
+
+    # ---- inference --------------------------------------------------------------------------------
+    def _predict_prepared(self, a, b) -> Tuple[np.ndarray, np.ndarray]:
+        with torch.inference_mode():
+            out = self.model(self._batch(a, b))
+        T = out["T"][0].double().cpu().numpy()
+        T[:3, :3] = orthonormalize(T[:3, :3])
+        return T, out["confidence"][0].float().cpu().numpy()
+
+    def predict_pair(self, frame_k: Mapping[str, Any], frame_k1: Mapping[str, Any]) -> Tuple[np.ndarray, np.ndarray]:
+        """``T_{k<-k+1}`` (4x4 float64, maps frame-(k+1) radar points into frame k) and the point
+        confidence ``[n]`` of the finest level's frame-k points."""
+        return self._predict_prepared(self.prepare_frame(frame_k), self.prepare_frame(frame_k1))
+
+    def run_sequence(self, frames: Sequence[Mapping[str, Any]]) -> np.ndarray:
+        """Absolute trajectory ``[F, 4, 4]`` in the frame of the first radar scan: ``P_0 = I``,
+        ``P_{k+1} = P_k T_{k<-k+1}``; each frame is preprocessed once."""
+        poses = [np.eye(4)]
+        prev = None
+        for frame in frames:
+            cur = self.prepare_frame(frame)
+            if prev is not None:
+                T, _ = self._predict_prepared(prev, cur)
+                P = poses[-1] @ T
+                P[:3, :3] = orthonormalize(P[:3, :3])
+                poses.append(P)
+            prev = cur
+        return np.stack(poses[:max(1, len(frames))])
+
+
+def load_predictor(checkpoint_path: str, device: Union[str, torch.device] = "cpu",
+                   backend: Optional[Union[str, OpBackend]] = None) -> Predictor:
+    """A ``Predictor`` for a checkpoint written by ``save_checkpoint``.
+
+    ``backend`` defaults to the custom ops, with the reference implementation for any op this build
+    of ``fourdrvo_ops`` does not export.
+    """
+    ops = backend if backend is not None else get_backend("custom", fallback="reference")
+    model, _ = load_checkpoint(checkpoint_path, device="cpu", backend=ops)
+    return Predictor(model, device)
+
+
+__all__ = ["Predictor", "load_predictor"]
