@@ -7,7 +7,10 @@ real point). ``torch.median`` along a dim: no host sync.
 
 ``C = sigmoid(MLP(F_PC1 (+) V))`` (eq. 4) at level 4; at the refinement levels the KNN-interpolated
 coarser confidence is appended: ``C^l = sigmoid(MLP(F_PC1^l (+) V^l (+) C^{l,knn}))`` (eq. 8).
-F_PC1 is the Radar-PointNet++ feature of frame 1 at that level (before fusion).
+F_PC1 is taken as the *fused* frame-1 feature of that level (Radar-PointNet++ feature after
+A-RCFM; the plain radar feature in the radar-only variant). The paper names it F_PC1 without
+saying whether before or after fusion; using the fused one lets image evidence (e.g. a vehicle)
+lower the confidence of dynamic points, and it is the only consumer of the level-4 fusion.
 """
 from __future__ import annotations
 

@@ -49,6 +49,14 @@ def project_to_level(xyz: torch.Tensor, K: torch.Tensor, T_cam_radar: torch.Tens
     return uv_l, valid.to(xyz.dtype)
 
 
+def _merge_heads(att: torch.Tensor) -> torch.Tensor:
+    """``[B, heads, n, D] -> [B, n, heads*D]`` (head-major), by concatenation rather than
+    ``transpose().reshape()``: the memory layout of ``scaled_dot_product_attention``'s output differs
+    between kernels (and between fake and real tensors under torch.compile), and a reshape that the
+    tracer turned into a view would then fail at run time."""
+    return torch.cat(att.unbind(1), -1)
+
+
 def _shape_tensors(hw: Tuple[int, int], device) -> Tuple[torch.Tensor, torch.Tensor]:
     return (torch.tensor([list(hw)], dtype=torch.int64, device=device),
             torch.zeros(1, dtype=torch.int64, device=device))
@@ -130,7 +138,7 @@ class ARCFM(nn.Module):
         vh = self.w_v(f_hat).view(B, n, Hh, D).transpose(1, 2)
         bias = ((1.0 - valid) * _NEG).view(B, 1, 1, n).to(q.dtype)
         att = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=bias)    # [B, heads, n, D]
-        fused = self.out(att.transpose(1, 2).reshape(B, n, self.d))
+        fused = self.out(_merge_heads(att))
         any_valid = valid.amax(1).view(B, 1, 1)                              # no valid key: no image term
         return torch.cat([f_pc, fused * any_valid], -1)
 
@@ -177,7 +185,7 @@ class TransformerFusion(nn.Module):
         kh = self.w_k(pix).view(B, -1, self.heads, D).transpose(1, 2)
         vh = self.w_v(pix).view(B, -1, self.heads, D).transpose(1, 2)
         att = F.scaled_dot_product_attention(qh, kh, vh)
-        return torch.cat([f_pc, self.out(att.transpose(1, 2).reshape(B, n, self.d))], -1)
+        return torch.cat([f_pc, self.out(_merge_heads(att))], -1)
 
 
 def make_fusion(kind: str, c_point: int, c_img: int, d: int, heads: int, points: int, stride: int,

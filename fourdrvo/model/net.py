@@ -62,7 +62,7 @@ class FourDRVONet(nn.Module):
         c3 = cfg.fused_channels[INITIAL_LEVEL - 1]
         self.cost_volume = CostVolume(c3, c3, cfg.cv_mlp1, cfg.cv_mlp2, cfg.cv_nsample_q_initial, cfg.cv_nsample)
         self.embedding = EmbeddingSetConv(cfg.embedding_channels, cfg.embed_mlp, cfg.k_group)
-        self.confidence = (PointConfidence(cfg.point_channels[POSE_LEVEL - 1], cfg.confidence_hidden, False)
+        self.confidence = (PointConfidence(cfg.fused_channels[POSE_LEVEL - 1], cfg.confidence_hidden, False)
                            if cfg.use_confidence else None)
         self.pose_head = PoseHead(cfg.embedding_channels, cfg.pose_hidden, cfg.dropout)
         self.refinement = nn.ModuleList(PoseWarpRefinement(cfg, lvl) for lvl in cfg.estimate_levels[1:])
@@ -98,7 +98,6 @@ class FourDRVONet(nn.Module):
         xyz2 = [x[B:, :, :3] for x in xs]
         f1 = [f[:B] for f in feats]
         f2 = [f[B:] for f in feats]
-        fpc1 = [f[:B] for f in fs]
         vel1 = [velocity_features(x[:B, :, 3], pc1[..., 3]) for x in xs]
 
         i3, i4 = INITIAL_LEVEL - 1, POSE_LEVEL - 1
@@ -106,7 +105,7 @@ class FourDRVONet(nn.Module):
             e3 = self.cost_volume(ops, xyz1[i3], f1[i3], xyz2[i3], f2[i3])
             e = self.embedding(ops, xyz1[i4], xyz1[i3], e3)
         with region("confidence"):
-            c = (self.confidence(fpc1[i4], vel1[i4]) if self.confidence is not None
+            c = (self.confidence(f1[i4], vel1[i4]) if self.confidence is not None
                  else torch.ones_like(e[..., :1]))
         with region("pose_head"):
             euler, t = self.pose_head(e, c)
@@ -116,7 +115,7 @@ class FourDRVONet(nn.Module):
             prev = i4
             for ref in self.refinement:
                 i = ref.level - 1
-                e, c, R, t = ref(ops, xyz1[i], f1[i], fpc1[i], vel1[i], xyz2[i], f2[i], xyz1[prev], e, c, R, t)
+                e, c, R, t = ref(ops, xyz1[i], f1[i], vel1[i], xyz2[i], f2[i], xyz1[prev], e, c, R, t)
                 eulers.append(matrix_to_euler_traceable(R))
                 ts.append(t)
                 prev = i

@@ -8,9 +8,9 @@ level and the pose ``(R^{l+1}, t^{l+1})`` of ``T_{k<-k+1}``. Steps:
 2. Pose warping (eq. 6): ``y^{warped} = R^{l+1} y + t^{l+1}`` for the level-l frame-2 points, i.e.
    frame-(k+1) points moved into frame k, onto PC_1.
 3. Cost volume of ``PC_1^l`` with ``PC_2^{l,warped}`` -> ``E^{l,coarse}``; eq. 7
-   ``E^l = MLP(E^{l,knn} (+) E^{l,coarse})``; eq. 8 ``C^l = sigmoid(MLP(F_PC1^l (+) V^l (+) C^{l,knn}))``.
+   ``E^l = MLP(E^{l,knn} (+) E^{l,coarse})``; eq. 8 ``C^l = sigmoid(MLP(F_1^l (+) V^l (+) C^{l,knn}))``.
    With ``refine_embedding_and_confidence=False`` (ablation IV-e) E^l = MLP(E^{l,coarse}) and
-   C^l = sigmoid(MLP(F_PC1^l (+) V^l)): both estimated independently at every level.
+   C^l = sigmoid(MLP(F_1^l (+) V^l)): both estimated independently at every level.
 4. Residual pose ``(dEuler, dt)`` from eq. 5 on (E^l, C^l), composed as eq. 9:
    ``R^l = dR R^{l+1}``, ``t^l = dR t^{l+1} + dt`` (i.e. ``T^l = dT T^{l+1}``; PWCLO-Net's code
    rotates t by R^{l+1} instead, we follow the paper).
@@ -59,18 +59,16 @@ class PoseWarpRefinement(nn.Module):
         ce = cfg.embedding_channels
         self.cost_volume = CostVolume(c_f, c_f, cfg.cv_mlp1, cfg.cv_mlp2, cfg.cv_nsample_q_refine, cfg.cv_nsample)
         self.embed = mlp(2 * ce if self.refine else ce, cfg.refine_mlp)
-        self.confidence = (PointConfidence(cfg.point_channels[level - 1], cfg.confidence_hidden, self.refine)
+        self.confidence = (PointConfidence(c_f, cfg.confidence_hidden, self.refine)
                            if cfg.use_confidence else None)
         self.pose = PoseHead(ce, cfg.pose_hidden, cfg.dropout)
 
-    def forward(self, ops: OpBackend, xyz1: torch.Tensor, f1: torch.Tensor, f_pc1: torch.Tensor,
-                vel1: torch.Tensor, xyz2: torch.Tensor, f2: torch.Tensor, xyz1_coarse: torch.Tensor,
+    def forward(self, ops: OpBackend, xyz1: torch.Tensor, f1: torch.Tensor, vel1: torch.Tensor, xyz2: torch.Tensor, f2: torch.Tensor, xyz1_coarse: torch.Tensor,
                 e_coarse: torch.Tensor, c_coarse: torch.Tensor, R: torch.Tensor, t: torch.Tensor
                 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """
         Args (frame 1 = k, frame 2 = k+1, n = points of this level, n' of the coarser one):
-            xyz1 ``[B,n,3]``, f1 ``[B,n,C_F]`` fused features, f_pc1 ``[B,n,C_PC]`` radar features,
-            vel1 ``[B,n,2]`` velocity input; xyz2 ``[B,n,3]``, f2 ``[B,n,C_F]``; xyz1_coarse
+            xyz1 ``[B,n,3]``, f1 ``[B,n,C_F]`` fused features (also the confidence input), vel1 ``[B,n,2]`` velocity input; xyz2 ``[B,n,3]``, f2 ``[B,n,C_F]``; xyz1_coarse
             ``[B,n',3]``, e_coarse ``[B,n',C_E]``, c_coarse ``[B,n',1]``; R ``[B,3,3]``, t ``[B,3]``.
         Returns:
             ``(E^l [B,n,C_E], C^l [B,n,1], R^l [B,3,3], t^l [B,3])``.
@@ -84,7 +82,7 @@ class PoseWarpRefinement(nn.Module):
         if self.confidence is None:
             c = torch.ones_like(e[..., :1])
         else:
-            c = self.confidence(f_pc1, vel1, c_knn if self.refine else None)
+            c = self.confidence(f1, vel1, c_knn if self.refine else None)
         d_euler, dt = self.pose(e, c)
         R_new, t_new = compose_residual(d_euler, dt, R, t)
         return e, c, R_new, t_new
