@@ -53,19 +53,24 @@ class RadarSetAbstraction(nn.Module):
         """
         n = x5.shape[1]
         k = min(self.k, n)
-        vp = x5[..., 3:5]
-        carried = vp if feat is None else torch.cat([vp, feat], -1)
-        _, s, grouped, fps_idx, _ = ops.sample_and_group(x5[..., :3].contiguous(), carried.contiguous(),
-                                                         self.npoint, k)
-        v, p = grouped[..., 0:1], grouped[..., 1:2]            # [B, n', K, 1] each
+        x5 = x5.contiguous()
+        xyz = x5[..., :3].contiguous()
+        # sample_and_group spelled out with the primitive ops, so the sampled points' full 5-D
+        # information and the neighbours' (x5, features) come from one gather each.
+        fps_idx = ops.furthest_point_sample(xyz, self.npoint)
+        new_x5 = ops.gather(x5, fps_idx)                          # [B, n', 5]
+        _, nbr = ops.knn(new_x5[..., :3].contiguous(), xyz, k)    # [B, n', K]
+        carried = x5 if feat is None else torch.cat([x5, feat], -1)
+        grouped = ops.gather(carried, nbr)                        # [B, n', K, 5 + c_in]
+        s = grouped[..., :3] - new_x5[:, :, None, :3]             # S: offsets to the sample
+        v, p = grouped[..., 3:4], grouped[..., 4:5]               # V, P: [B, n', K, 1] each
         if self.unified:
             emb = self.embed(torch.cat([s, v, p], -1))
         else:
             emb = torch.cat([self.embed_s(s), self.embed_v(v), self.embed_p(p)], -1)
         agg = self.fuse(emb).mean(2, keepdim=True).expand(-1, -1, k, -1)  # f^{k,a}, [B, n', K, 2b]
-        parts = [agg, s, v, p] if feat is None else [grouped[..., 2:], agg, s, v, p]
+        parts = [agg, s, v, p] if feat is None else [grouped[..., 5:], agg, s, v, p]
         new_feat = self.out(torch.cat(parts, -1)).amax(2)
-        new_x5 = ops.gather(x5.contiguous(), fps_idx)
         return new_x5, new_feat, fps_idx
 
 
