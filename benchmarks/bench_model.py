@@ -1,0 +1,305 @@
+"""End-to-end benchmark of 4DRVO-Net: one frame pair (B=1, N=256, 640x400) and friends.
+
+Rows (each with median and p90 over >= 100 timed runs after warm-up; CUDA events on the GPU):
+  * eager B=1, per op backend ("custom" = fourdrvo_ops, "reference" = pure PyTorch), same run;
+  * GPU: torch.compile B=1 (fullgraph), CUDA-graph replay of the whole forward B=1, B=64
+    throughput (frame pairs/s), training step at batch 8 (forward + loss + backward + Adam);
+  * CPU: eager B=1 with the reported number of torch threads (2 by default), optional training step;
+  * a per-module breakdown from the model's profiler labels (radar_pointnet, image_pyramid,
+    fusion, cost_volume, confidence, pose_head, refinement).
+The custom backend falls back to the reference for any op this build of fourdrvo_ops does not
+export yet; the fallback list is written into the results, so a number is never mislabelled.
+
+    python benchmarks/bench_model.py --device cpu --quick
+    python benchmarks/bench_model.py --device cuda --runs 200
+Results: JSON + Markdown under --out (default benchmarks/results/), named model-<device>-<date>,
+with device, torch, CUDA, commit.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from typing import Callable, Dict, List, Optional
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from common import device_slug, environment, markdown_table, time_fn, write_atomic  # noqa: E402
+
+from fourdrvo.model import FourDRVONet, ModelConfig, get_backend  # noqa: E402
+from fourdrvo.model.backend import OpBackend  # noqa: E402
+
+LABELS = ["radar_pointnet", "image_pyramid", "fusion", "cost_volume", "confidence", "pose_head", "refinement"]
+COLUMNS = ["row", "backend", "batch", "median_ms", "p90_ms", "runs", "pairs_per_s", "status"]
+
+# View-of-Delft camera (fx = fy = 1495.47 at 1936x1216) and radar extrinsics, scaled to the input.
+VOD_K = [[1495.468642, 0.0, 961.272442], [0.0, 1495.468642, 624.89592], [0.0, 0.0, 1.0]]
+VOD_T_CAM_RADAR = [[-0.013857, -0.9997468, 0.01772762, 0.05283124],
+                   [0.10934269, -0.01913807, -0.99381983, 0.98100483],
+                   [0.99390751, -0.01183297, 0.1095802, 1.44445002],
+                   [0.0, 0.0, 0.0, 1.0]]
+
+
+def make_batch(B: int, cfg: ModelConfig, device: str, seed: int = 0) -> Dict[str, torch.Tensor]:
+    """A VoD-like frame-pair batch: points in the camera field of view up to 60 m."""
+    g = torch.Generator().manual_seed(seed)
+    H, W = cfg.image_size
+    N = cfg.num_points
+
+    def cloud():
+        r = 3.0 + 57.0 * torch.rand(B, N, generator=g)
+        az = (torch.rand(B, N, generator=g) - 0.5) * math.radians(60)
+        x, y = r * torch.cos(az), r * torch.sin(az)
+        z = torch.rand(B, N, generator=g) * 3.0 - 1.0
+        v = torch.randn(B, N, generator=g) * 3.0
+        rcs = torch.randn(B, N, generator=g) * 10.0
+        return torch.stack([x, y, z, v, rcs], -1)
+
+    K = torch.tensor(VOD_K)
+    K[0] *= W / 1936.0
+    K[1] *= H / 1216.0
+    pc1 = cloud()
+    batch = {"pc1": pc1, "pc2": pc1 + 0.05 * torch.randn(pc1.shape, generator=g),
+             "img1": torch.rand(B, 3, H, W, generator=g), "img2": torch.rand(B, 3, H, W, generator=g),
+             "K": K.expand(B, 3, 3).clone(), "T_cam_radar": torch.tensor(VOD_T_CAM_RADAR).expand(B, 4, 4).clone(),
+             "euler_gt": 0.01 * torch.randn(B, 3, generator=g), "t_gt": torch.randn(B, 3, generator=g)}
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def make_backend(name: str) -> OpBackend:
+    return get_backend("custom", fallback="reference") if name == "custom" else get_backend(name)
+
+
+def _status(exc: BaseException) -> str:
+    line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    return f"failed: {type(exc).__name__}: {line[:160]}"
+
+
+class Bench:
+    def __init__(self, args, device: str) -> None:
+        self.args, self.device = args, device
+        self.rows: List[Dict[str, object]] = []
+        self.cfg = ModelConfig(num_points=args.num_points, image_size=tuple(args.image_size))
+        torch.manual_seed(0)
+        self.model = FourDRVONet(self.cfg, "reference").to(device).eval()
+
+    # ---- helpers -------------------------------------------------------------------------------
+    def timed(self, row: str, backend: str, batch: int, fn: Callable[[], object], budget: float,
+              warmup: int = 5, pairs: Optional[int] = None) -> Optional[Dict[str, object]]:
+        rec: Dict[str, object] = {"row": row, "backend": backend, "batch": batch}
+        try:
+            t = time_fn(fn, self.device, runs=self.args.runs, warmup=warmup, min_runs=self.args.runs,
+                        budget_s=budget)
+            rec.update(t)
+            if pairs:
+                rec["pairs_per_s"] = pairs / (t["median_ms"] / 1e3)
+            rec["status"] = "ok"
+        except Exception as exc:  # a failing row is reported, the others still run
+            rec["status"] = _status(exc)
+            if self.args.verbose:
+                traceback.print_exc()
+            if self.device.startswith("cuda"):
+                torch.cuda.synchronize()
+                torch.cuda.empty_cache()
+        self.rows.append(rec)
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rec.items()}), flush=True)
+        return rec
+
+    def budget(self, slow: bool = False) -> float:
+        if self.args.quick:
+            return 3.0 if not slow else 6.0
+        return 120.0 if not slow else 240.0
+
+    # ---- rows -------------------------------------------------------------------------------------
+    def eager(self, backend: str, B: int, row: str = "eager") -> None:
+        self.model.set_backend(make_backend(backend)).eval()
+        batch = make_batch(B, self.cfg, self.device)
+
+        def fn():
+            with torch.inference_mode():
+                return self.model(batch)
+        self.timed(row, backend, B, fn, self.budget(backend == "reference"), pairs=B)
+
+    def compiled(self, B: int = 1) -> None:
+        self.model.set_backend(make_backend("custom")).eval()
+        batch = make_batch(B, self.cfg, self.device)
+        torch._dynamo.reset()
+        cm = torch.compile(self.model, mode=self.args.compile_mode, fullgraph=True)
+
+        def fn():
+            with torch.inference_mode():
+                return cm(batch)
+        self.timed(f"torch.compile ({self.args.compile_mode})", "custom", B, fn, self.budget(), warmup=3, pairs=B)
+
+    def cuda_graph(self, B: int) -> None:
+        self.model.set_backend(make_backend("custom")).eval()
+        static = make_batch(B, self.cfg, self.device)
+        rec_fn = None
+        try:
+            s = torch.cuda.Stream()
+            s.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(s), torch.inference_mode():
+                for _ in range(3):
+                    self.model(static)
+            torch.cuda.current_stream().wait_stream(s)
+            graph = torch.cuda.CUDAGraph()
+            with torch.inference_mode(), torch.cuda.graph(graph):
+                static_out = self.model(static)
+            graph.replay()
+            torch.cuda.synchronize()
+            with torch.inference_mode():
+                ref = self.model(static)
+            err = (ref["T"] - static_out["T"]).abs().max().item()
+            if not err < 1e-3:
+                raise RuntimeError(f"graph replay differs from eager by {err:.3g}")
+            rec_fn = graph.replay
+        except Exception as exc:
+            self.rows.append({"row": "cuda graph replay", "backend": "custom", "batch": B, "status": _status(exc)})
+            print(self.rows[-1], flush=True)
+            torch.cuda.synchronize()
+            return
+        self.timed("cuda graph replay", "custom", B, rec_fn, self.budget(), pairs=B)
+
+    def train_step(self, backend: str, B: int = 8) -> None:
+        torch.manual_seed(0)
+        model = FourDRVONet(self.cfg, make_backend(backend)).to(self.device).train()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+        batch = make_batch(B, self.cfg, self.device, seed=1)
+
+        def fn():
+            out = model(batch)
+            loss = model.loss(out, batch)["loss"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        self.timed("train step (fwd+bwd+Adam)", backend, B, fn, self.budget(slow=True), warmup=2, pairs=B)
+
+    def breakdown(self, backend: str = "custom") -> List[Dict[str, object]]:
+        from torch.profiler import ProfilerActivity, profile
+
+        self.model.set_backend(make_backend(backend)).eval()
+        batch = make_batch(1, self.cfg, self.device)
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if self.device.startswith("cuda") else [])
+        reps = 3 if self.args.quick else 20
+        with torch.inference_mode():
+            self.model(batch)
+        with profile(activities=acts) as prof, torch.inference_mode():
+            for _ in range(reps):
+                self.model(batch)
+            if self.device.startswith("cuda"):
+                torch.cuda.synchronize()
+        out = []
+        for ev in prof.key_averages():
+            if ev.key in LABELS:
+                dev_t = getattr(ev, "device_time_total", None)
+                if dev_t is None:
+                    dev_t = getattr(ev, "cuda_time_total", 0.0)
+                out.append({"module": ev.key, "backend": backend, "calls_per_forward": ev.count // reps,
+                            "cpu_ms": ev.cpu_time_total / 1e3 / reps, "device_ms": dev_t / 1e3 / reps})
+        out.sort(key=lambda r: LABELS.index(r["module"]))
+        for r in out:
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
+        return out
+
+
+def run_device(args, device: str) -> Dict[str, object]:
+    if device == "cpu":
+        torch.set_num_threads(args.threads)
+    bench = Bench(args, device)
+    backends = args.backend.split(",")
+    n_params = sum(p.numel() for p in bench.model.parameters())
+    print(f"== {device}: 4DRVO-Net N={bench.cfg.num_points} image {bench.cfg.image_size} params {n_params}", flush=True)
+    for be in backends:
+        bench.eager(be, 1)
+    if device.startswith("cuda"):
+        if not args.skip_compile:
+            bench.compiled(1)
+        bench.cuda_graph(1)
+        bench.eager("custom", 64, row="throughput")
+        if args.graph_b64:
+            bench.cuda_graph(64)
+        for be in backends:
+            bench.train_step(be, 8)
+    elif args.cpu_train:
+        bench.train_step(backends[0], 8)
+    breakdown = []
+    for be in backends:
+        breakdown += bench.breakdown(be)
+    env = environment(device)
+    env["threads"] = torch.get_num_threads()
+    if hasattr(os, "getloadavg"):
+        env["load_average_1m"] = round(os.getloadavg()[0], 2)  # other jobs on the host skew CPU numbers
+    env["params"] = n_params
+    env["config"] = bench.cfg.to_dict()
+    env["custom_ops_falling_back_to_reference"] = list(get_backend("custom").missing_ops())
+    med = {(r["row"], r["backend"]): r.get("median_ms") for r in bench.rows if r.get("status") == "ok"}
+    if ("eager", "custom") in med and ("eager", "reference") in med:
+        env["eager_speedup_custom_vs_reference"] = med[("eager", "reference")] / med[("eager", "custom")]
+    return {"env": env, "rows": bench.rows, "breakdown": breakdown}
+
+
+def save(args, result: Dict[str, object]) -> str:
+    env = result["env"]
+    stem = f"model-{device_slug(env)}-{env['date'][:10]}"
+    base = os.path.join(args.out, stem)
+    write_atomic(base + ".json", json.dumps(result, indent=1))
+    fb = env["custom_ops_falling_back_to_reference"]
+    md = [f"# 4DRVO-Net end to end on {env['device']}", "",
+          f"torch {env['torch']}, CUDA {env['cuda']}, commit {env['commit']}, {env['date']}, "
+          f"torch threads {env['threads']}, parameters {env['params']}"
+          + (f", host load average {env['load_average_1m']}" if "load_average_1m" in env else ""), "",
+          f"Input: B frame pairs, N={env['config']['num_points']} radar points, image "
+          f"{env['config']['image_size'][1]}x{env['config']['image_size'][0]}; median / p90 in ms."
+          + (" Quick mode (few runs)." if args.quick else ""), ""]
+    if fb:
+        md += [f"**The custom backend ran with reference fallbacks for ops this build does not export: "
+               f"{', '.join(fb)}.** Its numbers are not the custom-kernel numbers.", ""]
+    if "eager_speedup_custom_vs_reference" in env:
+        md += [f"Eager B=1, custom vs reference backend: {env['eager_speedup_custom_vs_reference']:.2f}x", ""]
+    md += [markdown_table(result["rows"], COLUMNS), "", "## Per-module breakdown (eager B=1, profiler labels)", "",
+           markdown_table(result["breakdown"], ["module", "backend", "calls_per_forward", "cpu_ms", "device_ms"])]
+    write_atomic(base + ".md", "\n".join(md) + "\n")
+    return base
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="all", choices=["cpu", "cuda", "all"])
+    ap.add_argument("--runs", type=int, default=100, help="timed runs per row (>= 100 for reported numbers)")
+    ap.add_argument("--backend", default="custom,reference", help="comma list of op backends for the eager rows")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--quick", action="store_true", help="few runs with short time budgets (smoke test)")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--num-points", type=int, default=256)
+    ap.add_argument("--image-size", type=int, nargs=2, default=[400, 640], metavar=("H", "W"))
+    ap.add_argument("--compile-mode", default="max-autotune-no-cudagraphs")
+    ap.add_argument("--skip-compile", action="store_true")
+    ap.add_argument("--graph-b64", action="store_true", help="also time CUDA-graph replay at B=64")
+    ap.add_argument("--cpu-train", action="store_true", help="also time a B=8 training step on the CPU")
+    ap.add_argument("--verbose", action="store_true")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.runs = min(args.runs, 10)
+    devices = ["cpu", "cuda"] if args.device == "all" else [args.device]
+    if "cuda" in devices and not torch.cuda.is_available():
+        if args.device == "cuda":
+            print("no CUDA device visible", file=sys.stderr)
+            return 2
+        devices.remove("cuda")
+    for dev in devices:
+        t0 = time.perf_counter()
+        result = run_device(args, dev)
+        base = save(args, result)
+        print(f"wrote {base}.json/.md ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
