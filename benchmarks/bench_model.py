@@ -182,19 +182,21 @@ class Bench:
         self.timed("train step (fwd+bwd+Adam)", backend, B, fn, self.budget(slow=True), warmup=2, pairs=B)
 
     def breakdown(self, backend: str = "custom") -> List[Dict[str, object]]:
-        from torch.profiler import ProfilerActivity, profile
+        from torch.profiler import ProfilerActivity, profile, schedule
 
         self.model.set_backend(make_backend(backend)).eval()
         batch = make_batch(1, self.cfg, self.device)
         acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if self.device.startswith("cuda") else [])
-        reps = 3 if self.args.quick else 20
-        with torch.inference_mode():
-            self.model(batch)
-        with profile(activities=acts) as prof, torch.inference_mode():
-            for _ in range(reps):
+        reps = 5 if self.args.quick else 20
+        # Two profiled warm-up steps are discarded: the profiler's own start-up lands in them.
+        with profile(activities=acts, schedule=schedule(wait=0, warmup=2, active=reps),
+                     acc_events=True) as prof, \
+                torch.inference_mode():
+            for _ in range(reps + 2):
                 self.model(batch)
-            if self.device.startswith("cuda"):
-                torch.cuda.synchronize()
+                if self.device.startswith("cuda"):
+                    torch.cuda.synchronize()
+                prof.step()
         out = []
         for ev in prof.key_averages():
             if ev.key in LABELS:
@@ -247,7 +249,8 @@ def run_device(args, device: str) -> Dict[str, object]:
 
 def save(args, result: Dict[str, object]) -> str:
     env = result["env"]
-    stem = f"model-{device_slug(env)}-{env['date'][:10]}"
+    threads = f"-{env['threads']}t" if env["cuda"] is None or "CPU" in str(env["device"]) else ""
+    stem = f"model-{device_slug(env)}{threads}-{env['date'][:10]}"
     base = os.path.join(args.out, stem)
     write_atomic(base + ".json", json.dumps(result, indent=1))
     fb = env["custom_ops_falling_back_to_reference"]
@@ -264,6 +267,8 @@ def save(args, result: Dict[str, object]) -> str:
     if "eager_speedup_custom_vs_reference" in env:
         md += [f"Eager B=1, custom vs reference backend: {env['eager_speedup_custom_vs_reference']:.2f}x", ""]
     md += [markdown_table(result["rows"], COLUMNS), "", "## Per-module breakdown (eager B=1, profiler labels)", "",
+           "Times per forward inside each label. The profiler's per-op overhead inflates op-heavy modules "
+           "(most on the CPU), so read the breakdown for proportions, the table above for latency.", "",
            markdown_table(result["breakdown"], ["module", "backend", "calls_per_forward", "cpu_ms", "device_ms"])]
     write_atomic(base + ".md", "\n".join(md) + "\n")
     return base
