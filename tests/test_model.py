@@ -485,3 +485,59 @@ def test_compile_fullgraph_model_code_with_opaque_ops():
     does not export are wrapped as opaque test-local custom ops around the reference."""
     from test_model_opaque import opaque_backend
     _compile_check(opaque_backend())
+
+
+# ------------------------------------------------------------------------------------------------
+# CUDA (run on the GPU machine; skipped where no GPU is visible)
+# ------------------------------------------------------------------------------------------------
+def _cuda_or_skip():
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA device")
+
+
+@pytest.mark.cuda
+def test_cuda_forward_backward_matches_cpu():
+    _cuda_or_skip()
+    cfg = small_config(dropout=0.0)
+    torch.manual_seed(0)
+    model = FourDRVONet(cfg, get_backend("custom", fallback="reference")).train()
+    b = synthetic_batch(2, 64, seed=4)
+    out_cpu = model(b)
+    model.loss(out_cpu, b)["loss"].backward()
+    g_cpu = {n: p.grad.clone() for n, p in model.named_parameters()}
+    model.zero_grad()
+    model.cuda()
+    bc = {k: v.cuda() for k, v in b.items()}
+    out_gpu = model(bc)
+    model.loss(out_gpu, bc)["loss"].backward()
+    for k in out_cpu:
+        assert torch.allclose(out_cpu[k], out_gpu[k].cpu(), rtol=1e-3, atol=1e-4), k
+    for n, p in model.named_parameters():
+        assert torch.allclose(g_cpu[n], p.grad.cpu(), rtol=1e-2, atol=1e-4), n
+
+
+@pytest.mark.cuda
+def test_cuda_graph_capture_of_whole_forward_matches_eager():
+    _cuda_or_skip()
+    be = get_backend("custom")
+    if be.missing_ops():  # disappears once all ops of the op library are merged
+        pytest.skip(f"fourdrvo_ops does not export {be.missing_ops()} yet")
+    model = FourDRVONet(small_config(), be).cuda().eval()
+    static = {k: v.cuda() for k, v in synthetic_batch(2, 64, seed=6).items()}
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s), torch.inference_mode():
+        for _ in range(2):
+            model(static)
+    torch.cuda.current_stream().wait_stream(s)
+    graph = torch.cuda.CUDAGraph()
+    with torch.inference_mode(), torch.cuda.graph(graph):
+        out = model(static)
+    new = synthetic_batch(2, 64, seed=7)
+    for k in static:
+        static[k].copy_(new[k])
+    graph.replay()
+    with torch.inference_mode():
+        ref = model({k: v.cuda() for k, v in new.items()})
+    for k in ref:
+        assert torch.allclose(out[k], ref[k], rtol=1e-4, atol=1e-5), k
