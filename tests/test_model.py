@@ -541,3 +541,22 @@ def test_cuda_graph_capture_of_whole_forward_matches_eager():
         ref = model({k: v.cuda() for k, v in new.items()})
     for k in ref:
         assert torch.allclose(out[k], ref[k], rtol=1e-4, atol=1e-5), k
+
+
+def test_bf16_autocast_forward_backward():
+    """Training under bf16 autocast (train.py on CUDA): op inputs keep one dtype, poses stay float32."""
+    cfg = small_config(dropout=0.0)
+    model = FourDRVONet(cfg, "reference").train()
+    b = synthetic_batch(2, 64, seed=8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(b)
+    assert out["T"].dtype == torch.float32 and out["euler"].dtype == torch.float32 and _finite(out)
+    terms = model.loss({k: v.float() for k, v in out.items()}, b)
+    terms["loss"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    model.eval()
+    with torch.no_grad():
+        ref = model(b)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = model(b)
+    assert torch.allclose(low["t"], ref["t"], atol=5e-3)

@@ -45,10 +45,11 @@ class _FusedFirstLayer(nn.Module):
 
     def forward(self, ops: OpBackend, a: torch.Tensor, b: torch.Tensor, xyz_a: torch.Tensor,
                 xyz_b: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        pa, pb = self.proj_a(a), self.proj_b(b)
+        # float32 at the op boundary: the op wants one dtype and the geometric code needs float32.
+        pa, pb = self.proj_a(a).float(), self.proj_b(b).float()
         if self.pad:
             pa, pb = F.pad(pa, (0, self.pad)), F.pad(pb, (0, self.pad))
-        return ops.cost_volume_preact(pa.contiguous(), pb.contiguous(), xyz_a.contiguous(), xyz_b.contiguous(),
+        return ops.cost_volume_preact(pa.contiguous(), pb.contiguous(), xyz_a.float().contiguous(), xyz_b.float().contiguous(),
                                       idx, self.geo_weight, self.bias)
 
 
@@ -85,10 +86,10 @@ class CostVolume(nn.Module):
         pre = self.first1(ops, f1, f2, xyz1, xyz2, idx_q)                  # [B, n, Kq, c0 + cs]
         pi = self.mlp1(_bn_relu(self.bn1, pre[..., :self.c0]))             # [B, n, Kq, C]
         s1 = self.score1(_bn_relu(self.bn_s1, pre[..., self.c0:] + self.score1_pi(pi)))
-        e = ops.softmax_aggregate(s1.contiguous(), pi.contiguous(), idx_q)  # [B, n, C]
+        e = ops.softmax_aggregate(s1.float().contiguous(), pi.float().contiguous(), idx_q)  # [B, n, C]
         _, idx = ops.knn(xyz1.contiguous(), xyz1.contiguous(), min(self.nsample, n))
         s2 = self.score2(_bn_relu(self.bn_s2, self.first2(ops, f1, e, xyz1, xyz1, idx)))
-        return ops.softmax_aggregate(s2.contiguous(), ops.gather(e.contiguous(), idx), idx)
+        return ops.softmax_aggregate(s2.float().contiguous(), ops.gather(e.contiguous(), idx), idx)
 
 
 class EmbeddingSetConv(nn.Module):
@@ -106,7 +107,7 @@ class EmbeddingSetConv(nn.Module):
     def forward(self, ops: OpBackend, xyz_out: torch.Tensor, xyz_in: torch.Tensor, e_in: torch.Tensor) -> torch.Tensor:
         k = min(self.k, xyz_in.shape[1])
         _, idx = ops.knn(xyz_out.contiguous(), xyz_in.contiguous(), k)
-        grouped = ops.gather(torch.cat([xyz_in, e_in], -1).contiguous(), idx)  # [B, n4, K, 3 + C]
+        grouped = ops.gather(torch.cat([xyz_in, e_in.float()], -1).contiguous(), idx)  # [B, n4, K, 3 + C]
         rel = grouped[..., :3] - xyz_out[:, :, None, :]
         return self.mlp(torch.cat([rel, grouped[..., 3:]], -1)).amax(2)
 

@@ -23,6 +23,7 @@ from torch import nn
 
 from ..geometry import project_points
 from .backend import OpBackend
+from .layers import full_precision
 
 _NEG = -1.0e4  # additive attention bias of masked keys (finite: a fully masked row stays finite)
 
@@ -39,9 +40,11 @@ def project_to_level(xyz: torch.Tensor, K: torch.Tensor, T_cam_radar: torch.Tens
         moved to the map centre) and the validity mask.
     """
     H, W = image_hw
-    # Arithmetic, not torch.tensor(...): a host-to-device copy would break CUDA-graph capture.
-    K_l = torch.cat([K[..., :2, :] / stride, K[..., 2:, :]], -2)
-    uv_l, depth = project_points(K_l, T_cam_radar, xyz)
+    with full_precision(xyz):
+        xyz, K, T_cam_radar = xyz.float(), K.float(), T_cam_radar.float()
+        # Arithmetic, not torch.tensor(...): a host-to-device copy would break CUDA-graph capture.
+        K_l = torch.cat([K[..., :2, :] / stride, K[..., 2:, :]], -2)
+        uv_l, depth = project_points(K_l, T_cam_radar, xyz)
     u_img, v_img = uv_l[..., 0] * stride, uv_l[..., 1] * stride
     valid = (depth > min_depth) & (u_img >= 0) & (u_img < W) & (v_img >= 0) & (v_img < H)
     centre = torch.stack([torch.full_like(u_img, W / (2.0 * stride)), torch.full_like(v_img, H / (2.0 * stride))], -1)
@@ -127,10 +130,11 @@ class ARCFM(nn.Module):
         q = self.w_p(f_pc)                                                   # Q^P [B, n, d]
         dp = self.offset(q).view(B, n, Hh, 1, P, 2)
         # Clamp keeps huge learned offsets finite and cheap; beyond [0, 1] the zero padding gives 0 anyway.
-        loc = ((uv.view(B, n, 1, 1, 1, 2) + dp) * self.shapes.inv_size).clamp(-0.5, 1.5)
-        a = torch.softmax(self.weight(q).view(B, n, Hh, P), -1).view(B, n, Hh, 1, P)
+        loc = ((uv.view(B, n, 1, 1, 1, 2) + dp.float()) * self.shapes.inv_size).clamp(-0.5, 1.5)
+        a = torch.softmax(self.weight(q).float().view(B, n, Hh, P), -1).view(B, n, Hh, 1, P)
         value = self.value(fmap.flatten(2).transpose(1, 2)).view(B, h * w, Hh, D)
-        f_hat = ops.deform_sample(value.contiguous(), self.shapes.spatial_shapes, self.shapes.level_start_index,
+        # The ops take one dtype for all float inputs: sample in float32 (also under autocast).
+        f_hat = ops.deform_sample(value.float().contiguous(), self.shapes.spatial_shapes, self.shapes.level_start_index,
                                   loc.contiguous(), a.contiguous())          # [B, n, d]
         f_hat = f_hat * valid[..., None]
         qh = q.view(B, n, Hh, D).transpose(1, 2)
@@ -161,7 +165,7 @@ class ConcatFusion(nn.Module):
         loc = (uv * self.shapes.inv_size).view(B, n, 1, 1, 1, 2).contiguous()
         wgt = valid.view(B, n, 1, 1, 1).contiguous()
         value = self.value(fmap.flatten(2).transpose(1, 2)).view(B, h * w, 1, self.d)
-        f_img = ops.deform_sample(value.contiguous(), self.shapes.spatial_shapes, self.shapes.level_start_index, loc, wgt)
+        f_img = ops.deform_sample(value.float().contiguous(), self.shapes.spatial_shapes, self.shapes.level_start_index, loc, wgt)
         return torch.cat([f_pc, f_img], -1)
 
 

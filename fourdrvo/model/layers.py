@@ -20,6 +20,13 @@ def region(name: str):
     return torch.profiler.record_function(name)
 
 
+def full_precision(x: torch.Tensor):
+    """Context that switches autocast off: poses, projections and warps are computed in float32
+    even in a bf16/fp16 autocast region (a bf16 pixel coordinate or warped point is ~0.3% off,
+    i.e. a pixel at 640 px or decimetres at 50 m). Inputs must be cast with ``.float()``."""
+    return torch.autocast(device_type=x.device.type, enabled=False)
+
+
 class LBR(nn.Module):
     """Linear -> BatchNorm -> ReLU on channels-last input ``[..., C_in] -> [..., C_out]``.
 
@@ -50,4 +57,4 @@ def mlp(c_in: int, channels: Sequence[int], last_relu: bool = True) -> nn.Sequen
     return nn.Sequential(*layers)
 
 
-__all__ = ["LBR", "mlp", "region"]
+__all__ = ["LBR", "mlp", "region", "full_precision"]

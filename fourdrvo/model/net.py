@@ -31,7 +31,7 @@ from .confidence import PointConfidence, velocity_features
 from .cost_volume import CostVolume, EmbeddingSetConv
 from .fusion import make_fusion
 from .image_pyramid import ImagePyramid, feature_map_sizes
-from .layers import region
+from .layers import full_precision, region
 from .loss import OdometryLoss
 from .pose_head import PoseHead
 from .radar_pointnet import RadarPointNetPP
@@ -109,18 +109,23 @@ class FourDRVONet(nn.Module):
                  else torch.ones_like(e[..., :1]))
         with region("pose_head"):
             euler, t = self.pose_head(e, c)
-            R = euler_to_matrix(euler)
+            euler, t = euler.float(), t.float()
+            with full_precision(euler):
+                R = euler_to_matrix(euler)
         eulers, ts = [euler], [t]
         with region("refinement"):
             prev = i4
             for ref in self.refinement:
                 i = ref.level - 1
                 e, c, R, t = ref(ops, xyz1[i], f1[i], vel1[i], xyz2[i], f2[i], xyz1[prev], e, c, R, t)
-                eulers.append(matrix_to_euler_traceable(R))
+                with full_precision(R):
+                    eulers.append(matrix_to_euler_traceable(R))
                 ts.append(t)
                 prev = i
-        return {"euler": torch.stack(eulers, 1), "t": torch.stack(ts, 1), "T": make_pose(R, t),
-                "confidence": c[..., 0], "confidence_xyz": xyz1[prev]}
+        with full_precision(R):
+            T = make_pose(R, t)
+        return {"euler": torch.stack(eulers, 1), "t": torch.stack(ts, 1), "T": T,
+                "confidence": c[..., 0].float(), "confidence_xyz": xyz1[prev]}
 
     def loss(self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Eq. 10-12 on the output of ``forward`` (see ``OdometryLoss``)."""

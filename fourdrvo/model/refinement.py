@@ -27,13 +27,14 @@ from .backend import OpBackend
 from .config import ModelConfig
 from .confidence import PointConfidence
 from .cost_volume import CostVolume
-from .layers import mlp
+from .layers import full_precision, mlp
 from .pose_head import PoseHead
 
 
 def warp_points(R: torch.Tensor, t: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
-    """Eq. 6: ``R [B,3,3]``, ``t [B,3]``, ``xyz [B,n,3]`` -> ``R xyz + t``."""
-    return xyz @ R.transpose(-1, -2) + t[:, None, :]
+    """Eq. 6: ``R [B,3,3]``, ``t [B,3]``, ``xyz [B,n,3]`` -> ``R xyz + t`` (float32, autocast off)."""
+    with full_precision(xyz):
+        return xyz.float() @ R.float().transpose(-1, -2) + t.float()[:, None, :]
 
 
 def compose_residual(d_euler: torch.Tensor, dt: torch.Tensor, R: torch.Tensor, t: torch.Tensor
@@ -42,8 +43,10 @@ def compose_residual(d_euler: torch.Tensor, dt: torch.Tensor, R: torch.Tensor, t
 
     Zero residuals return ``(R, t)`` exactly (``euler_to_matrix(0)`` is exactly the identity).
     """
-    dR = euler_to_matrix(d_euler)
-    return dR @ R, (dR @ t[..., None])[..., 0] + dt
+    with full_precision(R):
+        dR = euler_to_matrix(d_euler.float())
+        R, t, dt = R.float(), t.float(), dt.float()
+        return dR @ R, (dR @ t[..., None])[..., 0] + dt
 
 
 class PoseWarpRefinement(nn.Module):
@@ -74,7 +77,7 @@ class PoseWarpRefinement(nn.Module):
             ``(E^l [B,n,C_E], C^l [B,n,1], R^l [B,3,3], t^l [B,3])``.
         """
         k = min(self.interp_k, xyz1_coarse.shape[1])
-        interp = ops.knn_interpolate(xyz1_coarse.contiguous(), torch.cat([e_coarse, c_coarse], -1).contiguous(),
+        interp = ops.knn_interpolate(xyz1_coarse.contiguous(), torch.cat([e_coarse, c_coarse], -1).float().contiguous(),
                                      xyz1.contiguous(), k)
         e_knn, c_knn = interp[..., :-1], interp[..., -1:]
         e_cv = self.cost_volume(ops, xyz1, f1, warp_points(R, t, xyz2), f2)
