@@ -560,3 +560,30 @@ def test_bf16_autocast_forward_backward():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             low = model(b)
     assert torch.allclose(low["t"], ref["t"], atol=5e-3)
+
+
+def test_predictor_evaluator_protocol(tmp_path):
+    """name / reset() / predict(seq, k, init) as fourdrvo.evaluate calls them."""
+    from types import SimpleNamespace
+    cfg = small_config()
+    wpath, _ = save_checkpoint(FourDRVONet(cfg, "reference").eval(), str(tmp_path / "m.safetensors"))
+    pred = load_predictor(wpath, "cpu")
+    b = synthetic_batch(3, 64)
+    K, T = camera(SMALL_HW, 1)
+    imgs = [(b["img1"][i].permute(1, 2, 0).numpy() * 255).astype(np.uint8) for i in range(3)]
+    seq = SimpleNamespace(name="s0", frames=[b["pc1"][i].numpy() for i in range(3)], images=imgs,
+                          K=K[0].numpy(), T_cam_radar=T[0].numpy())
+    assert isinstance(pred.name, str) and pred.name
+    pred.reset()
+    p0 = pred.predict(seq, 0, np.eye(4))
+    p1 = pred.predict(seq, 1, np.eye(4))
+    assert p0.T.shape == (4, 4) and p0.confidence.shape == (32,) and p0.points.shape == (32, 3)
+    frames = [{"points": seq.frames[i], "image": imgs[i], "K": seq.K, "T_cam_radar": seq.T_cam_radar} for i in range(3)]
+    T01, conf = pred.predict_pair(frames[0], frames[1])
+    assert np.array_equal(p0.T, T01) and np.array_equal(p0.confidence, conf)
+    assert not np.array_equal(p0.T, p1.T)
+    pred.reset()
+    assert not pred._cache
+    radar_only = SimpleNamespace(name="s1", frames=seq.frames, images=None, K=None, T_cam_radar=None)
+    with pytest.raises(ValueError, match="images"):
+        pred.predict(radar_only, 0, np.eye(4))

@@ -13,9 +13,15 @@ Points are brought to the network's N by a seeded random choice (without replace
 M >= N, all points plus duplicates otherwise), so a prediction is deterministic; the image is
 resized to ``cfg.image_size`` and K scaled with it. Everything runs under ``torch.inference_mode``
 in eval mode, on CPU or CUDA. Rotations are orthonormalised before they are returned or composed.
+
+``Predictor`` also implements the evaluator's predictor protocol (``fourdrvo.evaluate``): ``name``,
+``reset()`` and ``predict(seq, k, init) -> PairPrediction`` for frames k, k+1 of a
+``SequenceData`` (``init``, the evaluator's initial guess, is not used: the network needs none);
+each frame is preprocessed once per sequence (frame k+1 of one call is frame k of the next).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -28,6 +34,22 @@ from .checkpoint import load_checkpoint
 from .net import FourDRVONet
 
 
+@dataclass
+class _PairPrediction:
+    """Same fields as ``fourdrvo.evaluate.PairPrediction`` (used where that module is absent)."""
+    T: np.ndarray
+    confidence: Optional[np.ndarray] = None
+    points: Optional[np.ndarray] = None
+
+
+def _pair_prediction_type():
+    try:
+        from fourdrvo.evaluate import PairPrediction
+        return PairPrediction
+    except ImportError:
+        return _PairPrediction
+
+
 class Predictor:
     """Wraps a trained ``FourDRVONet`` for frame-pair and sequence inference."""
 
@@ -38,6 +60,7 @@ class Predictor:
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
         self.seed = seed
+        self._cache: Dict[Tuple[str, int], Dict[str, torch.Tensor]] = {}
 
     # ---- preprocessing -------------------------------------------------------------------------
     def _points(self, pts: Any) -> torch.Tensor:
@@ -85,17 +108,45 @@ class Predictor:
         return batch
 
     # ---- inference --------------------------------------------------------------------------------
-    def _predict_prepared(self, a, b) -> Tuple[np.ndarray, np.ndarray]:
+    def _predict_prepared(self, a, b) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         with torch.inference_mode():
             out = self.model(self._batch(a, b))
         T = out["T"][0].double().cpu().numpy()
         T[:3, :3] = orthonormalize(T[:3, :3])
-        return T, out["confidence"][0].float().cpu().numpy()
+        return T, out["confidence"][0].float().cpu().numpy(), out["confidence_xyz"][0].float().cpu().numpy()
 
     def predict_pair(self, frame_k: Mapping[str, Any], frame_k1: Mapping[str, Any]) -> Tuple[np.ndarray, np.ndarray]:
         """``T_{k<-k+1}`` (4x4 float64, maps frame-(k+1) radar points into frame k) and the point
         confidence ``[n]`` of the finest level's frame-k points."""
-        return self._predict_prepared(self.prepare_frame(frame_k), self.prepare_frame(frame_k1))
+        T, conf, _ = self._predict_prepared(self.prepare_frame(frame_k), self.prepare_frame(frame_k1))
+        return T, conf
+
+    # ---- the evaluator's predictor protocol ---------------------------------------------------
+    def reset(self) -> None:
+        """Forget the preprocessed frames of the previous sequence."""
+        self._cache.clear()
+
+    def _seq_frame(self, seq: Any, k: int) -> Dict[str, torch.Tensor]:
+        key = (str(seq.name), k)
+        if key not in self._cache:
+            frame: Dict[str, Any] = {"points": seq.frames[k]}
+            if self.cfg.uses_images:
+                if seq.images is None or seq.K is None or seq.T_cam_radar is None:
+                    raise ValueError(f"sequence {seq.name!r}: this checkpoint fuses camera images; the sequence "
+                                     "needs images, K and T_cam_radar (or use a radar-only checkpoint)")
+                frame.update(image=seq.images[k], K=seq.K, T_cam_radar=seq.T_cam_radar)
+            # keep only the frames a forward pass can still ask for (k and k+1)
+            for old in [c for c in self._cache if c[0] != key[0] or c[1] < k - 1]:
+                del self._cache[old]
+            self._cache[key] = self.prepare_frame(frame)
+        return self._cache[key]
+
+    def predict(self, seq: Any, k: int, init: Optional[np.ndarray] = None):
+        """``PairPrediction(T = T_{k<-k+1}, confidence [n], points [n, 3])`` for frames k, k+1 of
+        ``seq`` (a ``fourdrvo.evaluate.SequenceData``); ``points`` are the frame-k radar points of
+        the finest level the confidences belong to. ``init`` is ignored."""
+        T, conf, pts = self._predict_prepared(self._seq_frame(seq, k), self._seq_frame(seq, k + 1))
+        return _pair_prediction_type()(T=T, confidence=conf, points=pts)
 
     def run_sequence(self, frames: Sequence[Mapping[str, Any]]) -> np.ndarray:
         """Absolute trajectory ``[F, 4, 4]`` in the frame of the first radar scan: ``P_0 = I``,
@@ -105,7 +156,7 @@ class Predictor:
         for frame in frames:
             cur = self.prepare_frame(frame)
             if prev is not None:
-                T, _ = self._predict_prepared(prev, cur)
+                T, _, _ = self._predict_prepared(prev, cur)
                 P = poses[-1] @ T
                 P[:3, :3] = orthonormalize(P[:3, :3])
                 poses.append(P)
