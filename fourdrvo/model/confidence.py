@@ -20,10 +20,16 @@ from torch import nn
 from .layers import LBR
 
 
-def velocity_features(v_r: torch.Tensor, v_r_cloud: torch.Tensor) -> torch.Tensor:
-    """``v_r [B, n]`` of the level's points, ``v_r_cloud [B, N]`` of the full cloud -> ``[B, n, 2]``."""
+def cloud_speed_median(v_r_cloud: torch.Tensor) -> torch.Tensor:
+    """``median(|v_r|)`` over the full cloud ``[B, N]`` -> ``[B, 1]`` (lower median for even N)."""
+    return torch.median(v_r_cloud.abs(), dim=1, keepdim=True).values
+
+
+def velocity_features(v_r: torch.Tensor, v_r_cloud: torch.Tensor = None, median: torch.Tensor = None) -> torch.Tensor:
+    """``v_r [B, n]`` of the level's points -> ``[B, n, 2] = [|v_r|, ||v_r| - median|]``; the median
+    is ``cloud_speed_median(v_r_cloud)`` unless given precomputed as ``median [B, 1]``."""
     a = v_r.abs()
-    med = torch.median(v_r_cloud.abs(), dim=1, keepdim=True).values
+    med = cloud_speed_median(v_r_cloud) if median is None else median
     return torch.stack([a, (a - med).abs()], -1)
 
 
@@ -41,4 +47,4 @@ class PointConfidence(nn.Module):
         return torch.sigmoid(self.out(self.hidden(torch.cat(parts, -1))))
 
 
-__all__ = ["PointConfidence", "velocity_features"]
+__all__ = ["PointConfidence", "velocity_features", "cloud_speed_median"]

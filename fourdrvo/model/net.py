@@ -27,7 +27,7 @@ from torch import nn
 from ..geometry import euler_to_matrix, make_pose, matrix_to_euler_traceable
 from .backend import OpBackend, get_backend
 from .config import NUM_LEVELS, ModelConfig
-from .confidence import PointConfidence, velocity_features
+from .confidence import PointConfidence, cloud_speed_median, velocity_features
 from .cost_volume import CostVolume, EmbeddingSetConv
 from .fusion import make_fusion
 from .image_pyramid import ImagePyramid, feature_map_sizes
@@ -90,15 +90,19 @@ class FourDRVONet(nn.Module):
             T_cr = torch.cat([batch["T_cam_radar"], batch["T_cam_radar"]], 0)
             hw = (img.shape[-2], img.shape[-1])
             with region("fusion"):
-                feats = [self.fusion[i](ops, xs[i][..., :3], fs[i], fmaps[i], K, T_cr, hw) for i in range(NUM_LEVELS)]
+                # Level 4 is only consumed through frame 1 (the confidence of eq. 4): fuse frame 1 only.
+                feats = [self.fusion[i](ops, xs[i][..., :3], fs[i], fmaps[i], K, T_cr, hw) if i < POSE_LEVEL - 1
+                         else self.fusion[i](ops, xs[i][:B, :, :3], fs[i][:B], fmaps[i][:B], K[:B], T_cr[:B], hw)
+                         for i in range(NUM_LEVELS)]
         else:
             feats = fs
         # Split the Siamese batch back into frame 1 (k) and frame 2 (k+1).
         xyz1 = [x[:B, :, :3] for x in xs]
         xyz2 = [x[B:, :, :3] for x in xs]
         f1 = [f[:B] for f in feats]
-        f2 = [f[B:] for f in feats]
-        vel1 = [velocity_features(x[:B, :, 3], pc1[..., 3]) for x in xs]
+        f2 = [f[B:] for f in feats[:POSE_LEVEL - 1]]  # frame-2 features of levels 1..3 (cost volumes)
+        med = cloud_speed_median(pc1[..., 3])  # once per cloud, shared by all levels
+        vel1 = [velocity_features(x[:B, :, 3], median=med) for x in xs]
 
         i3, i4 = INITIAL_LEVEL - 1, POSE_LEVEL - 1
         with region("cost_volume"):
