@@ -132,7 +132,7 @@ def test_encoder_shapes_every_level():
         assert xs[lvl].shape == (2, n, 5) and xs[lvl].dtype == torch.float32
         assert fs[lvl].shape == (2, n, cfg.point_channels[lvl]) and fs[lvl].dtype == torch.float32
         assert fmaps[lvl].shape == (2, cfg.image_channels[lvl]) + sizes[lvl]
-        fused = model.fusion[lvl](model.ops, xs[lvl][..., :3], fs[lvl], fmaps[lvl], b["K"], b["T_cam_radar"], SMALL_HW)
+        fused = model.fusion[str(lvl + 1)](model.ops, xs[lvl][..., :3], fs[lvl], fmaps[lvl], b["K"], b["T_cam_radar"], SMALL_HW)
         assert fused.shape == (2, n, cfg.fused_channels[lvl])
     # sampled points are real input points with their own v_r and RCS
     p = b["pc1"][0]
@@ -182,6 +182,20 @@ def test_forward_backward_fused_b2():
     # the camera branch carries gradient (fusion is not a dead end)
     assert model.image_encoder.stem[0].weight.grad.abs().sum() > 0
     assert model.criterion.s_e.grad is not None and model.criterion.s_t.grad is not None
+
+
+@pytest.mark.parametrize("name", [n for n in ABLATIONS if n != "full"])
+def test_every_parameter_is_trained_in_every_ablation(name):
+    """No dead parameters: each module built for an ablation receives a (finite, non-zero) gradient."""
+    cfg = small_config(dropout=0.0, **ABLATIONS[name])
+    model = FourDRVONet(cfg, "reference").train()
+    b = synthetic_batch(2, 64, seed=9, images=cfg.uses_images)
+    model.loss(model(b), b)["loss"].backward()
+    dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert not dead, f"{name}: parameters without gradient: {dead[:6]}"
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters())
+    if cfg.uses_images:
+        assert sorted(model.fusion.keys()) == [str(lvl) for lvl in FourDRVONet.fused_levels(cfg)]
 
 
 def test_loss_definition():

@@ -10,7 +10,7 @@ coarser confidence is appended: ``C^l = sigmoid(MLP(F_PC1^l (+) V^l (+) C^{l,knn
 F_PC1 is taken as the *fused* frame-1 feature of that level (Radar-PointNet++ feature after
 A-RCFM; the plain radar feature in the radar-only variant). The paper names it F_PC1 without
 saying whether before or after fusion; using the fused one lets image evidence (e.g. a vehicle)
-lower the confidence of dynamic points, and it is the only consumer of the level-4 fusion.
+lower the confidence of dynamic points.
 """
 from __future__ import annotations
 

@@ -96,20 +96,26 @@ class EmbeddingSetConv(nn.Module):
     """Set-conv from the level-3 cost volume to the level-4 embedding E^4.
 
     Groups the K nearest level-3 points of every level-4 point (the level-4 points are the FPS
-    subset of level 3 from the encoder), MLP on ``[xyz_k - xyz_i, E_k]``, max over K.
+    subset of level 3 from the encoder), MLP on ``[xyz_k - xyz_i, E_k, F_i]``, max over K, where
+    ``F_i`` is the level-4 frame-1 fused feature of the centre point (as PointNet++ SA layers with
+    centre features; PWCLO-Net feeds its level-3 frame-1 features to the embedding-mask predictor).
+    It also gives the level-4 features a consumer when the confidence (eq. 4) is ablated.
     """
 
-    def __init__(self, c_in: int, channels: Sequence[int], k: int) -> None:
+    def __init__(self, c_in: int, c_center: int, channels: Sequence[int], k: int) -> None:
         super().__init__()
         self.k = k
-        self.mlp = mlp(c_in + 3, channels)
+        self.mlp = mlp(c_in + 3 + c_center, channels)
 
-    def forward(self, ops: OpBackend, xyz_out: torch.Tensor, xyz_in: torch.Tensor, e_in: torch.Tensor) -> torch.Tensor:
+    def forward(self, ops: OpBackend, xyz_out: torch.Tensor, f_out: torch.Tensor, xyz_in: torch.Tensor,
+                e_in: torch.Tensor) -> torch.Tensor:
+        """``xyz_out [B,n4,3]``, ``f_out [B,n4,C_F]``, ``xyz_in [B,n3,3]``, ``e_in [B,n3,C]`` -> ``[B,n4,C']``."""
         k = min(self.k, xyz_in.shape[1])
         _, idx = ops.knn(xyz_out.contiguous(), xyz_in.contiguous(), k)
         grouped = ops.gather(torch.cat([xyz_in, e_in.float()], -1).contiguous(), idx)  # [B, n4, K, 3 + C]
         rel = grouped[..., :3] - xyz_out[:, :, None, :]
-        return self.mlp(torch.cat([rel, grouped[..., 3:]], -1)).amax(2)
+        centre = f_out[:, :, None, :].expand(-1, -1, k, -1).to(grouped.dtype)
+        return self.mlp(torch.cat([rel, grouped[..., 3:], centre], -1)).amax(2)
 
 
 __all__ = ["CostVolume", "EmbeddingSetConv"]

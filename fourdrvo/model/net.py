@@ -52,21 +52,31 @@ class FourDRVONet(nn.Module):
         if cfg.uses_images:
             self.image_encoder = ImagePyramid(cfg)
             sizes = feature_map_sizes(cfg.image_size)
-            self.fusion = nn.ModuleList(
-                make_fusion(cfg.fusion, cfg.point_channels[i], cfg.image_channels[i], cfg.fusion_channels,
-                            cfg.heads, cfg.points_per_head, 2 ** (i + 2), sizes[i], cfg.min_depth)
-                for i in range(NUM_LEVELS))
+            # One fusion module per level whose fused feature is consumed (keys "1".."4"): levels 3
+            # and 4 always, 2 and 1 only when refined there (no dead parameters in the ablations).
+            self.fusion = nn.ModuleDict({
+                str(lvl): make_fusion(cfg.fusion, cfg.point_channels[lvl - 1], cfg.image_channels[lvl - 1],
+                                      cfg.fusion_channels, cfg.heads, cfg.points_per_head, 2 ** (lvl + 1),
+                                      sizes[lvl - 1], cfg.min_depth)
+                for lvl in self.fused_levels(cfg)})
         else:
             self.image_encoder = None
             self.fusion = None
         c3 = cfg.fused_channels[INITIAL_LEVEL - 1]
         self.cost_volume = CostVolume(c3, c3, cfg.cv_mlp1, cfg.cv_mlp2, cfg.cv_nsample_q_initial, cfg.cv_nsample)
-        self.embedding = EmbeddingSetConv(cfg.embedding_channels, cfg.embed_mlp, cfg.k_group)
+        self.embedding = EmbeddingSetConv(cfg.embedding_channels, cfg.fused_channels[POSE_LEVEL - 1], cfg.embed_mlp,
+                                          cfg.k_group)
         self.confidence = (PointConfidence(cfg.fused_channels[POSE_LEVEL - 1], cfg.confidence_hidden, False)
                            if cfg.use_confidence else None)
         self.pose_head = PoseHead(cfg.embedding_channels, cfg.pose_hidden, cfg.dropout)
         self.refinement = nn.ModuleList(PoseWarpRefinement(cfg, lvl) for lvl in cfg.estimate_levels[1:])
         self.criterion = OdometryLoss(cfg.estimate_levels, cfg.level_weights, cfg.init_s_e, cfg.init_s_t)
+
+    @staticmethod
+    def fused_levels(cfg: ModelConfig):
+        """Levels whose fused features are used: 3 (initial cost volume), 4 (confidence) and the
+        refinement levels."""
+        return tuple(sorted({INITIAL_LEVEL, POSE_LEVEL, *cfg.estimate_levels[1:]}))
 
     def set_backend(self, backend: Union[str, OpBackend]) -> "FourDRVONet":
         self.ops = backend if isinstance(backend, OpBackend) else get_backend(backend)
@@ -90,10 +100,15 @@ class FourDRVONet(nn.Module):
             T_cr = torch.cat([batch["T_cam_radar"], batch["T_cam_radar"]], 0)
             hw = (img.shape[-2], img.shape[-1])
             with region("fusion"):
-                # Level 4 is only consumed through frame 1 (the confidence of eq. 4): fuse frame 1 only.
-                feats = [self.fusion[i](ops, xs[i][..., :3], fs[i], fmaps[i], K, T_cr, hw) if i < POSE_LEVEL - 1
-                         else self.fusion[i](ops, xs[i][:B, :, :3], fs[i][:B], fmaps[i][:B], K[:B], T_cr[:B], hw)
-                         for i in range(NUM_LEVELS)]
+                # Level 4 is only consumed through frame 1 (eq. 4 confidence, level-4 embedding): fuse frame 1 only.
+                # Levels without a consumer keep their radar features (never read).
+                feats = list(fs)
+                for key, fuse in self.fusion.items():
+                    i = int(key) - 1
+                    if i < POSE_LEVEL - 1:
+                        feats[i] = fuse(ops, xs[i][..., :3], fs[i], fmaps[i], K, T_cr, hw)
+                    else:
+                        feats[i] = fuse(ops, xs[i][:B, :, :3], fs[i][:B], fmaps[i][:B], K[:B], T_cr[:B], hw)
         else:
             feats = fs
         # Split the Siamese batch back into frame 1 (k) and frame 2 (k+1).
@@ -107,7 +122,7 @@ class FourDRVONet(nn.Module):
         i3, i4 = INITIAL_LEVEL - 1, POSE_LEVEL - 1
         with region("cost_volume"):
             e3 = self.cost_volume(ops, xyz1[i3], f1[i3], xyz2[i3], f2[i3])
-            e = self.embedding(ops, xyz1[i4], xyz1[i3], e3)
+            e = self.embedding(ops, xyz1[i4], f1[i4], xyz1[i3], e3)
         with region("confidence"):
             c = (self.confidence(f1[i4], vel1[i4]) if self.confidence is not None
                  else torch.ones_like(e[..., :1]))
