@@ -284,7 +284,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--num-points", type=int, default=256)
     ap.add_argument("--image-size", type=int, nargs=2, default=[400, 640], metavar=("H", "W"))
-    ap.add_argument("--compile-mode", default="max-autotune-no-cudagraphs")
+    ap.add_argument("--compile-mode", default="default",
+                    help="torch.compile mode (e.g. max-autotune-no-cudagraphs: slower to compile)")
     ap.add_argument("--skip-compile", action="store_true")
     ap.add_argument("--graph-b64", action="store_true", help="also time CUDA-graph replay at B=64")
     ap.add_argument("--cpu-train", action="store_true", help="also time a B=8 training step on the CPU")
