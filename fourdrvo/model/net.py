@@ -2,7 +2,9 @@
 pose -> pose-warp refinement, on an op backend ("custom" = fourdrvo_ops, "reference" = pure PyTorch).
 
 Input batch (the data layer's frame-pair dict):
-    ``pc1``, ``pc2``: float32 ``[B, N, 5]`` = (x, y, z, v_r, RCS) in the radar frame of frames k, k+1;
+    ``pc1``, ``pc2``: float32 ``[B, N, 5]`` = (x, y, z, v_r, RCS) in the radar frame of frames k, k+1
+        (N = ``cfg.num_points``; every slot is a real point: the data layer fills short clouds by
+        duplication, so there are no ``lengths``; v_r is VoD's relative radial velocity, column 4);
     ``img1``, ``img2``: float32 ``[B, 3, H, W]`` in [0, 1] with (H, W) = ``cfg.image_size``;
     ``K``: ``[B, 3, 3]`` intrinsics of that image size; ``T_cam_radar``: ``[B, 4, 4]``.
     (``euler_gt``, ``t_gt``, ``T_gt`` are only read by the loss.) Images, K and T_cam_radar are not
