@@ -50,6 +50,7 @@ class TrainConfig:
     val_split: str = "val"
     epochs: int = 40
     batch_size: int = 8                 # global batch
+    optimizer: str = "adam"             # adam (the paper) | sgd (momentum 0.9)
     lr: float = 1e-3
     lr_step: int = 10                   # epochs between decays
     lr_gamma: float = 0.1
@@ -101,9 +102,17 @@ def load_config_file(path: str) -> Dict[str, Any]:
 
 
 def _parse_value(text: str) -> Any:
+    """``2`` -> int, ``5e-4`` -> float, ``true`` -> bool, ``[1, 2]`` -> list, else the string."""
     import yaml
 
-    return yaml.safe_load(text)  # numbers, bools, lists ([a, b]) and strings, as a user types them
+    try:
+        return json.loads(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)  # YAML 1.1 reads "5e-4" as a string
+    except ValueError:
+        return yaml.safe_load(text)
 
 
 def apply_overrides(d: Dict[str, Any], overrides: Sequence[str]) -> Dict[str, Any]:
@@ -393,6 +402,14 @@ def _truncate_log(run_dir: str, epoch: int) -> None:
         log.write(r)
 
 
+def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    raise ValueError(f"optimizer: expected 'adam' or 'sgd', got {cfg.optimizer!r}")
+
+
 def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     """Run training; returns the history (a list of per-epoch rows) and the run directory."""
     from tqdm import tqdm
@@ -425,7 +442,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
         best = dict(state.get("best") or {})
     if cfg.sync_bn and device.type == "cuda" and info.world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = make_optimizer(cfg, model)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
@@ -466,7 +483,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
-            vals = {"loss": float(terms["loss"]), "L_e": float(terms["L_e_final"]), "L_t": float(terms["L_t_final"])}
+            vals = {k: float(terms[n].detach()) for k, n in (("loss", "loss"), ("L_e", "L_e_final"), ("L_t", "L_t_final"))}
             for k in sums:
                 sums[k] += vals[k]
             samples += cfg.batch_size

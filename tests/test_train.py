@@ -13,7 +13,7 @@ from fourdrvo.train import TrainConfig, apply_overrides, find_checkpoint, train
 # A small radar-only model keeps these CPU tests fast; the loop is the same for every config.
 SMALL = {"fusion": "none", "num_points": 64, "point_channels": [16, 16, 24, 32], "branch_channels": 8,
          "k_group": 8, "cv_mlp1": [32, 16, 16], "cv_mlp2": [32, 16], "cv_nsample_q_initial": 8,
-         "embed_mlp": [32, 16, 16], "pose_hidden": 32, "confidence_hidden": 16, "dropout": 0.0}
+         "embed_mlp": [32, 16, 16], "refine_mlp": [32, 16], "pose_hidden": 32, "confidence_hidden": 16, "dropout": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +117,10 @@ def test_ddp_two_gloo_processes_match_single_process(data_dir, tmp_path):
     """2 ranks x 2 samples vs one process on the same 4-sample global batches. BatchNorm statistics
     are per rank in DDP, so the single-process reference runs each rank's half as its own forward
     (gradient accumulation, each half's loss / 2), which is exactly what DDP averages."""
-    cfgd = _cfg(data_dir, tmp_path / "ddp", epochs=1, max_steps_per_epoch=2, val_split="").to_dict()
+    # SGD: Adam divides by sqrt(v), which turns float-rounding noise in gradients that are ~0 (e.g. a
+    # bias in front of BatchNorm) into full-size +-lr steps, so only SGD can be compared elementwise.
+    cfgd = _cfg(data_dir, tmp_path / "ddp", epochs=1, max_steps_per_epoch=2, val_split="", optimizer="sgd",
+                lr=0.01).to_dict()
     outdir = str(tmp_path)
     script = tmp_path / "ddp.py"
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -131,9 +134,11 @@ def test_ddp_two_gloo_processes_match_single_process(data_dir, tmp_path):
     params = [k for k in s0 if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
     assert all(torch.equal(s0[k], s1[k]) for k in params)
 
-    ref = _single_process_equivalent(data_dir, tmp_path / "single", cfgd)
+    ref, init = _single_process_equivalent(data_dir, tmp_path / "single", cfgd)
     for k in params:
         torch.testing.assert_close(s0[k], ref[k], rtol=1e-5, atol=1e-6, msg=k)
+    moved = max(float((s0[k] - init[k]).abs().max()) for k in params)
+    assert moved > 1e-4  # the comparison is not vacuous: training moved the weights
 
 
 def _single_process_equivalent(data_dir, out, cfgd):
@@ -151,7 +156,10 @@ def _single_process_equivalent(data_dir, out, cfgd):
     mcfg = _model_config(cfg)
     ds, _ = build_datasets(cfg, mcfg)
     model = build_model(mcfg, cfg.backend)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    init = {k: v.clone() for k, v in model.state_dict().items()}
+    from fourdrvo.train import make_optimizer
+
+    opt = make_optimizer(cfg, model)
     epoch = 1
     shards = []
     for rank in range(2):
@@ -173,5 +181,5 @@ def _single_process_equivalent(data_dir, out, cfgd):
             (model.loss(out, batch)["loss"] / 2).backward()
             streams[rank] = torch.get_rng_state()
         opt.step()
-    return model.state_dict()
+    return model.state_dict(), init
 
