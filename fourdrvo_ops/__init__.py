@@ -12,7 +12,8 @@ from ._loader import BuildMismatchError, build_info, load_extension
 load_extension()
 
 from . import reference  # noqa: E402
+from .deform import deform_sample  # noqa: E402
 from .neighbors import knn  # noqa: E402
 from .sampling import furthest_point_sample  # noqa: E402
 
-__all__ = ["build_info", "BuildMismatchError", "furthest_point_sample", "knn", "reference"]
+__all__ = ["build_info", "BuildMismatchError", "deform_sample", "furthest_point_sample", "knn", "reference"]
