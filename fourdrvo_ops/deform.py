@@ -65,7 +65,8 @@ def _deform_sample_fake(value, spatial_shapes, level_start_index, loc, weight):
 @torch.library.register_fake("fourdrvo::_deform_sample_backward")
 def _deform_sample_backward_fake(grad_out, value, spatial_shapes, level_start_index, loc, weight, deterministic):
     V.deform_args(value, spatial_shapes, level_start_index, loc, weight)
-    return torch.empty_like(value), torch.empty_like(loc), torch.empty_like(weight)
+    # the kernels return contiguous gradients whatever the inputs' layout
+    return value.new_empty(value.shape), loc.new_empty(loc.shape), weight.new_empty(weight.shape)
 
 
 def _setup_context(ctx, inputs, output):

@@ -1,0 +1,465 @@
+// deform_sample (multi-scale deformable attention sampling) and its backward on CUDA.
+//
+// Thread mapping (forward and backward): a group of G lanes (a power of two <= 32, aligned inside
+// the warp) per output row (b, q, h); lane j owns the channel vectors [(k*G + j)*VEC, +VEC) for
+// k < NCH, VEC = 16 bytes of value's dtype when D allows it (float4 / 8 halves / 2 doubles), else 1.
+// All lanes of a group walk the same L*P samples: the location, weight and the 4 corner indices and
+// weights are computed by every lane (a broadcast load of 12 bytes and ~20 FLOPs, cheaper than
+// shuffling 8 values from one lane), then each lane gathers its channels of the valid corners with
+// vector loads and accumulates in float32 (float64 for float64). Rows whose D exceeds
+// G*VEC*NCH take several channel passes (the corner math is repeated per pass; only large D).
+// spatial_shapes and level_start_index are read on the device (a few cached loads per level): no
+// host synchronisation anywhere, so the op is CUDA-graph capturable. Inconsistent level values are
+// not detected here (that needs a device-to-host copy); common/bilinear.h bounds-checks every
+// level and corner against S, so they cannot make the kernels read or write out of bounds.
+//
+// Backward: the group keeps its grad_out channels in registers; per sample each lane forms the 4
+// partial dot products <grad_out, corner value> over its channels, folds them into the three
+// per-sample scalars (grad_weight, d/dx, d/dy) and the group reduces those with 3*log2(G)
+// xor-shuffles (no shared memory, no barriers); lane 0 writes grad_loc / grad_weight, so those two
+// never use atomics and are deterministic. grad_value is a scatter:
+// * default: vector atomics (red.global.add.v4.f32 on sm_90, scalar elsewhere) into a float32
+//   (float64) buffer; flagged with alertNotDeterministic;
+// * deterministic: the kernel writes, per sample corner, the scalar coefficient weight*bilinear and
+//   the destination pixel-row key (b, s, h); a stable sort of the keys groups the contributions
+//   per destination in ascending source order and a gather kernel sums coef * grad_out rows. This
+//   keeps D-wide data out of the sort: its memory is 4 scalars per sample corner instead of D
+//   (cuda/deterministic_scatter's per-contribution rows would take B*Q*H*L*P*4*D floats, 5 GB at
+//   Deformable-DETR size).
+#include <ATen/Context.h>
+#include <ATen/Dispatch.h>
+#include <ATen/ops/arange.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/searchsorted.h>
+#include <ATen/ops/sort.h>
+#include <ATen/ops/zeros.h>
+#include <ATen/ops/zeros_like.h>
+#include <torch/library.h>
+
+#include <cstdint>
+#include <limits>
+#include <tuple>
+
+#include "common/bilinear.h"
+#include "common/deform_checks.h"
+#include "cuda/utils.cuh"
+
+namespace fourdrvo {
+namespace cuda {
+namespace {
+
+constexpr int kThreads = 256;
+
+template <typename T>
+using acc_type_t = std::conditional_t<std::is_same<T, double>::value, double, float>;
+
+template <typename T, int N>
+struct alignas(sizeof(T) * N) Pack {
+  T v[N];
+};
+
+template <int VEC, typename scalar_t, typename acc_t>
+__device__ __forceinline__ void load_vec(const scalar_t* __restrict__ p, acc_t (&out)[VEC]) {
+  const Pack<scalar_t, VEC> pk = *reinterpret_cast<const Pack<scalar_t, VEC>*>(p);
+#pragma unroll
+  for (int e = 0; e < VEC; ++e) out[e] = static_cast<acc_t>(pk.v[e]);
+}
+
+template <int VEC, typename scalar_t, typename acc_t>
+__device__ __forceinline__ void store_vec(scalar_t* p, const acc_t (&in)[VEC]) {
+  Pack<scalar_t, VEC> pk;
+#pragma unroll
+  for (int e = 0; e < VEC; ++e) pk.v[e] = static_cast<scalar_t>(in[e]);
+  *reinterpret_cast<Pack<scalar_t, VEC>*>(p) = pk;
+}
+
+// PTX ISA 8.1 (CUDA 12.1) added the vector f32 reductions for sm_90; one instruction per 4 channels
+// instead of 4. p is 16-byte aligned wherever VEC % 4 == 0 (D % VEC == 0, channel offsets % VEC == 0).
+#if defined(__CUDACC_VER_MAJOR__) && (__CUDACC_VER_MAJOR__ > 12 || (__CUDACC_VER_MAJOR__ == 12 && __CUDACC_VER_MINOR__ >= 1))
+#define FDR_HAVE_VEC_ATOMIC 1
+#endif
+
+template <int VEC>
+__device__ __forceinline__ void atomic_add_vec(float* p, const float (&v)[VEC]) {
+#if defined(FDR_HAVE_VEC_ATOMIC) && defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  constexpr bool kVec4 = VEC % 4 == 0;
+#else
+  constexpr bool kVec4 = false;
+#endif
+  if constexpr (kVec4) {
+#if defined(FDR_HAVE_VEC_ATOMIC) && defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+#pragma unroll
+    for (int e = 0; e < VEC; e += 4)
+      atomicAdd(reinterpret_cast<float4*>(p + e), make_float4(v[e], v[e + 1], v[e + 2], v[e + 3]));
+#endif
+  } else {
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) atomicAdd(p + e, v[e]);
+  }
+}
+
+template <int VEC>
+__device__ __forceinline__ void atomic_add_vec(double* p, const double (&v)[VEC]) {
+#pragma unroll
+  for (int e = 0; e < VEC; ++e) atomicAdd(p + e, v[e]);
+}
+
+// Shuffle mask of the G-lane group that holds this lane (groups are aligned: G divides 32).
+__device__ __forceinline__ unsigned group_mask(int G) {
+  if (G >= 32) return 0xffffffffu;
+  const unsigned lane = threadIdx.x & 31u;
+  return ((1u << G) - 1u) << (lane & ~unsigned(G - 1));
+}
+
+template <typename acc_t>
+__device__ __forceinline__ acc_t group_sum(acc_t v, unsigned mask, int G) {
+  for (int o = G >> 1; o > 0; o >>= 1) v += __shfl_xor_sync(mask, v, o);
+  return v;
+}
+
+struct Dims {
+  int64_t rows;  // B*Q*H
+  int64_t QH;    // Q*H
+  int S, H, D, L, P;
+  int G, log2G;
+};
+
+template <typename scalar_t, typename acc_t, int VEC, int NCH>
+__global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __restrict__ value,
+                                                              const int64_t* __restrict__ shapes,
+                                                              const int64_t* __restrict__ starts,
+                                                              const scalar_t* __restrict__ loc,
+                                                              const scalar_t* __restrict__ weight,
+                                                              scalar_t* __restrict__ out, Dims d) {
+  const int64_t t = int64_t(blockIdx.x) * kThreads + threadIdx.x;
+  const int64_t row = t >> d.log2G;
+  if (row >= d.rows) return;  // the whole group leaves together
+  const int lane = int(t & (d.G - 1));
+  const int64_t b = row / d.QH, h = row % d.H;
+  const int64_t pix_stride = int64_t(d.H) * d.D;
+  const scalar_t* vb = value + (b * d.S * d.H + h) * d.D;
+  const int span = d.G * VEC * NCH;
+  for (int c0 = 0; c0 < d.D; c0 += span) {
+    acc_t acc[NCH][VEC];
+#pragma unroll
+    for (int j = 0; j < NCH; ++j)
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) acc[j][e] = acc_t(0);
+    for (int l = 0; l < d.L; ++l) {
+      const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
+      if (!deform_level_ok(Hl, Wl, st, int64_t(d.S))) continue;
+      const int64_t i0 = (row * d.L + l) * d.P;
+      for (int p = 0; p < d.P; ++p) {
+        const int64_t i = i0 + p;
+        BilinearCorners<acc_t> c;
+        if (!bilinear_corners(static_cast<acc_t>(loc[2 * i]), static_cast<acc_t>(loc[2 * i + 1]), Hl, Wl, st,
+                              int64_t(d.S), c))
+          continue;
+        const acc_t a = static_cast<acc_t>(weight[i]);
+#pragma unroll
+        for (int k = 0; k < 4; ++k) {
+          if (!(c.mask >> k & 1)) continue;
+          const acc_t cw = a * c.w[k];
+          const scalar_t* vr = vb + int64_t(c.idx[k]) * pix_stride;
+#pragma unroll
+          for (int j = 0; j < NCH; ++j) {
+            const int ch = c0 + (j * d.G + lane) * VEC;
+            if (ch < d.D) {
+              acc_t v[VEC];
+              load_vec<VEC>(vr + ch, v);
+#pragma unroll
+              for (int e = 0; e < VEC; ++e) acc[j][e] += cw * v[e];
+            }
+          }
+        }
+      }
+    }
+#pragma unroll
+    for (int j = 0; j < NCH; ++j) {
+      const int ch = c0 + (j * d.G + lane) * VEC;
+      if (ch < d.D) store_vec<VEC>(out + row * d.D + ch, acc[j]);
+    }
+  }
+}
+
+// grad_value goes to `gv` with atomics, or (gv == nullptr) to coef/keys for the deterministic gather.
+template <typename scalar_t, typename acc_t, int VEC, int NCH>
+__global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
+    const scalar_t* __restrict__ grad, const scalar_t* __restrict__ value, const int64_t* __restrict__ shapes,
+    const int64_t* __restrict__ starts, const scalar_t* __restrict__ loc, const scalar_t* __restrict__ weight,
+    acc_t* __restrict__ gv, acc_t* __restrict__ coef, void* __restrict__ keys, bool key32,
+    scalar_t* __restrict__ grad_loc, scalar_t* __restrict__ grad_weight, Dims d) {
+  const int64_t t = int64_t(blockIdx.x) * kThreads + threadIdx.x;
+  const int64_t row = t >> d.log2G;
+  if (row >= d.rows) return;  // the whole group leaves together, the shuffles below stay in-group
+  const int lane = int(t & (d.G - 1));
+  const unsigned mask = group_mask(d.G);
+  const int64_t b = row / d.QH, h = row % d.H;
+  const int64_t pix_stride = int64_t(d.H) * d.D;
+  const int64_t vrow0 = (b * d.S * d.H + h) * d.D;  // value / grad_value offset of pixel 0
+  const int64_t key_none = int64_t(d.rows / d.QH) * d.S * d.H;  // B*S*H: sorts after every real key
+  const int span = d.G * VEC * NCH;
+  const scalar_t* g_row = grad + row * d.D;
+  acc_t greg[NCH][VEC];  // this lane's grad_out channels of the first pass
+#pragma unroll
+  for (int j = 0; j < NCH; ++j) {
+    const int ch = (j * d.G + lane) * VEC;
+    if (ch < d.D) {
+      load_vec<VEC>(g_row + ch, greg[j]);
+    } else {
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) greg[j][e] = acc_t(0);
+    }
+  }
+  for (int l = 0; l < d.L; ++l) {
+    const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
+    const bool level_ok = deform_level_ok(Hl, Wl, st, int64_t(d.S));
+    const int64_t i0 = (row * d.L + l) * d.P;
+    for (int p = 0; p < d.P; ++p) {
+      const int64_t i = i0 + p;
+      BilinearCorners<acc_t> c;
+      const bool ok = level_ok && bilinear_corners(static_cast<acc_t>(loc[2 * i]), static_cast<acc_t>(loc[2 * i + 1]),
+                                                   Hl, Wl, st, int64_t(d.S), c);
+      if (!ok) {
+        if (lane == 0) {
+          grad_weight[i] = static_cast<scalar_t>(0.f);
+          grad_loc[2 * i] = static_cast<scalar_t>(0.f);
+          grad_loc[2 * i + 1] = static_cast<scalar_t>(0.f);
+          if (coef) {
+#pragma unroll
+            for (int k = 0; k < 4; ++k) {
+              coef[4 * i + k] = acc_t(0);
+              if (key32) static_cast<int32_t*>(keys)[4 * i + k] = int32_t(key_none);
+              else static_cast<int64_t*>(keys)[4 * i + k] = key_none;
+            }
+          }
+        }
+        continue;
+      }
+      const acc_t a = static_cast<acc_t>(weight[i]);
+      acc_t dot[4] = {acc_t(0), acc_t(0), acc_t(0), acc_t(0)};
+      for (int c0 = 0; c0 < d.D; c0 += span) {
+#pragma unroll
+        for (int j = 0; j < NCH; ++j) {
+          const int ch = c0 + (j * d.G + lane) * VEC;
+          if (ch >= d.D) continue;
+          acc_t g[VEC];
+          if (c0 == 0) {
+#pragma unroll
+            for (int e = 0; e < VEC; ++e) g[e] = greg[j][e];
+          } else {
+            load_vec<VEC>(g_row + ch, g);
+          }
+#pragma unroll
+          for (int k = 0; k < 4; ++k) {
+            if (!(c.mask >> k & 1)) continue;
+            const int64_t off = vrow0 + int64_t(c.idx[k]) * pix_stride + ch;
+            acc_t v[VEC];
+            load_vec<VEC>(value + off, v);
+            acc_t s = acc_t(0);
+#pragma unroll
+            for (int e = 0; e < VEC; ++e) s += g[e] * v[e];
+            dot[k] += s;
+            if (gv) {
+              const acc_t cw = a * c.w[k];
+              acc_t contrib[VEC];
+#pragma unroll
+              for (int e = 0; e < VEC; ++e) contrib[e] = cw * g[e];
+              atomic_add_vec<VEC>(gv + off, contrib);
+            }
+          }
+        }
+      }
+      acc_t gx, gy;
+      bilinear_grad_xy(c, dot, gx, gy);
+      acc_t gw = c.w[0] * dot[0] + c.w[1] * dot[1] + c.w[2] * dot[2] + c.w[3] * dot[3];
+      gw = group_sum(gw, mask, d.G);
+      gx = group_sum(gx, mask, d.G);
+      gy = group_sum(gy, mask, d.G);
+      if (lane == 0) {
+        grad_weight[i] = static_cast<scalar_t>(gw);
+        grad_loc[2 * i] = static_cast<scalar_t>(a * gx * acc_t(Wl));
+        grad_loc[2 * i + 1] = static_cast<scalar_t>(a * gy * acc_t(Hl));
+        if (coef) {
+#pragma unroll
+          for (int k = 0; k < 4; ++k) {
+            const bool v = c.mask >> k & 1;
+            coef[4 * i + k] = v ? a * c.w[k] : acc_t(0);
+            const int64_t key = v ? (b * d.S + c.idx[k]) * d.H + h : key_none;
+            if (key32) static_cast<int32_t*>(keys)[4 * i + k] = int32_t(key);
+            else static_cast<int64_t*>(keys)[4 * i + k] = key;
+          }
+        }
+      }
+    }
+  }
+}
+
+// Deterministic grad_value: one thread per (pixel row r = (b, s, h), channel); the contributions of
+// r are the sorted entries [bounds[r], bounds[r+1]), in ascending source order (stable sort).
+template <typename scalar_t, typename acc_t>
+__global__ void deform_gather_grad_value_kernel(const scalar_t* __restrict__ grad, const int64_t* __restrict__ perm,
+                                                const int64_t* __restrict__ bounds, const acc_t* __restrict__ coef,
+                                                scalar_t* __restrict__ gv, int64_t num_rows, int D,
+                                                int64_t corners_per_row) {
+  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (t >= num_rows * D) return;
+  const int64_t r = t / D;
+  const int ch = int(t - r * D);
+  acc_t acc = acc_t(0);
+  for (int64_t j = bounds[r]; j < bounds[r + 1]; ++j) {
+    const int64_t e = perm[j];
+    acc += coef[e] * static_cast<acc_t>(grad[(e / corners_per_row) * D + ch]);
+  }
+  gv[t] = static_cast<scalar_t>(acc);
+}
+
+// Launch configuration shared by forward and backward.
+struct Config {
+  int vec;  // 1 or the 16-byte vector width
+  int nch;  // channel vectors per lane: 1, 2 or 4
+  Dims d;
+};
+
+Config make_config(int64_t B, int64_t S, int64_t H, int64_t D, int64_t L, int64_t P, int64_t Q, int vec_max,
+                   bool aligned) {
+  Config cfg;
+  cfg.vec = (aligned && D % vec_max == 0) ? vec_max : 1;
+  const int64_t nvec = D / cfg.vec;
+  cfg.nch = nvec <= 32 ? 1 : nvec <= 64 ? 2 : 4;
+  int G = pow2_at_least(std::max<int64_t>(1, (nvec + cfg.nch - 1) / cfg.nch), 1, 32);
+  int log2G = 0;
+  while ((1 << log2G) < G) ++log2G;
+  cfg.d = Dims{B * Q * H, Q * H, int(S), int(H), int(D), int(L), int(P), G, log2G};
+  return cfg;
+}
+
+bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
+
+unsigned grid_for(const Dims& d) { return unsigned(ceil_div<int64_t>(d.rows << d.log2G, kThreads)); }
+
+#define FDR_DEFORM_SWITCH(VECMAX, ...)                           \
+  [&] {                                                          \
+    if (cfg.vec == 1) {                                          \
+      constexpr int VEC = 1;                                     \
+      if (cfg.nch == 1) { constexpr int NCH = 1; __VA_ARGS__(); } \
+      else if (cfg.nch == 2) { constexpr int NCH = 2; __VA_ARGS__(); } \
+      else { constexpr int NCH = 4; __VA_ARGS__(); }             \
+    } else {                                                     \
+      constexpr int VEC = VECMAX;                                \
+      if (cfg.nch == 1) { constexpr int NCH = 1; __VA_ARGS__(); } \
+      else if (cfg.nch == 2) { constexpr int NCH = 2; __VA_ARGS__(); } \
+      else { constexpr int NCH = 4; __VA_ARGS__(); }             \
+    }                                                            \
+  }()
+
+void check_dims_fit(int64_t H, int64_t D, int64_t L, int64_t P) {
+  check_fits_int32(H, "value: H");
+  check_fits_int32(D, "value: D");
+  check_fits_int32(L, "spatial_shapes: L");
+  check_fits_int32(P, "loc: P");
+}
+
+at::Tensor deform_sample_cuda(const at::Tensor& value_in, const at::Tensor& shapes_in, const at::Tensor& starts_in,
+                              const at::Tensor& loc_in, const at::Tensor& weight_in) {
+  check_deform_args(value_in, shapes_in, starts_in, loc_in, weight_in);
+  c10::cuda::CUDAGuard guard(value_in.device());
+  const int64_t B = value_in.size(0), S = value_in.size(1), H = value_in.size(2), D = value_in.size(3);
+  const int64_t L = shapes_in.size(0), Q = loc_in.size(1), P = loc_in.size(4);
+  check_dims_fit(H, D, L, P);
+  at::Tensor out = at::empty({B, Q, H * D}, value_in.options());
+  if (B * Q * H == 0 || D == 0) return out;
+  if (L == 0 || P == 0 || S == 0) return out.zero_();
+  const at::Tensor value = value_in.contiguous(), loc = loc_in.contiguous(), weight = weight_in.contiguous();
+  const at::Tensor shapes = shapes_in.contiguous(), starts = starts_in.contiguous();
+  auto stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value.scalar_type(), "deform_sample_cuda", [&] {
+    using acc_t = acc_type_t<scalar_t>;
+    constexpr int kVecMax = 16 / sizeof(scalar_t);
+    const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax, aligned16(value.data_ptr()) && aligned16(out.data_ptr()));
+    FDR_DEFORM_SWITCH(kVecMax, [&] {
+      deform_fwd_kernel<scalar_t, acc_t, VEC, NCH><<<grid_for(cfg.d), kThreads, 0, stream>>>(
+          value.data_ptr<scalar_t>(), shapes.data_ptr<int64_t>(), starts.data_ptr<int64_t>(), loc.data_ptr<scalar_t>(),
+          weight.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), cfg.d);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> deform_sample_backward_cuda(
+    const at::Tensor& grad_in, const at::Tensor& value_in, const at::Tensor& shapes_in, const at::Tensor& starts_in,
+    const at::Tensor& loc_in, const at::Tensor& weight_in, bool deterministic) {
+  check_deform_backward_args(grad_in, value_in, shapes_in, starts_in, loc_in, weight_in);
+  c10::cuda::CUDAGuard guard(value_in.device());
+  const int64_t B = value_in.size(0), S = value_in.size(1), H = value_in.size(2), D = value_in.size(3);
+  const int64_t L = shapes_in.size(0), Q = loc_in.size(1), P = loc_in.size(4);
+  check_dims_fit(H, D, L, P);
+  if (!deterministic) {
+    at::globalContext().alertNotDeterministic("fourdrvo::_deform_sample_backward (CUDA atomicAdd into grad_value)");
+  }
+  const at::Tensor value = value_in.contiguous(), loc = loc_in.contiguous(), weight = weight_in.contiguous();
+  const at::Tensor grad = grad_in.to(value.scalar_type()).contiguous();
+  const at::Tensor shapes = shapes_in.contiguous(), starts = starts_in.contiguous();
+  at::Tensor grad_loc = at::empty_like(loc);
+  at::Tensor grad_weight = at::empty_like(weight);
+  at::Tensor grad_value;
+  const int64_t rows = B * Q * H;
+  if (rows == 0 || L == 0 || P == 0 || D == 0 || S == 0) {
+    return {at::zeros_like(value), grad_loc.zero_(), grad_weight.zero_()};
+  }
+  auto stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value.scalar_type(), "deform_sample_backward_cuda", [&] {
+    using acc_t = acc_type_t<scalar_t>;
+    const auto acc_type = c10::CppTypeToScalarType<acc_t>::value;
+    constexpr int kVecMax = 16 / sizeof(scalar_t);
+    const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax, aligned16(value.data_ptr()) && aligned16(grad.data_ptr()));
+    at::Tensor gv_acc, coef, keys;
+    const int64_t num_pix_rows = B * S * H;
+    const bool key32 = num_pix_rows < int64_t(std::numeric_limits<int32_t>::max());
+    if (deterministic) {
+      coef = at::empty({rows * L * P * 4}, value.options().dtype(acc_type));
+      keys = at::empty({rows * L * P * 4}, value.options().dtype(key32 ? at::kInt : at::kLong));
+    } else {
+      gv_acc = at::zeros({B, S, H, D}, value.options().dtype(acc_type));
+    }
+    FDR_DEFORM_SWITCH(kVecMax, [&] {
+      deform_bwd_kernel<scalar_t, acc_t, VEC, NCH><<<grid_for(cfg.d), kThreads, 0, stream>>>(
+          grad.data_ptr<scalar_t>(), value.data_ptr<scalar_t>(), shapes.data_ptr<int64_t>(), starts.data_ptr<int64_t>(),
+          loc.data_ptr<scalar_t>(), weight.data_ptr<scalar_t>(), deterministic ? nullptr : gv_acc.data_ptr<acc_t>(),
+          deterministic ? coef.data_ptr<acc_t>() : nullptr, deterministic ? keys.data_ptr() : nullptr, key32,
+          grad_loc.data_ptr<scalar_t>(), grad_weight.data_ptr<scalar_t>(), cfg.d);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+    if (deterministic) {
+      auto sorted = at::sort(keys, /*stable=*/true, /*dim=*/0, /*descending=*/false);
+      const at::Tensor& skeys = std::get<0>(sorted);
+      const at::Tensor perm = std::get<1>(sorted).contiguous();
+      const at::Tensor bounds =
+          at::searchsorted(skeys, at::arange(num_pix_rows + 1, keys.options())).contiguous();
+      grad_value = at::empty({B, S, H, D}, value.options());
+      const int64_t total = num_pix_rows * D;
+      deform_gather_grad_value_kernel<scalar_t, acc_t><<<unsigned(ceil_div<int64_t>(total, kThreads)), kThreads, 0,
+                                                         stream>>>(
+          grad.data_ptr<scalar_t>(), perm.data_ptr<int64_t>(), bounds.data_ptr<int64_t>(), coef.data_ptr<acc_t>(),
+          grad_value.data_ptr<scalar_t>(), num_pix_rows, int(D), L * P * 4);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    } else {
+      grad_value = gv_acc.to(value.scalar_type());
+    }
+  });
+  return {grad_value, grad_loc, grad_weight};
+}
+
+#undef FDR_DEFORM_SWITCH
+
+}  // namespace
+}  // namespace cuda
+
+TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("deform_sample", &cuda::deform_sample_cuda);
+  m.impl("_deform_sample_backward", &cuda::deform_sample_backward_cuda);
+}
+
+}  // namespace fourdrvo
