@@ -333,7 +333,8 @@ def test_cuda_inconsistent_levels_are_memory_safe():
         torch.testing.assert_close(gv, gv2)
     # a level that is skipped contributes exactly nothing
     only_first = deform_sample(value, torch.tensor([[6, 4], [100, 100]], device="cuda"), st, loc, weight)
-    ref = R.deform_sample(value.cpu(), ss.cpu()[:1], st.cpu()[:1], loc.cpu()[:, :, :, :1], weight.cpu()[:, :, :, :1])
+    ref = R.deform_sample(value.cpu()[:, :24], ss.cpu()[:1], st.cpu()[:1], loc.cpu()[:, :, :, :1],
+                          weight.cpu()[:, :, :, :1])
     torch.testing.assert_close(only_first.cpu(), ref)
 
 
