@@ -42,8 +42,9 @@ def deform_sample(value: torch.Tensor, spatial_shapes: torch.Tensor, level_start
     ``value``, ``loc`` and ``weight`` (``spatial_shapes`` and ``level_start_index`` are indices). On
     CUDA the backward scatters into value's gradient with atomics unless
     ``torch.use_deterministic_algorithms(True)`` is set, which selects a sort-based gather path that
-    is bitwise reproducible; the loc and weight gradients never use atomics. Double backward is not
-    supported.
+    is bitwise reproducible; the loc and weight gradients never use atomics. The CPU backward is
+    deterministic by construction (each thread owns the (batch, head) slices it writes). Double
+    backward is not supported.
 
     Checks: on the CPU the levels must tile S (``sum H_l W_l == S``, ``level_start_index`` the
     cumulative sizes), else ValueError. On CUDA those values are not checked (that would need a
