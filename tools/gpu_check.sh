@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu-logs}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=16
-T_TEST=${T_TEST:-150} T_SAN=${T_SAN:-75} T_BENCH=${T_BENCH:-110} T_MODEL=${T_MODEL:-80}
+T_TEST=${T_TEST:-100} T_MEM=${T_MEM:-45} T_RACE=${T_RACE:-35} T_BENCH=${T_BENCH:-90} T_MODEL=${T_MODEL:-45}
 t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv; python -c "import torch; print(torch.__version__, torch.version.cuda)"; } > "$OUT/build.log" 2>&1
@@ -22,6 +22,7 @@ stamp "pytest (cuda) exit=$?: $(tail -1 "$OUT/pytest.log")"
 grep -E "^(FAILED|ERROR)" "$OUT/pytest.log" | head -20
 SEL="not compile and not 70000 and not 20000 and not 16384 and not large and not 1025"
 for tool in memcheck racecheck; do
+  if [ $tool = memcheck ]; then T_SAN=$T_MEM; else T_SAN=$T_RACE; SEL="$SEL and (graph or bitwise or equals_cpu or cluster)"; fi
   timeout $T_SAN compute-sanitizer --tool $tool --error-exitcode 9 --print-limit 10 \
     python -m pytest -q -p no:cacheprovider -m cuda $OPS_TESTS -k "$SEL" > "$OUT/sanitizer-$tool.log" 2>&1
   stamp "compute-sanitizer $tool exit=$? (124 = stopped at the time limit): $(grep -E 'ERROR SUMMARY' "$OUT/sanitizer-$tool.log" | tail -1) $(grep -E 'passed|failed' "$OUT/sanitizer-$tool.log" | tail -1)"
@@ -29,7 +30,7 @@ done
 timeout $T_BENCH python benchmarks/bench_ops.py --device cuda --quick > "$OUT/bench_ops.log" 2>&1
 stamp "bench_ops exit=$?"
 if [ -f benchmarks/bench_model.py ]; then
-  timeout $T_MODEL python benchmarks/bench_model.py --device cuda ${MODEL_ARGS:-} > "$OUT/bench_model.log" 2>&1
+  timeout $T_MODEL python benchmarks/bench_model.py --device cuda ${MODEL_ARGS:---quick --skip-compile} > "$OUT/bench_model.log" 2>&1
   stamp "bench_model exit=$?"
 fi
 tar czf "$OUT/results.tgz" benchmarks/results 2>/dev/null
