@@ -136,9 +136,11 @@ def test_ddp_two_gloo_processes_match_single_process(data_dir, tmp_path):
 
     ref, init = _single_process_equivalent(data_dir, tmp_path / "single", cfgd)
     for k in params:
-        torch.testing.assert_close(s0[k], ref[k], rtol=1e-5, atol=1e-6, msg=k)
+        # float32 sums in another order (gloo all-reduce vs one backward): ~1e-5 relative, far below
+        # the weight change of training (asserted below).
+        torch.testing.assert_close(s0[k], ref[k], rtol=1e-4, atol=2e-5, msg=lambda m, k=k: f"{k}: {m}")
     moved = max(float((s0[k] - init[k]).abs().max()) for k in params)
-    assert moved > 1e-4  # the comparison is not vacuous: training moved the weights
+    assert moved > 1e-3  # the comparison is not vacuous: training moved the weights
 
 
 def _single_process_equivalent(data_dir, out, cfgd):
