@@ -120,7 +120,8 @@ def test_preact_padding_gives_zero_rows_and_no_gradient(device):
     w2[1] = -7.0
     _, g2 = grads_of(cvp, a, w2)
     for k in FLOAT_KEYS:
-        assert torch.equal(g[k], g2[k]), k
+        # On CUDA feat2/xyz2 are atomic sums (order varies run to run): equal up to float64 rounding.
+        torch.testing.assert_close(g[k], g2[k], rtol=1e-12, atol=1e-12, msg=k)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -180,7 +180,10 @@ def test_cuda_backward_paths_match_cpu(B, N, L, C):
     for dtype in (torch.float32, torch.bfloat16):
         g = torch.ops.fourdrvo._gather_backward(go.to(dtype).cuda(), i.cuda(), N, False)
         ref_d = torch.ops.fourdrvo._gather_backward(go.to(dtype), i, N, False)
-        torch.testing.assert_close(g.cpu(), ref_d, **TOL[dtype])
+        # Atomic float32 sums of ~L/N terms in another order: the error grows with sqrt(L/N)
+        # (about 800 terms per row for the last case, where 1e-5 is too strict; seen on an H100).
+        tol = TOL[dtype] if dtype != torch.float32 else dict(rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(g.cpu(), ref_d, **tol)
     g = torch.ops.fourdrvo._gather_backward(go.cuda(), i.cuda(), N, False)
     torch.testing.assert_close(g.cpu(), ref, rtol=1e-4, atol=1e-4)
 

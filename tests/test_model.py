@@ -510,8 +510,12 @@ def _cuda_or_skip():
 
 
 @pytest.mark.cuda
-def test_cuda_forward_backward_matches_cpu():
+def test_cuda_forward_backward_matches_cpu(monkeypatch):
     _cuda_or_skip()
+    # cuDNN convolutions and matmuls default to TF32 on Hopper (~1e-3 relative per op): compare in
+    # full float32, otherwise the image-stem gradients differ by a few percent (seen on an H100).
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     cfg = small_config(dropout=0.0)
     torch.manual_seed(0)
     model = FourDRVONet(cfg, get_backend("custom", fallback="reference")).train()

@@ -76,8 +76,10 @@ def cases(device):
             finally:
                 torch.use_deterministic_algorithms(False)
 
-        impls = {"ours": lambda: fb(fourdrvo_ops.deform_sample),
-                 "ours-deterministic": lambda: fb(fourdrvo_ops.deform_sample, True),
-                 "reference": lambda: fb(R.deform_sample)}
+        # fb bound as a default: a plain closure would see the next loop iteration's fb (the large
+        # case), which is what the first H100 run of this file measured for the radar row.
+        impls = {"ours": lambda fb=fb: fb(fourdrvo_ops.deform_sample),
+                 "ours-deterministic": lambda fb=fb: fb(fourdrvo_ops.deform_sample, True),
+                 "reference": lambda fb=fb: fb(R.deform_sample)}
         out.append(Case("deform_sample fwd+bwd", label, scale, impls, cpu=on_cpu, count_launches=False))
     return out
