@@ -245,16 +245,12 @@ def test_backend_parity_custom_with_reference_fallback():
 
 def test_backend_parity_custom_strict():
     be = get_backend("custom")
-    missing = be.missing_ops()
-    if missing:  # disappears once all ops of the op library are merged
-        pytest.skip(f"fourdrvo_ops does not export {missing} yet")
+    assert not be.missing_ops(), f"fourdrvo_ops lacks {be.missing_ops()}"
     _parity(be)
 
 
 @pytest.mark.parametrize("op", ["furthest_point_sample", "knn"])
 def test_custom_sampling_ops_match_reference_at_model_sizes(op):
-    if not hasattr(fourdrvo_ops, op):
-        pytest.skip(f"fourdrvo_ops.{op} not exported")
     b = synthetic_batch(2, 256, images=False)
     xyz = b["pc1"][..., :3].contiguous()
     cus, ref = get_backend("custom"), get_backend("reference")
@@ -489,8 +485,7 @@ def _compile_check(backend):
 
 def test_compile_fullgraph_custom_backend():
     be = get_backend("custom")
-    if be.missing_ops():  # disappears once all ops of the op library are merged
-        pytest.skip(f"fourdrvo_ops does not export {be.missing_ops()} yet")
+    assert not be.missing_ops(), f"fourdrvo_ops lacks {be.missing_ops()}"
     _compile_check(be)
 
 
@@ -538,8 +533,7 @@ def test_cuda_forward_backward_matches_cpu(monkeypatch):
 def test_cuda_graph_capture_of_whole_forward_matches_eager():
     _cuda_or_skip()
     be = get_backend("custom")
-    if be.missing_ops():  # disappears once all ops of the op library are merged
-        pytest.skip(f"fourdrvo_ops does not export {be.missing_ops()} yet")
+    assert not be.missing_ops(), f"fourdrvo_ops lacks {be.missing_ops()}"
     model = FourDRVONet(small_config(), be).cuda().eval()
     static = {k: v.cuda() for k, v in synthetic_batch(2, 64, seed=6).items()}
     s = torch.cuda.Stream()
