@@ -27,6 +27,12 @@ test-cuda: build
 cuda-check:
 	tools/check_cuda_compiles.sh
 
+DEMO_DATA ?= data/demo
+demo: setup
+	@test -d $(DEMO_DATA)/radar || $(PYTHON) -m fourdrvo synth --out $(DEMO_DATA) --clips 2 --frames 120 --seed 7
+	$(PYTHON) -m fourdrvo baselines --data vod:$(DEMO_DATA) --out results/demo
+	@echo "results: results/demo/latest (table.md, plots/, trajectories/)"
+
 bench:
 	$(PYTHON) benchmarks/bench_ops.py
 
