@@ -37,3 +37,18 @@ def test_unknown_sequence_is_an_error(clip_dir):
     root, _ = clip_dir
     with pytest.raises(Exception, match="delft_99|not"):
         list(open_vod_source(root, ["delft_99"]))
+
+
+def test_baselines_run_end_to_end_on_a_generated_clip(tmp_path):
+    from fourdrvo.cli import main
+
+    data = tmp_path / "syn"
+    generate_dataset(str(data), SynthConfig(n_clips=1, n_frames=12, seed=21, image_size=(320, 200)), progress=False)
+    out = tmp_path / "bl"
+    assert main(["baselines", "--data", f"vod:{data}", "--out", str(out), "--no-progress", "--no-plots"]) == 0
+    table = (out / "latest" / "table.md").read_text()
+    for method in ("icp-po2po", "icp-po2pl", "gicp", "kiss-icp", "doppler"):
+        assert method in table
+    for method in ("gicp", "kiss-icp"):
+        P = np.loadtxt(out / "latest" / "trajectories" / method / "synth_000.kitti.txt").reshape(-1, 3, 4)
+        assert len(P) == 12 and np.isfinite(P).all()
