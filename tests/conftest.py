@@ -11,3 +11,12 @@ FLOAT_DTYPES = [torch.float32, torch.float64, torch.float16, torch.bfloat16]
 def _seed():
     torch.manual_seed(0)
     yield
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test that touches CUDA carries the ``cuda`` marker, so ``pytest -m cuda`` (and the
+    sanitizer runs of tools/gpu_check.sh) select the CUDA-only tests too, not just the ``[cuda]``
+    parametrisations."""
+    for item in items:
+        if "cuda" in item.name.lower():
+            item.add_marker(pytest.mark.cuda)
