@@ -173,23 +173,16 @@ torch.library.register_autograd("fourdrvo::_softmax_aggregate_backward", _no_dou
 # --------------------------------------------------------------------------------------------
 # composites
 
-def _gather_rows(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``features[b, idx[b, ...]]`` -> ``[B, ..., C]`` with zero rows for idx -1 (plain torch, no sync)."""
-    B, _, C = features.shape
-    flat = idx.reshape(B, -1)
-    g = torch.gather(features, 1, flat.clamp(min=0)[..., None].expand(-1, -1, C))
-    g = torch.where((flat >= 0)[..., None], g, torch.zeros((), dtype=g.dtype, device=g.device))
-    return g.reshape(*idx.shape, C)
-
-
 def geometric_code(xyz1: torch.Tensor, xyz2: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """The 10-channel geometric code ``[p_i, q_k, q_k - p_i, |q_k - p_i|]`` -> ``[B, N, K, 10]``.
 
     ``xyz1 [B, N, 3]``, ``xyz2 [B, M, 3]``, ``idx`` int64 ``[B, N, K]`` into xyz2 (-1 = padding, giving
-    a zero row). ``|q - p| = sqrt(max(|q - p|^2, 1e-20))`` like ``cost_volume_preact``. Plain torch,
-    differentiable, no host synchronisation; the same contract as ``reference.geometric_code``.
+    a zero row). ``|q - p| = sqrt(max(|q - p|^2, 1e-20))`` like ``cost_volume_preact``. Built on the
+    ``gather`` op (differentiable, no host synchronisation); the same contract as ``reference.geometric_code``.
     """
-    q = _gather_rows(xyz2, idx)
+    from .grouping import gather
+
+    q = gather(xyz2, idx)
     p = xyz1[:, :, None, :].expand_as(q)
     diff = q - p
     dist = torch.sqrt((diff * diff).sum(-1, keepdim=True).clamp(min=1e-20))
@@ -311,7 +304,7 @@ class AttentiveCostVolume(nn.Module):
     def forward(self, xyz1: torch.Tensor, xyz2: torch.Tensor, feat1: torch.Tensor, feat2: torch.Tensor,
                 lengths1: Optional[torch.Tensor] = None, lengths2: Optional[torch.Tensor] = None) -> torch.Tensor:
         be = self.backend
-        gather = getattr(be, "gather", _gather_rows)
+        gather = be.gather
         geo = getattr(be, "geometric_code", geometric_code)
         # point-to-patch (frame-1 points into frame 2)
         _, idx_q = be.knn(xyz1, xyz2, self.nsample_q, lengths1, lengths2)
