@@ -234,15 +234,14 @@ class TestBadInput:
         with pytest.raises(ValueError, match="ref"):
             knn(torch.randn(1, 5, 3, device="cuda"), torch.randn(1, 5, 3), 2)
 
-    def test_cuda_tensor_on_cpu_only_build(self):
-        if fourdrvo_ops.build_info()["cuda"]:
-            pytest.skip("this build has CUDA kernels")
-        fake_cuda = torch.empty(1, 5, 3, device="meta")
-        assert fake_cuda.device.type == "meta"  # no CUDA device here: check the message path directly
-        from fourdrvo_ops._loader import require_kernels
+    def test_cuda_tensor_on_cpu_only_build(self, monkeypatch):
+        # Any build: pretend the kernels lack CUDA and check the sentence a CUDA tensor then gets.
+        from fourdrvo_ops import _loader
+
+        monkeypatch.setattr(_loader, "_HAS_CUDA_KERNELS", False)
 
         class T:
             is_cuda = True
 
         with pytest.raises(RuntimeError, match="no CUDA kernels"):
-            require_kernels(T(), "knn")
+            _loader.require_kernels(T(), "knn")
