@@ -65,6 +65,7 @@ class TrainConfig:
     augment: bool = True
     max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
     max_val_pairs: int = 0              # 0 = all validation pairs
+    time_limit_min: float = 0.0         # 0 = none; else stop at the last epoch boundary that fits
     val_every: int = 1
     progress: bool = True
     model: Dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
@@ -185,7 +186,8 @@ def build_datasets(cfg: TrainConfig, mcfg):
     if not cfg.data:
         raise ValueError("data: give the dataset root (a View-of-Delft download or a synthetic set)")
     H, W = mcfg.image_size
-    common = dict(num_points=mcfg.num_points, image=mcfg.uses_images, image_size=(W, H), seed=cfg.seed)
+    common = dict(num_points=mcfg.num_points, image=mcfg.uses_images, image_size=(W, H), seed=cfg.seed,
+                  image_uint8=True)
     train = RadarPairDataset(cfg.data, split=cfg.train_split, train=True, augment=cfg.augment, **common)
     val = None
     if cfg.val_split:
@@ -221,7 +223,11 @@ def epoch_loader(ds, cfg: TrainConfig, info: DistInfo, epoch: int, device: torch
 
 
 def to_device(batch: Dict[str, Any], device: torch.device) -> Dict[str, Any]:
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+    """Copy the tensors of a batch to ``device``; uint8 images become float32 in [0, 1] there."""
+    from fourdrvo.data.pairs import images_to_float
+
+    return images_to_float({k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
+                            for k, v in batch.items()})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -402,9 +408,15 @@ def _truncate_log(run_dir: str, epoch: int) -> None:
         log.write(r)
 
 
+_READBACK_EVERY = 10
+
+
 def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
     if cfg.optimizer == "adam":
-        return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        # The fused CUDA Adam is one launch per step instead of a dozen foreach launches: the
+        # training step at batch 8 is launch-bound on a GPU.
+        fused = all(p.is_cuda for p in model.parameters())
+        return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused or None)
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
     raise ValueError(f"optimizer: expected 'adam' or 'sgd', got {cfg.optimizer!r}")
@@ -461,7 +473,9 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     log = _Log(run_dir, start_fresh=not resume) if info.main else None
     bf16 = cfg.bf16 and device.type == "cuda"
     history: List[Dict[str, Any]] = []
+    t_run = time.perf_counter()
     for epoch in range(start_epoch + 1, cfg.epochs + 1):
+        t_epoch = time.perf_counter()
         net.train()
         loader = epoch_loader(train_ds, cfg, info, epoch, device)
         steps = len(loader) if not cfg.max_steps_per_epoch else min(len(loader), cfg.max_steps_per_epoch)
@@ -469,6 +483,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
         bar = tqdm(total=steps, desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=not (cfg.progress and info.main),
                    dynamic_ncols=True)
         sums = {"loss": 0.0, "L_e": 0.0, "L_t": 0.0}
+        pending: List[torch.Tensor] = []   # per-step [loss, L_e, L_t], read back in groups (one sync each)
         t0 = time.perf_counter()
         samples = 0
         for step, batch in enumerate(loader):
@@ -483,11 +498,18 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
-            vals = {k: float(terms[n].detach()) for k, n in (("loss", "loss"), ("L_e", "L_e_final"), ("L_t", "L_t_final"))}
-            for k in sums:
-                sums[k] += vals[k]
+            pending.append(torch.stack([terms[n].detach().float() for n in ("loss", "L_e_final", "L_t_final")]))
             samples += cfg.batch_size
-            bar.set_postfix(loss=f"{vals['loss']:.4f}", L_t=f"{vals['L_t']:.4f}", lr=f"{lr:.2e}")
+            if len(pending) == _READBACK_EVERY or step == steps - 1:
+                # Reading the loss back every step would stall the launch queue of a GPU each step.
+                vals = torch.stack(pending).cpu().numpy()
+                pending.clear()
+                for j, k in enumerate(("loss", "L_e", "L_t")):
+                    sums[k] += float(vals[:, j].sum())
+                if not np.isfinite(vals).all():
+                    raise FloatingPointError(f"epoch {epoch}, step {step + 1}: the loss is not finite "
+                                             f"({vals[-1].tolist()}); lower the learning rate or turn on grad_clip")
+                bar.set_postfix(loss=f"{vals[-1, 0]:.4f}", L_t=f"{vals[-1, 2]:.4f}", lr=f"{lr:.2e}")
             bar.update(1)
         bar.close()
         scheduler.step()
@@ -510,6 +532,15 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
             history.append(row)
         if info.world > 1:
             dist.barrier()
+        if cfg.time_limit_min > 0 and epoch < cfg.epochs:
+            # Stop at an epoch boundary (so --resume stays exact) when one more epoch like the last
+            # would overrun the budget.
+            spent = time.perf_counter() - t_run
+            if spent + (time.perf_counter() - t_epoch) > cfg.time_limit_min * 60:
+                if info.main:
+                    print(f"time limit: stopping after epoch {epoch} of {cfg.epochs} ({spent / 60:.1f} of "
+                          f"{cfg.time_limit_min:g} min spent); continue with --resume {run_dir}", flush=True)
+                break
     return {"history": history, "run_dir": run_dir, "model": model}
 
 

@@ -166,3 +166,16 @@ def test_split_and_sequence_selection(synth_root):
     assert len(RadarPairDataset(synth_root, sequences=["synth_000"], image=False)) == 4
     with pytest.raises(KeyError):
         RadarPairDataset(synth_root, sequences=["nope"], image=False)
+
+
+def test_uint8_images_match_float_images_after_conversion(tmp_path):
+    from fourdrvo.data.pairs import RadarPairDataset, images_to_float, collate_pairs
+    from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset
+
+    generate_dataset(str(tmp_path), SynthConfig(n_clips=1, n_frames=3, seed=2, image_size=(160, 100)), progress=False)
+    f = RadarPairDataset(str(tmp_path), image_size=(96, 64))[0]
+    u = RadarPairDataset(str(tmp_path), image_size=(96, 64), image_uint8=True)[0]
+    assert u["img1"].dtype == torch.uint8 and u["img1"].shape == f["img1"].shape == (3, 64, 96)
+    batch = images_to_float(collate_pairs([u]))
+    assert batch["img1"].dtype == torch.float32
+    assert torch.equal(batch["img1"][0], f["img1"]) and torch.equal(batch["img2"][0], f["img2"])

@@ -185,3 +185,31 @@ def _single_process_equivalent(data_dir, out, cfgd):
         opt.step()
     return model.state_dict(), init
 
+
+
+def test_time_limit_stops_at_an_epoch_boundary_and_resumes(data_dir, tmp_path, capsys):
+    # A budget far below one epoch: the run stops after epoch 1 (never mid-epoch), says how to go on,
+    # and a resume without the limit finishes the schedule with the loss curve of an uninterrupted run.
+    run = tmp_path / "budget"
+    res = train(_cfg(data_dir, run, time_limit_min=1e-6))
+    assert [r["epoch"] for r in res["history"]] == [1]
+    assert "time limit: stopping after epoch 1 of 3" in capsys.readouterr().out
+    assert find_checkpoint(str(run)).endswith("epoch_001")
+    resumed = train(_cfg(data_dir, run), resume=str(run))
+    full = train(_cfg(data_dir, tmp_path / "full"))
+    assert [r["train_loss"] for r in _log(resumed["run_dir"])] == [r["train_loss"] for r in _log(full["run_dir"])]
+
+
+def test_non_finite_loss_stops_with_a_clear_error(data_dir, tmp_path, monkeypatch):
+    from fourdrvo.model.net import FourDRVONet
+
+    orig = FourDRVONet.loss
+
+    def nan_loss(self, out, batch):
+        terms = orig(self, out, batch)
+        terms["loss"] = terms["loss"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(FourDRVONet, "loss", nan_loss)
+    with pytest.raises(FloatingPointError, match="epoch 1, step .*not finite"):
+        train(_cfg(data_dir, tmp_path / "nan", epochs=1))

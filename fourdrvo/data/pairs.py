@@ -9,7 +9,9 @@ key                dtype / shape          meaning
                                           (x fwd, y left, z up); v_r = VoD column 4 (never the
                                           ego-compensated column 5)
 ``img1``, ``img2`` float32 [3, H, W]      RGB in [0, 1], resized to ``image_size`` (only with
-                                          ``image=True``)
+                                          ``image=True``); uint8 [3, H, W] in 0..255 with
+                                          ``image_uint8=True`` (4x less to copy to the GPU,
+                                          where ``images_to_float`` converts them)
 ``K``              float32 [3, 3]         intrinsics of the resized image
 ``T_cam_radar``    float32 [4, 4]         radar -> camera for ``pc1`` (project with ``K``)
 ``T_cam_radar2``   float32 [4, 4]         radar -> camera for ``pc2``: equals ``T_cam_radar``
@@ -68,6 +70,8 @@ class RadarPairDataset(Dataset):
         num_points: N, points per frame after sampling (256 for VoD, 512 for the dense profile).
         image: load and resize the two images (False for radar-only models and baselines).
         image_size: model input ``(width, height)``; default 640 x 400.
+        image_uint8: return the images as uint8 (convert with :func:`images_to_float` after the
+            copy to the device: a quarter of the bytes and no float work in the loader workers).
         augment: apply the training augmentation (see module doc); ``train`` selects random
             (training) or seeded (evaluation) sampling. ``augment`` defaults to ``train``.
         seed: base seed of the evaluation-mode sampling.
@@ -77,6 +81,7 @@ class RadarPairDataset(Dataset):
     def __init__(self, data: Union[str, os.PathLike, VodReader], split: Optional[str] = None,
                  sequences: Optional[Sequence[str]] = None, num_points: int = 256, image: bool = True,
                  image_size: Tuple[int, int] = (640, 400), train: bool = False, augment: Optional[bool] = None,
+                 image_uint8: bool = False,
                  seed: int = 0, z_max: Optional[float] = 3.0,
                  aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0),
                  aug_trans: Tuple[float, float, float] = (0.5, 0.3, 0.1)):
@@ -94,6 +99,7 @@ class RadarPairDataset(Dataset):
         self.num_points = int(num_points)
         self.image = bool(image)
         self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.image_uint8 = bool(image_uint8)
         self.train = bool(train)
         self.augment = self.train if augment is None else bool(augment)
         self.seed = int(seed)
@@ -150,7 +156,8 @@ class RadarPairDataset(Dataset):
                              f"but other frames of its clip are {orig[0]}x{orig[1]}")
         if (img.shape[1], img.shape[0]) != self.image_size:
             img = cv2.resize(img, self.image_size, interpolation=cv2.INTER_AREA)
-        return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+        chw = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+        return chw if self.image_uint8 else chw.float().div_(255.0)
 
     def random_augmentation(self, rng: np.random.Generator) -> np.ndarray:
         """float64 ``[4, 4]`` random small rigid transform (the training augmentation)."""
@@ -207,6 +214,15 @@ class RadarPairDataset(Dataset):
             out["img1"] = self._image(f1, size)
             out["img2"] = self._image(f2, size)
         return out
+
+
+def images_to_float(batch: Dict[str, object]) -> Dict[str, object]:
+    """Turn uint8 ``img1`` / ``img2`` (``image_uint8=True``) into float32 in [0, 1], on their device."""
+    for key in ("img1", "img2"):
+        img = batch.get(key)
+        if isinstance(img, torch.Tensor) and img.dtype == torch.uint8:
+            batch[key] = img.float().div_(255.0)
+    return batch
 
 
 def collate_pairs(batch: Sequence[Dict[str, object]]) -> Dict[str, object]:
