@@ -7,7 +7,7 @@
 epochs: 12
 batch_size: 16
 lr: 1.0e-3
-lr_step: 5
+lr_step: 4
 lr_gamma: 0.1
 max_steps_per_epoch: 150
 workers: 2

@@ -20,8 +20,9 @@ t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 
 # The model's input size: the loader then only decodes, it never resizes.
-python -m fourdrvo synth --out "$DATA" --clips "$CLIPS" --frames "$FRAMES" --seed "$SEED" \
-  --image-size 640 400 --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
+# Run it alone: beside other CPU-heavy work it slowed down 15x on the device machine.
+timeout "${T_SYNTH:-150}" python -m fourdrvo synth --out "$DATA" --clips "$CLIPS" --frames "$FRAMES" --seed "$SEED" \
+  --image-size 640 400 --lidar-points 512 --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
   || { cat "$OUT/train-data.log"; exit 1; }
 stamp "$(tail -1 "$OUT/train-data.log")"
 
@@ -33,7 +34,9 @@ for v in $VARIANTS; do
   IFS=',' read -ra kv <<< "$sets${EXTRA_SETS:+,$EXTRA_SETS}"
   for s in "${kv[@]}"; do [ -n "$s" ] && args+=(--set "$s"); done
   mkdir -p "$RUNS/$name"
-  python -m fourdrvo train "${args[@]}" > "$RUNS/$name/train.log" 2>&1 &
+  # A hard stop a little after the budget: the epoch-boundary stop normally comes first, and a kill
+  # still leaves the last finished epoch's checkpoint (the writes are atomic).
+  timeout "$(python -c "print(int($MINUTES * 60 + 45))")" python -m fourdrvo train "${args[@]}" > "$RUNS/$name/train.log" 2>&1 &
   pids+=($!)
   echo "started $name: fourdrvo train ${args[*]}"
 done
