@@ -4,10 +4,10 @@
 # augmentation) except for what a short run needs: short epochs (max_steps_per_epoch) so that the
 # learning-rate steps and the checkpoints come often, and batch 16, which costs about the same time
 # per step as batch 8 on a GPU (the step is launch-bound) for twice the samples.
-epochs: 12
+epochs: 24
 batch_size: 16
 lr: 1.0e-3
-lr_step: 4
+lr_step: 8
 lr_gamma: 0.1
 max_steps_per_epoch: 150
 workers: 2

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Train 4DRVO-Net and some of its variants side by side on one GPU, on synthetic VoD-format clips
 # generated here, each inside the same time budget; package the checkpoints and logs into $OUT.
-# Needs the extension built (tools/gpu_check.sh with STAGES=build).
+# Needs the extension built (tools/gpu_check.sh with STAGES=build). A DATA folder that already holds a
+# dataset (clips/split.json) is used as it is.
 #   MINUTES=6 tools/gpu_train.sh
 #   VARIANTS="4drvo-net: radar-only:model.fusion=none" MINUTES=6 tools/gpu_train.sh
 # Each variant is NAME:OVERRIDE[,OVERRIDE...] (fourdrvo train --set syntax); EXTRA_SETS (same syntax)
@@ -19,12 +20,16 @@ VARIANTS=${VARIANTS:-"4drvo-net: radar-only:model.fusion=none concat-fusion:mode
 t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 
-# The model's input size: the loader then only decodes, it never resizes.
-# Run it alone: beside other CPU-heavy work it slowed down 15x on the device machine.
-timeout "${T_SYNTH:-150}" python -m fourdrvo synth --out "$DATA" --clips "$CLIPS" --frames "$FRAMES" --seed "$SEED" \
-  --image-size 640 400 --lidar-points 512 --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
-  || { cat "$OUT/train-data.log"; exit 1; }
-stamp "$(tail -1 "$OUT/train-data.log")"
+if [ -f "$DATA/clips/split.json" ]; then
+  echo "using the dataset in $DATA (clips/split.json exists)" | tee "$OUT/train-data.log"
+else
+  # The model's input size: the loader then only decodes, it never resizes. Run it alone: beside
+  # other CPU-heavy work it slowed down 15x on the device machine.
+  timeout "${T_SYNTH:-150}" python -m fourdrvo synth --out "$DATA" --clips "$CLIPS" --frames "$FRAMES" --seed "$SEED" \
+    --image-size 640 400 --lidar-points 512 --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
+    || { echo "synthesis failed or overran ${T_SYNTH:-150} s:"; cat "$OUT/train-data.log"; exit 1; }
+  stamp "$(tail -1 "$OUT/train-data.log")"
+fi
 
 pids=()
 for v in $VARIANTS; do
