@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import List, Optional
 
@@ -39,7 +40,16 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    return int(importlib.import_module(args._module).run(args) or 0)
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except (FileNotFoundError, NotADirectoryError, ValueError, KeyError, IndexError) as e:
+        # Bad input (a missing file, a wrong field, an unknown clip): one line naming the problem,
+        # not a traceback. FOURDRVO_DEBUG=1 shows the traceback.
+        if os.environ.get("FOURDRVO_DEBUG"):
+            raise
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"fourdrvo {args.command}: error: {msg}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

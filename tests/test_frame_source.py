@@ -52,3 +52,9 @@ def test_baselines_run_end_to_end_on_a_generated_clip(tmp_path):
     for method in ("gicp", "kiss-icp"):
         P = np.loadtxt(out / "latest" / "trajectories" / method / "synth_000.kitti.txt").reshape(-1, 3, 4)
         assert len(P) == 12 and np.isfinite(P).all()
+
+
+def test_synthetic_clips_are_selected_by_their_own_names(clip_dir):
+    root, _ = clip_dir
+    seqs = list(open_vod_source(root, ["synth_000"]))
+    assert [s.name for s in seqs] == ["synth_000"]

@@ -66,7 +66,9 @@ def open_vod_source(path: str, sequences: Optional[List[str]] = None, split: str
     if sequences:
         from fourdrvo.data.vod import clip_name
 
-        clips = [clip_name(s) for s in sequences]
+        on_disk = set(reader.sequences())
+        # A clip on disk by its own name (synthetic sets: synth_000) first, then the paper's names.
+        clips = [s if s in on_disk else clip_name(s) for s in sequences]
     else:
         clips = reader.sequences(split) or reader.sequences()
     for clip in clips:
