@@ -40,17 +40,34 @@ def _check_last(x: Array, shape: Tuple[int, ...], name: str) -> None:
 def euler_to_matrix(euler: Array) -> Array:
     """``euler[..., 3]`` (rx, ry, rz) radians -> ``R[..., 3, 3] = Rz @ Ry @ Rx``."""
     _check_last(euler, (3,), "euler")
-    lib = torch if _is_torch(euler) else np
+    if _is_torch(euler):
+        return _euler_to_matrix_torch(euler)
     rx, ry, rz = euler[..., 0], euler[..., 1], euler[..., 2]
-    cx, sx = lib.cos(rx), lib.sin(rx)
-    cy, sy = lib.cos(ry), lib.sin(ry)
-    cz, sz = lib.cos(rz), lib.sin(rz)
+    cx, sx = np.cos(rx), np.sin(rx)
+    cy, sy = np.cos(ry), np.sin(ry)
+    cz, sz = np.cos(rz), np.sin(rz)
     rows = [
         [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
         [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
         [-sy, cy * sx, cy * cx],
     ]
-    return _stack([_stack(r, -1, euler) for r in rows], -2, euler)
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _euler_to_matrix_torch(euler: torch.Tensor) -> torch.Tensor:
+    """Torch ``euler_to_matrix`` as the product of the three elementary rotations, built by one
+    ``stack``: ~13 dispatched ops instead of ~35 for the entry-by-entry formula (the model's
+    eager forward, which calls this at every level, is bound by per-op dispatch). Same values up
+    to rounding (a product entry is the same two-term sum); zero angles give exactly the
+    identity, and a product with it is exact."""
+    c, s = torch.cos(euler), torch.sin(euler)
+    (cx, cy, cz), (sx, sy, sz), (nx, ny, nz) = c.unbind(-1), s.unbind(-1), (-s).unbind(-1)
+    o, i = torch.zeros_like(cx), torch.ones_like(cx)
+    Rx, Ry, Rz = torch.stack([i, o, o, o, cx, nx, o, sx, cx,      # Rx(rx)
+                              cy, o, sy, o, i, o, ny, o, cy,      # Ry(ry)
+                              cz, nz, o, sz, cz, o, o, o, i],     # Rz(rz)
+                             -1).unflatten(-1, (3, 3, 3)).unbind(-3)
+    return Rz @ Ry @ Rx
 
 
 def matrix_to_euler(R: Array) -> Array:
@@ -86,16 +103,18 @@ def matrix_to_euler_traceable(R: torch.Tensor) -> torch.Tensor:
     """
     _check_last(R, (3, 3), "R")
     eps = 1e-6 if R.dtype != torch.float64 else 1e-12
-    ry = torch.asin((-R[..., 2, 0]).clamp(-1.0 + eps, 1.0 - eps))
-    cy2 = R[..., 0, 0] ** 2 + R[..., 1, 0] ** 2
-    locked = cy2 < 1e-18
-    one, zero = torch.ones_like(ry), torch.zeros_like(ry)
-    # The unselected branch gets harmless arguments (1, 0): atan2(0, 0) has a NaN gradient that
+    # r[3 * i + j] = R[..., i, j]: one unbind instead of a select per entry (dispatch-bound forward).
+    r = R.flatten(-2).unbind(-1)
+    ry = torch.asin((-r[6]).clamp(-1.0 + eps, 1.0 - eps))
+    locked = r[0] ** 2 + r[3] ** 2 < 1e-18
+    # The three atan2 of both branches in one call: rx and rz away from gimbal lock, rz at it.
+    # Each unselected branch gets harmless arguments (0, 1): atan2(0, 0) has a NaN gradient that
     # torch.where would otherwise propagate (0 * NaN).
-    rx = torch.where(locked, zero, torch.atan2(torch.where(locked, zero, R[..., 2, 1]),
-                                               torch.where(locked, one, R[..., 2, 2])))
-    rz_free = torch.atan2(torch.where(locked, zero, R[..., 1, 0]), torch.where(locked, one, R[..., 0, 0]))
-    rz_lock = torch.atan2(torch.where(locked, -R[..., 0, 1], zero), torch.where(locked, R[..., 1, 1], one))
+    live = torch.stack([~locked, ~locked, locked], -1)
+    ang = torch.atan2(torch.where(live, torch.stack([r[7], r[3], -r[1]], -1), 0.0),
+                      torch.where(live, torch.stack([r[8], r[0], r[4]], -1), 1.0))
+    rx_free, rz_free, rz_lock = ang.unbind(-1)
+    rx = torch.where(locked, 0.0, rx_free)
     rz = torch.where(locked, rz_lock, rz_free)
     return torch.stack([rx, ry, rz], -1)
 

@@ -9,7 +9,7 @@ and stores its state_dict, a fixed-seed B=1 input (``bench_model.make_batch``: N
 image), the eval-mode outputs on both op backends, and, for a B=2 batch in train mode (batch
 statistics; dropout set to 0 so no RNG is involved), the loss and every parameter gradient.
 ``check`` loads that state_dict with ``strict=True`` into a freshly built model of the current
-code and compares everything (relative tolerance 1e-5 on eval outputs, 1e-4 on gradients).
+code and compares everything (relative tolerance 1e-5 on eval outputs, 1e-4 on gradients, see ``main``).
 """
 from __future__ import annotations
 
@@ -105,9 +105,13 @@ def main(argv) -> int:
     ok = worst <= 1e-5
     loss, grads = _train_grads(model, gold["batch2"])
     rl = _rel(loss, gold["loss"])
-    rg = max(_rel(grads[n], g) for n, g in gold["grads"].items())
     assert set(grads) == set(gold["grads"]), set(grads) ^ set(gold["grads"])
-    print(f"train loss rel err {rl:.2e}; worst gradient rel err over {len(grads)} params {rg:.2e}")
+    # Relative to each gradient's size, floored at 1e-3 of the largest one: a bias feeding a
+    # BatchNorm has a gradient that is zero in exact arithmetic (rounding noise, ~1e-9).
+    floor = 1e-3 * max(g.abs().max().item() for g in gold["grads"].values())
+    rg, worst_name = max(((grads[n].double() - g.double()).abs().max().item() / max(g.abs().max().item(), floor), n)
+                         for n, g in gold["grads"].items())
+    print(f"train loss rel err {rl:.2e}; worst gradient rel err over {len(grads)} params {rg:.2e} ({worst_name})")
     ok = ok and rl <= 1e-5 and rg <= 1e-4
     print("GOLDEN OK: strict load, outputs and gradients match" if ok else "GOLDEN MISMATCH")
     return 0 if ok else 1

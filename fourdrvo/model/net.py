@@ -133,19 +133,22 @@ class FourDRVONet(nn.Module):
             euler, t = euler.float(), t.float()
             with full_precision(euler):
                 R = euler_to_matrix(euler)
-        eulers, ts = [euler], [t]
+        Rs, ts = [], [t]
         with region("refinement"):
             prev = i4
             for ref in self.refinement:
                 i = ref.level - 1
                 e, c, R, t = ref(ops, xyz1[i], f1[i], vel1[i], xyz2[i], f2[i], xyz1[prev], e, c, R, t)
-                with full_precision(R):
-                    eulers.append(matrix_to_euler_traceable(R))
+                Rs.append(R)
                 ts.append(t)
                 prev = i
         with full_precision(R):
+            # The Euler angles of all refined levels in one batched call (elementwise math: the
+            # same values as one call per level, a third of the dispatched ops).
+            eulers = euler[:, None] if not Rs else torch.cat(
+                [euler[:, None], matrix_to_euler_traceable(torch.stack(Rs, 1))], 1)
             T = make_pose(R, t)
-        return {"euler": torch.stack(eulers, 1), "t": torch.stack(ts, 1), "T": T,
+        return {"euler": eulers, "t": torch.stack(ts, 1), "T": T,
                 "confidence": c[..., 0].float(), "confidence_xyz": xyz1[prev]}
 
     def loss(self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
