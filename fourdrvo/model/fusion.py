@@ -15,7 +15,7 @@ multiplied by 0 (no boolean indexing, no NaN/Inf from the division by Z).
 from __future__ import annotations
 
 import math
-from typing import Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -50,6 +50,24 @@ def project_to_level(xyz: torch.Tensor, K: torch.Tensor, T_cam_radar: torch.Tens
     centre = torch.stack([torch.full_like(u_img, W / (2.0 * stride)), torch.full_like(v_img, H / (2.0 * stride))], -1)
     uv_l = torch.where(valid[..., None], uv_l, centre)
     return uv_l, valid.to(xyz.dtype)
+
+
+def project_levels(xyz_levels: Sequence[torch.Tensor], K: torch.Tensor, T_cam_radar: torch.Tensor,
+                   strides: Sequence[int], image_hw: Tuple[int, int], min_depth: float
+                   ) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+    """``project_to_level`` of several levels' points (``xyz_levels[i] [B, n_i, 3]`` at stride
+    ``strides[i]``) by one projection of their concatenation onto the network image.
+
+    The eager forward is bound by per-op dispatch and a projection is ~30 small ops, so this runs
+    them once instead of once per level. The result is bitwise the per-level one: the strides are
+    powers of two, so scaling K by 1/stride (there) and scaling the pixel coordinates by 1/stride
+    (here) are exact and commute with the rest; validity is decided in network-image pixels in both.
+    """
+    if any(s & (s - 1) for s in strides):
+        raise ValueError(f"project_levels: strides must be powers of two, got {tuple(strides)}")
+    sizes = [x.shape[1] for x in xyz_levels]
+    uv, valid = project_to_level(torch.cat(list(xyz_levels), 1), K, T_cam_radar, 1, image_hw, min_depth)
+    return [(u / s, v) for u, v, s in zip(uv.split(sizes, 1), valid.split(sizes, 1), strides)]
 
 
 def _merge_heads(att: torch.Tensor) -> torch.Tensor:
@@ -120,13 +138,17 @@ class ARCFM(nn.Module):
         nn.init.zeros_(self.weight.weight)
         nn.init.zeros_(self.weight.bias)
 
+    projects = True  # takes ``projection=project_to_level(xyz, ..., self.stride, ...)`` precomputed
+
     def forward(self, ops: OpBackend, xyz: torch.Tensor, f_pc: torch.Tensor, fmap: torch.Tensor,
-                K: torch.Tensor, T_cam_radar: torch.Tensor, image_hw: Tuple[int, int]) -> torch.Tensor:
+                K: torch.Tensor, T_cam_radar: torch.Tensor, image_hw: Tuple[int, int],
+                projection: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
         self.shapes.check(fmap)
         B, n, _ = f_pc.shape
         h, w = self.shapes.hw
         Hh, P, D = self.heads, self.points, self.d // self.heads
-        uv, valid = project_to_level(xyz, K, T_cam_radar, self.stride, image_hw, self.min_depth)
+        uv, valid = projection if projection is not None else \
+            project_to_level(xyz, K, T_cam_radar, self.stride, image_hw, self.min_depth)
         q = self.w_p(f_pc)                                                   # Q^P [B, n, d]
         dp = self.offset(q).view(B, n, Hh, 1, P, 2)
         # Clamp keeps huge learned offsets finite and cheap; beyond [0, 1] the zero padding gives 0 anyway.
@@ -157,11 +179,14 @@ class ConcatFusion(nn.Module):
         self.shapes = _LevelShapes(hw)
         self.value = nn.Linear(c_img, d)
 
-    def forward(self, ops, xyz, f_pc, fmap, K, T_cam_radar, image_hw):
+    projects = True
+
+    def forward(self, ops, xyz, f_pc, fmap, K, T_cam_radar, image_hw, projection=None):
         self.shapes.check(fmap)
         B, n, _ = f_pc.shape
         h, w = self.shapes.hw
-        uv, valid = project_to_level(xyz, K, T_cam_radar, self.stride, image_hw, self.min_depth)
+        uv, valid = projection if projection is not None else \
+            project_to_level(xyz, K, T_cam_radar, self.stride, image_hw, self.min_depth)
         loc = (uv * self.shapes.inv_size).view(B, n, 1, 1, 1, 2).contiguous()
         wgt = valid.view(B, n, 1, 1, 1).contiguous()
         value = self.value(fmap.flatten(2).transpose(1, 2)).view(B, h * w, 1, self.d)
@@ -181,7 +206,9 @@ class TransformerFusion(nn.Module):
         self.w_v = nn.Linear(c_img, d)
         self.out = nn.Linear(d, d)
 
-    def forward(self, ops, xyz, f_pc, fmap, K, T_cam_radar, image_hw):
+    projects = False  # attends to every pixel: no projection
+
+    def forward(self, ops, xyz, f_pc, fmap, K, T_cam_radar, image_hw, projection=None):
         B, n, _ = f_pc.shape
         D = self.d // self.heads
         pix = fmap.flatten(2).transpose(1, 2)                                # [B, h*w, C_I]
@@ -203,4 +230,4 @@ def make_fusion(kind: str, c_point: int, c_img: int, d: int, heads: int, points:
     raise ValueError(f"fusion: no module for {kind!r}")
 
 
-__all__ = ["ARCFM", "ConcatFusion", "TransformerFusion", "make_fusion", "project_to_level"]
+__all__ = ["ARCFM", "ConcatFusion", "TransformerFusion", "make_fusion", "project_to_level", "project_levels"]

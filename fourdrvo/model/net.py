@@ -31,7 +31,7 @@ from .backend import OpBackend, get_backend
 from .config import NUM_LEVELS, ModelConfig
 from .confidence import PointConfidence, cloud_speed_median, velocity_features
 from .cost_volume import CostVolume, EmbeddingSetConv
-from .fusion import make_fusion
+from .fusion import make_fusion, project_levels
 from .image_pyramid import ImagePyramid, feature_map_sizes
 from .layers import full_precision, region
 from .loss import OdometryLoss
@@ -93,7 +93,7 @@ class FourDRVONet(nn.Module):
         pc1, pc2 = batch["pc1"], batch["pc2"]
         B = pc1.shape[0]
         with region("radar_pointnet"):
-            xs, fs = self.point_encoder(ops, torch.cat([pc1, pc2], 0))
+            xs, xyzs, fs = self.point_encoder.encode(ops, torch.cat([pc1, pc2], 0))
         if self.image_encoder is not None:
             img = torch.cat([batch["img1"], batch["img2"]], 0)
             with region("image_pyramid"):
@@ -102,20 +102,15 @@ class FourDRVONet(nn.Module):
             T_cr = torch.cat([batch["T_cam_radar"], batch["T_cam_radar"]], 0)
             hw = (img.shape[-2], img.shape[-1])
             with region("fusion"):
-                # Level 4 is only consumed through frame 1 (eq. 4 confidence, level-4 embedding): fuse frame 1 only.
-                # Levels without a consumer keep their radar features (never read).
-                feats = list(fs)
-                for key, fuse in self.fusion.items():
-                    i = int(key) - 1
-                    if i < POSE_LEVEL - 1:
-                        feats[i] = fuse(ops, xs[i][..., :3], fs[i], fmaps[i], K, T_cr, hw)
-                    else:
-                        feats[i] = fuse(ops, xs[i][:B, :, :3], fs[i][:B], fmaps[i][:B], K[:B], T_cr[:B], hw)
+                feats = self._fuse(ops, xyzs, fs, fmaps, K, T_cr, hw, B)
         else:
             feats = fs
-        # Split the Siamese batch back into frame 1 (k) and frame 2 (k+1).
-        xyz1 = [x[:B, :, :3] for x in xs]
-        xyz2 = [x[B:, :, :3] for x in xs]
+        # Split the Siamese batch back into frame 1 (k) and frame 2 (k+1). The coordinates are the
+        # encoder's contiguous ones (a batch slice stays contiguous): every op downstream (KNN, cost
+        # volume, interpolation) wants them contiguous and would otherwise copy the same slice
+        # again (~30 copies per forward).
+        xyz1 = [x[:B] for x in xyzs]
+        xyz2 = [x[B:] for x in xyzs]
         f1 = [f[:B] for f in feats]
         f2 = [f[B:] for f in feats[:POSE_LEVEL - 1]]  # frame-2 features of levels 1..3 (cost volumes)
         med = cloud_speed_median(pc1[..., 3])  # once per cloud, shared by all levels
@@ -150,6 +145,26 @@ class FourDRVONet(nn.Module):
             T = make_pose(R, t)
         return {"euler": eulers, "t": torch.stack(ts, 1), "T": T,
                 "confidence": c[..., 0].float(), "confidence_xyz": xyz1[prev]}
+
+    def _fuse(self, ops: OpBackend, xyzs, fs, fmaps, K, T_cr, hw, B: int):
+        """Fused features of the levels in ``self.fusion`` (radar features elsewhere: never read).
+        Level 4 is only consumed through frame 1 (eq. 4 confidence, level-4 embedding): fused for
+        frame 1 only. The points of all levels are projected in one call (``project_levels``)."""
+        fusers = [(int(key) - 1, fuse) for key, fuse in self.fusion.items()]
+        projecting = [(i, fuse) for i, fuse in fusers if fuse.projects]
+        projections = dict(zip((i for i, _ in projecting), project_levels(
+            [xyzs[i] for i, _ in projecting], K, T_cr, [f.stride for _, f in projecting], hw,
+            self.cfg.min_depth))) if projecting else {}
+        feats = list(fs)
+        for i, fuse in fusers:
+            proj = projections.get(i)
+            if i < POSE_LEVEL - 1:
+                feats[i] = fuse(ops, xyzs[i], fs[i], fmaps[i], K, T_cr, hw, projection=proj)
+            else:
+                proj = None if proj is None else (proj[0][:B], proj[1][:B])
+                feats[i] = fuse(ops, xyzs[i][:B], fs[i][:B], fmaps[i][:B], K[:B], T_cr[:B], hw,
+                                projection=proj)
+        return feats
 
     def loss(self, out: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """Eq. 10-12 on the output of ``forward`` (see ``OdometryLoss``)."""

@@ -42,24 +42,27 @@ class RadarSetAbstraction(nn.Module):
         self.fuse = LBR(3 * branch, 2 * branch)
         self.out = LBR(c_in + 2 * branch + 5, c_out)
 
-    def forward(self, ops: OpBackend, x5: torch.Tensor, feat: Optional[torch.Tensor]
-                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, ops: OpBackend, x5: torch.Tensor, feat: Optional[torch.Tensor],
+                xyz: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """
         Args:
             x5: ``[B, n, 5]`` float32 (x, y, z, v_r, RCS), radar frame.
             feat: ``[B, n, c_in]`` features of the previous level, or None at the input level.
+            xyz: ``x5[..., :3]`` contiguous, if the caller has it (saves a copy), else None.
         Returns:
-            ``(new_x5 [B, npoint, 5], new_feat [B, npoint, c_out], fps_idx [B, npoint] int64)``.
+            ``(new_x5 [B, npoint, 5], new_feat [B, npoint, c_out], fps_idx [B, npoint] int64,
+            new_xyz [B, npoint, 3] contiguous = new_x5[..., :3])``.
         """
         n = x5.shape[1]
         k = min(self.k, n)
         x5 = x5.contiguous()
-        xyz = x5[..., :3].contiguous()
+        xyz = x5[..., :3].contiguous() if xyz is None else xyz
         # sample_and_group spelled out with the primitive ops, so the sampled points' full 5-D
         # information and the neighbours' (x5, features) come from one gather each.
         fps_idx = ops.furthest_point_sample(xyz, self.npoint)
         new_x5 = ops.gather(x5, fps_idx)                          # [B, n', 5]
-        _, nbr = ops.knn(new_x5[..., :3].contiguous(), xyz, k)    # [B, n', K]
+        new_xyz = new_x5[..., :3].contiguous()
+        _, nbr = ops.knn(new_xyz, xyz, k)                         # [B, n', K]
         carried = x5 if feat is None else torch.cat([x5, feat], -1)
         grouped = ops.gather(carried, nbr)                        # [B, n', K, 5 + c_in]
         s = grouped[..., :3] - new_x5[:, :, None, :3]             # S: offsets to the sample
@@ -71,7 +74,7 @@ class RadarSetAbstraction(nn.Module):
         agg = self.fuse(emb).mean(2, keepdim=True).expand(-1, -1, k, -1)  # f^{k,a}, [B, n', K, 2b]
         parts = [agg, s, v, p] if feat is None else [grouped[..., 5:], agg, s, v, p]
         new_feat = self.out(torch.cat(parts, -1)).amax(2)
-        return new_x5, new_feat, fps_idx
+        return new_x5, new_feat, fps_idx, new_xyz
 
 
 class RadarPointNetPP(nn.Module):
@@ -97,13 +100,22 @@ class RadarPointNetPP(nn.Module):
             ``(x5_levels, feat_levels)``: lists of 4 tensors, index 0 = level 1 (N/2 points) ...
             index 3 = level 4 (N/16 points); ``x5 [B, n_l, 5]``, ``feat [B, n_l, point_channels[l]]``.
         """
-        xs, fs = [], []
-        x5, feat = points, None
-        for layer in self.levels:
-            x5, feat, _ = layer(ops, x5, feat)
-            xs.append(x5)
-            fs.append(feat)
+        xs, _, fs = self.encode(ops, points)
         return xs, fs
+
+    def encode(self, ops: OpBackend, points: torch.Tensor
+               ) -> Tuple[List[torch.Tensor], List[torch.Tensor], List[torch.Tensor]]:
+        """``forward`` plus the coordinates of every level as contiguous ``[B, n_l, 3]`` tensors
+        (``(x5_levels, xyz_levels, feat_levels)``): each level makes them for its KNN anyway, and
+        the cost volumes and interpolations downstream would otherwise copy them again."""
+        xs, xyzs, fs = [], [], []
+        x5, xyz, feat = points, None, None
+        for layer in self.levels:
+            x5, feat, _, xyz = layer(ops, x5, feat, xyz)
+            xs.append(x5)
+            xyzs.append(xyz)
+            fs.append(feat)
+        return xs, xyzs, fs
 
 
 __all__ = ["RadarPointNetPP", "RadarSetAbstraction"]
