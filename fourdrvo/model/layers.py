@@ -43,18 +43,42 @@ class LBR(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.linear(x)
         if self.bn is not None:
-            y = self.bn(y.reshape(-1, y.shape[-1])).reshape(y.shape)
+            y = batch_norm_rows(self.bn, y)
         return torch.relu(y) if self.relu else y
 
 
-def mlp(c_in: int, channels: Sequence[int], last_relu: bool = True) -> nn.Sequential:
+def batch_norm_rows(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+    """``bn`` over the channels (last dim) of ``x [..., C]``. Rows ``[M, C]`` go in as they are:
+    callers that keep their activations as rows save the reshape round trip (two dispatched views
+    per layer; the eager forward is bound by dispatch)."""
+    return bn(x) if x.dim() == 2 else bn(x.reshape(-1, x.shape[-1])).view(x.shape)
+
+
+def rows(x: torch.Tensor) -> torch.Tensor:
+    """``[..., C] -> [M, C]`` (a view for the contiguous activations of the model)."""
+    return x.reshape(-1, x.shape[-1])
+
+
+class MLP(nn.Sequential):
+    """``nn.Sequential`` of ``LBR`` / ``Linear`` layers (same parameter names) on channels-last
+    input ``[..., C_in] -> [..., C_out]``. A stack of several layers runs on the rows ``[M, C]``:
+    one reshape in and one out instead of two around every BatchNorm."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if len(self) == 1 or x.dim() == 2:
+            return super().forward(x)
+        y = super().forward(rows(x))
+        return y.view(*x.shape[:-1], y.shape[-1])
+
+
+def mlp(c_in: int, channels: Sequence[int], last_relu: bool = True) -> MLP:
     """A stack of ``LBR`` layers; the last one is a plain Linear when ``last_relu`` is False."""
     layers = []
     for i, c in enumerate(channels):
         last = i == len(channels) - 1
         layers.append(LBR(c_in, c) if (not last or last_relu) else nn.Linear(c_in, c))
         c_in = c
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
-__all__ = ["LBR", "mlp", "region", "full_precision"]
+__all__ = ["LBR", "MLP", "mlp", "rows", "batch_norm_rows", "region", "full_precision"]

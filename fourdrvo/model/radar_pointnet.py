@@ -24,7 +24,7 @@ from torch import nn
 
 from .backend import OpBackend
 from .config import NUM_LEVELS, ModelConfig
-from .layers import LBR
+from .layers import LBR, rows
 
 
 class RadarSetAbstraction(nn.Module):
@@ -65,14 +65,17 @@ class RadarSetAbstraction(nn.Module):
         _, nbr = ops.knn(new_xyz, xyz, k)                         # [B, n', K]
         carried = x5 if feat is None else torch.cat([x5, feat], -1)
         grouped = ops.gather(carried, nbr)                        # [B, n', K, 5 + c_in]
-        s = grouped[..., :3] - new_x5[:, :, None, :3]             # S: offsets to the sample
-        v, p = grouped[..., 3:4], grouped[..., 4:5]               # V, P: [B, n', K, 1] each
+        s = grouped[..., :3] - new_xyz[:, :, None]                # S: offsets to the sample
+        vp = grouped[..., 3:5]                                    # V, P: [B, n', K, 2]
+        # The embedding layers run on the rows [B * n' * K, C] of the groups (no reshape round trip
+        # around each BatchNorm: the eager forward is bound by dispatched ops).
         if self.unified:
-            emb = self.embed(torch.cat([s, v, p], -1))
+            emb = self.embed(rows(torch.cat([s, vp], -1)))
         else:
-            emb = torch.cat([self.embed_s(s), self.embed_v(v), self.embed_p(p)], -1)
-        agg = self.fuse(emb).mean(2, keepdim=True).expand(-1, -1, k, -1)  # f^{k,a}, [B, n', K, 2b]
-        parts = [agg, s, v, p] if feat is None else [grouped[..., 5:], agg, s, v, p]
+            vp_rows = rows(vp)
+            emb = torch.cat([self.embed_s(rows(s)), self.embed_v(vp_rows[:, :1]), self.embed_p(vp_rows[:, 1:])], -1)
+        agg = self.fuse(emb).view(*nbr.shape, -1).mean(2, keepdim=True).expand(-1, -1, k, -1)  # f^{k,a}, [B, n', K, 2b]
+        parts = [agg, s, vp] if feat is None else [grouped[..., 5:], agg, s, vp]  # f (+) f^{k,a} (+) S (+) V (+) P
         new_feat = self.out(torch.cat(parts, -1)).amax(2)
         return new_x5, new_feat, fps_idx, new_xyz
 
