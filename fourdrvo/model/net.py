@@ -114,7 +114,9 @@ class FourDRVONet(nn.Module):
         f1 = [f[:B] for f in feats]
         f2 = [f[B:] for f in feats[:POSE_LEVEL - 1]]  # frame-2 features of levels 1..3 (cost volumes)
         med = cloud_speed_median(pc1[..., 3])  # once per cloud, shared by all levels
-        vel1 = [velocity_features(x[:B, :, 3], median=med) for x in xs]
+        # One (elementwise) velocity_features call for the frame-1 points of all levels.
+        vel1 = list(velocity_features(torch.cat([x[:B, :, 3] for x in xs], 1), median=med)
+                    .split([x.shape[1] for x in xs], 1))
 
         i3, i4 = INITIAL_LEVEL - 1, POSE_LEVEL - 1
         with region("cost_volume"):
