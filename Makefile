@@ -1,5 +1,5 @@
 # The two commands of the README:
-#   make demo   - generate a synthetic clip, run the bundled model and the baselines, write plots
+#   make demo   - generate a synthetic clip, run the bundled model and the baselines: table, plots, trajectories
 #   make test   - set up everything (torch, requirements, the compiled ops) and run the test suite
 PYTHON ?= python
 TORCH_VERSION ?= 2.13.0
@@ -27,11 +27,9 @@ test-cuda: build
 cuda-check:
 	tools/check_cuda_compiles.sh
 
-DEMO_DATA ?= data/demo
+# The bundled 4DRVO-Net and GICP / KISS-ICP on a generated (and cached) 150-frame clip.
 demo: setup
-	@test -d $(DEMO_DATA)/radar || $(PYTHON) -m fourdrvo synth --out $(DEMO_DATA) --clips 2 --frames 120 --seed 7
-	$(PYTHON) -m fourdrvo baselines --data vod:$(DEMO_DATA) --out results/demo
-	@echo "results: results/demo/latest (table.md, plots/, trajectories/)"
+	$(PYTHON) -m fourdrvo demo
 
 bench:
 	$(PYTHON) benchmarks/bench_ops.py

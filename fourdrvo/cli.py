@@ -14,6 +14,7 @@ from typing import List, Optional
 
 # name -> (module, one-line help)
 SUBCOMMANDS = {
+    "demo": ("fourdrvo.demo", "the bundled 4DRVO-Net and GICP / KISS-ICP on a generated clip: table, plots, trajectories"),
     "doctor": ("fourdrvo.doctor", "report the torch/CUDA build and whether the compiled ops load"),
     "eval": ("fourdrvo.evaluate_cli", "evaluate trajectories or a checkpoint: tables and plots"),
     "baselines": ("fourdrvo.baselines_cli", "run the classical baselines (ICP, GICP, KISS-ICP, Doppler)"),

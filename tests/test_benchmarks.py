@@ -1,0 +1,32 @@
+"""The benchmark scripts stay runnable: every op case module imports and builds its cases, and each
+radar-scale CPU case runs once (a benchmark that rots silently is found here, not on the GPU)."""
+import importlib
+import os
+import sys
+
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+MODULES = ["fps_knn", "grouping", "deform", "cost_volume"]
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_op_cases_build_and_run_at_radar_scale(name):
+    mod = importlib.import_module(f"benchmarks.op_cases.{name}")
+    cases = mod.cases("cpu")
+    assert cases, name
+    radar = [c for c in cases if c.scale == "radar" and c.cpu]
+    assert radar, f"{name}: no radar-scale CPU case"
+    for case in radar[:3]:
+        for impl, fn in list(case.impls.items())[:2]:  # ours and the first baseline
+            out = fn()
+            if isinstance(out, torch.Tensor):
+                assert torch.isfinite(out.float()).all(), (case.op, impl)
+
+
+def test_bench_model_and_count_ops_import():
+    for name in ("benchmarks.bench_model", "benchmarks.count_ops", "benchmarks.bench_synth"):
+        importlib.import_module(name)
