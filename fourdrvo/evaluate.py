@@ -410,20 +410,32 @@ _SUFFIXES = (".kitti.txt", ".tum.txt", ".txt", ".kitti", ".tum")
 
 
 def load_trajectory_dir(path: PathLike, fmt: str = "auto", name: str = "dir") -> Dict[str, np.ndarray]:
-    """``<path>/<sequence>{.txt,.kitti.txt,.tum.txt,.kitti,.tum}`` -> sequence -> ``[n, 4, 4]`` (sorted)."""
+    """``<path>/<sequence>{.txt,.kitti.txt,.tum.txt,.kitti,.tum}`` -> sequence -> ``[n, 4, 4]`` (sorted).
+
+    A folder this package wrote holds each trajectory twice (``.kitti.txt`` and ``.tum.txt``): the
+    file of the format asked for is read (``auto``: the KITTI one). Two files of one sequence that
+    say nothing about their format (``a.txt`` and ``a.kitti``... in auto mode) are an error.
+    """
     root = Path(path)
     if not root.is_dir():
         raise ValueError(f"{name}: {root} is not a directory")
-    out: Dict[str, np.ndarray] = {}
+    found: Dict[str, Dict[str, Path]] = {}
     for f in sorted(root.iterdir()):
         if not f.is_file() or f.name.startswith("."):
             continue
         suf = next((s for s in _SUFFIXES if f.name.endswith(s)), None)
         if suf is None:
             continue
-        seq = f.name[: -len(suf)]
-        if seq in out:
-            raise ValueError(f"{name}: two trajectory files for sequence {seq!r} in {root}")
+        found.setdefault(f.name[: -len(suf)], {})[suf] = f
+    out: Dict[str, np.ndarray] = {}
+    for seq, files in found.items():
+        if len(files) == 1:
+            f = next(iter(files.values()))
+        elif set(files) == {".kitti.txt", ".tum.txt"}:
+            f = files[".tum.txt" if fmt == "tum" else ".kitti.txt"]
+        else:
+            raise ValueError(f"{name}: two trajectory files for sequence {seq!r} in {root}: "
+                             f"{sorted(p.name for p in files.values())}")
         out[seq] = read_trajectory(f, fmt)
     if not out:
         raise ValueError(f"{name}: no trajectory files (*.txt, *.kitti, *.tum) in {root}")

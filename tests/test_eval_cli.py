@@ -159,6 +159,16 @@ def test_baselines_cli_on_npz_clip(tmp_path, clip_seq, capsys):
     assert t["methods"]["gicp"]["settings"]["max_correspondence_distance"] == 1.0
     assert "## Runtime per frame [ms]" in (run / "table.md").read_text()
     assert "doppler" in capsys.readouterr().out
+    # The run's own folders (each trajectory as .kitti.txt and .tum.txt) feed files mode as they are:
+    # that is how models and baselines evaluated separately end up in one table.
+    tr = run / "trajectories"
+    for fmt in ("auto", "kitti", "tum"):
+        rc = main(["eval", "--gt", str(tr / "gt"), "--pred", f"g={tr / 'gicp'}", "--pred", f"d={tr / 'doppler'}",
+                   "--format", fmt, "--lengths", "5,10", "--out", str(tmp_path / f"files-{fmt}"), "--no-plots"])
+        assert rc == 0, fmt
+        t2 = json.loads((tmp_path / f"files-{fmt}" / "latest" / "table.json").read_text())
+        assert t2["methods"]["g"]["per_sequence"]["s1"]["t_rel"] == pytest.approx(
+            t["methods"]["gicp"]["per_sequence"]["s1"]["t_rel"], rel=1e-6)
 
 
 def test_frame_source_and_sequence_errors(tmp_path, clip_seq):

@@ -29,4 +29,4 @@ for m in "$OUT"/baselines/latest/trajectories/*/; do
   m=$(basename "$m"); [ "$m" = gt ] && continue
   preds+=(--pred "$m=$OUT/baselines/latest/trajectories/$m")
 done
-$PY -m fourdrvo eval --gt "$OUT/baselines/latest/trajectories/gt" "${preds[@]}" --out "$OUT/table" --no-progress
+$PY -m fourdrvo eval --gt "$OUT/baselines/latest/trajectories/gt" "${preds[@]}" --format kitti --out "$OUT/table" --no-progress
