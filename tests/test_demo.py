@@ -77,3 +77,18 @@ def test_demo_bad_arguments_name_the_problem(tmp_path, capsys):
     assert "--checkpoint" in capsys.readouterr().err
     assert main(["demo", "--baselines", "nope", "--data", str(tmp_path / "c"), "--no-progress"]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_demo_on_cuda_matches_cpu(demo_run, tmp_path):
+    import torch
+
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA device")
+    root, _ = demo_run
+    assert main(["demo", "--data", str(root / "clip"), "--out", str(tmp_path / "gpu"), "--frames", "50",
+                 "--baselines", "", "--device", "cuda", "--no-progress", "--no-plots"]) == 0
+    cpu = np.loadtxt(root / "out" / "latest" / "trajectories" / "4drvo-net" / "synth_000.kitti.txt")
+    gpu = np.loadtxt(tmp_path / "gpu" / "latest" / "trajectories" / "4drvo-net" / "synth_000.kitti.txt")
+    # same weights, same seeded point sampling: the trajectories agree up to float32 kernel rounding
+    # accumulated over 50 frames
+    np.testing.assert_allclose(gpu, cpu, atol=2e-2)
