@@ -66,6 +66,7 @@ class TrainConfig:
     max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
     max_val_pairs: int = 0              # 0 = all validation pairs
     time_limit_min: float = 0.0         # 0 = none; else stop at the last epoch boundary that fits
+    init: str = ""                      # start from these weights (.safetensors; fresh optimizer / schedule)
     val_every: int = 1
     progress: bool = True
     model: Dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
@@ -442,6 +443,14 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     model = build_model(mcfg, cfg.backend).to(device)
     start_epoch, best = 0, {}
     state = None
+    if cfg.init and resume:
+        raise ValueError("init: give either init (fine-tune from weights) or --resume (continue a run), not both")
+    if cfg.init:
+        # Fine-tuning: the weights only; the config must match (load_checkpoint names the first
+        # differing field) and optimizer, schedule and epochs start afresh.
+        if not os.path.isfile(cfg.init):
+            raise FileNotFoundError(f"init: {cfg.init} does not exist")
+        load_checkpoint(cfg.init, model=model, device=device)
     if resume:
         stem = find_checkpoint(resume)
         load_checkpoint(stem + ".safetensors", model=model, device=device)
@@ -563,6 +572,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any field, e.g. --set model.fusion=none --set max_steps_per_epoch=10")
     parser.add_argument("--resume", help="run directory or checkpoint to continue from (exactly)")
+    parser.add_argument("--init", help="fine-tune from a checkpoint's weights (e.g. the bundled model), "
+                                       "with a fresh optimizer and schedule")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -577,7 +588,7 @@ def config_from_args(args) -> TrainConfig:
         run_cfg = os.path.join(os.path.dirname(os.path.dirname(find_checkpoint(args.resume))), "config.json")
         if os.path.isfile(run_cfg):
             d.update(load_config_file(run_cfg))
-    for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed"):
+    for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed", "init"):
         v = getattr(args, name, None)
         if v is not None:
             d[name] = v

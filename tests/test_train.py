@@ -213,3 +213,21 @@ def test_non_finite_loss_stops_with_a_clear_error(data_dir, tmp_path, monkeypatc
     monkeypatch.setattr(FourDRVONet, "loss", nan_loss)
     with pytest.raises(FloatingPointError, match="epoch 1, step .*not finite"):
         train(_cfg(data_dir, tmp_path / "nan", epochs=1))
+
+
+def test_init_fine_tunes_from_weights_with_a_fresh_schedule(data_dir, tmp_path):
+    from fourdrvo.model.checkpoint import CheckpointMismatchError
+
+    src = train(_cfg(data_dir, tmp_path / "src", epochs=1))
+    stem = find_checkpoint(str(tmp_path / "src"))
+    # lr 0: the fine-tuning run must start from (and keep) exactly the source parameters
+    res = train(_cfg(data_dir, tmp_path / "ft", epochs=1, lr=0.0, init=stem + ".safetensors"))
+    a = dict(src["model"].named_parameters())
+    b = dict(res["model"].named_parameters())
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _log(res["run_dir"])[0]["epoch"] == 1  # epochs count afresh
+    other = dict(SMALL, k_group=4)
+    with pytest.raises(CheckpointMismatchError, match="k_group"):
+        train(_cfg(data_dir, tmp_path / "bad", epochs=1, init=stem + ".safetensors", model=other))
+    with pytest.raises(ValueError, match="not both"):
+        train(_cfg(data_dir, tmp_path / "src", init=stem + ".safetensors"), resume=str(tmp_path / "src"))
