@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import CUDA
 
 from fourdrvo.cli import main
 from fourdrvo.demo import BUNDLED
@@ -79,11 +80,8 @@ def test_demo_bad_arguments_name_the_problem(tmp_path, capsys):
     assert "nope" in capsys.readouterr().err
 
 
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_demo_on_cuda_matches_cpu(demo_run, tmp_path):
-    import torch
-
-    if not torch.cuda.is_available():
-        pytest.skip("needs a CUDA device")
     root, _ = demo_run
     assert main(["demo", "--data", str(root / "clip"), "--out", str(tmp_path / "gpu"), "--frames", "50",
                  "--baselines", "", "--device", "cuda", "--no-progress", "--no-plots"]) == 0

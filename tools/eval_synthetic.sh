@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# The result table of the trained models: every run under RUNS (its best-on-validation checkpoint)
-# and the classical baselines on the same held-out synthetic clips (a seed the training data never
-# used), combined into one table with plots.
-#   tools/eval_synthetic.sh                       # runs/synthetic/* -> results/synthetic/table
-#   RUNS=runs/synthetic HELD=data/heldout OUT=results/synthetic tools/eval_synthetic.sh
+# The result table of the trained models: each run's best-on-validation checkpoint and the classical
+# baselines on the same held-out synthetic clips (a seed the training data never used), combined
+# into one table with plots.
+#   tools/eval_synthetic.sh                       # every run under runs/synthetic -> results/synthetic/table
+#   RUNS="4drvo-net=runs/cpu-ft/4drvo-net 4drvo-net-gpu-only=runs/synthetic/4drvo-net runs/synthetic/radar-only" \
+#     tools/eval_synthetic.sh                     # RUNS entries: DIR (named after it) or NAME=DIR
 set -euo pipefail
 cd "$(dirname "$0")/.."
-RUNS=${RUNS:-runs/synthetic}
+RUNS=${RUNS:-$(ls -d runs/synthetic/*/ | tr '\n' ' ')}
 HELD=${HELD:-data/heldout}
 OUT=${OUT:-results/synthetic}
 SEQS=${SEQS:-synth_000,synth_001,synth_002}
@@ -16,10 +17,12 @@ if [ ! -f "$HELD/clips/split.json" ]; then
     --workers 2 --no-progress
 fi
 preds=()
-for run in "$RUNS"/*/; do
-  name=$(basename "$run")
-  stem=$($PY -c "import json,sys; print(json.load(open(sys.argv[1]))['checkpoint'])" "$run/checkpoints/best.json")
-  $PY -m fourdrvo eval --data "vod:$HELD" --sequences "$SEQS" --checkpoint "$run/checkpoints/$stem.safetensors" \
+for entry in $RUNS; do
+  if [[ $entry == *=* ]]; then name=${entry%%=*}; run=${entry#*=}; else run=$entry; name=$(basename "$run"); fi
+  ckpt=$($PY -c "import sys; from fourdrvo.train import find_checkpoint; print(find_checkpoint(sys.argv[1]))" \
+    "$run/checkpoints/best.json")
+  stem=$(basename "$ckpt")
+  $PY -m fourdrvo eval --data "vod:$HELD" --sequences "$SEQS" --checkpoint "$ckpt.safetensors" \
     --out "$OUT/models/$name" --no-plots --no-progress > /dev/null
   preds+=(--pred "$name=$OUT/models/$name/latest/trajectories/4drvo-net")
   echo "evaluated $name ($stem)"
