@@ -370,6 +370,44 @@ def test_cuda_equals_cpu(dtype):
         torch.testing.assert_close(x.cpu(), y, **tol)
 
 
+# Every CUDA kernel variant of cost_volume_preact against the float64 CPU result. Forward: float4
+# rows where C % 4 == 0 and the pointers are 16-byte aligned, scalar otherwise. Backward (float):
+# float4 with 16 lanes per row (C <= 64), 32 lanes (C <= 128), 32 lanes x 2 vectors (C <= 256, and
+# 256-channel slices beyond), scalar with 1 / 2 / 4 channels per lane (C not a multiple of 4, C <=
+# 32, misaligned grad) and 32 / 64 / 128-channel slices beyond. K = 21: two 16-row chunks, an odd
+# tail for the 2-rows-per-warp layout. Atomic and deterministic backward.
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("C", [7, 30, 32, 64, 128, 130, 256, 300])
+@pytest.mark.parametrize("K", [16, 21])
+@pytest.mark.parametrize("deterministic", [False, True])
+@pytest.mark.parametrize("misaligned", [False, True])
+def test_cuda_kernel_paths_equal_cpu(C, K, deterministic, misaligned):
+    a = cv_inputs(B=2, N=37, M=23, K=K, C=C, dtype=torch.float64, seed=C + K)
+    w = torch.randn(2, 37, K, C, dtype=torch.float64)
+    out_c, g_c = grads_of(cvp, a, w)
+    ag = {k: (v.float() if v.is_floating_point() else v).cuda() for k, v in a.items()}
+    wg = w.float().cuda()
+    if misaligned:  # storage offset of one element: the kernels must take their scalar paths
+        for k in ("feat1", "feat2"):
+            t = torch.empty(ag[k].numel() + 1, device="cuda")[1:].view_as(ag[k])
+            ag[k] = t.copy_(ag[k])
+        wg = torch.empty(wg.numel() + 1, device="cuda")[1:].view_as(wg).copy_(wg)
+    torch.use_deterministic_algorithms(deterministic)
+    try:
+        leaves = {k: ag[k].detach().clone().requires_grad_() for k in FLOAT_KEYS}
+        if misaligned:
+            for k in ("feat1", "feat2"):
+                leaves[k] = ag[k].detach().requires_grad_()
+        out_g = call_cv(cvp, {**ag, **leaves})
+        # a misaligned grad_out reaches the backward as is (it is contiguous)
+        g_g = dict(zip(FLOAT_KEYS, torch.autograd.grad(out_g, [leaves[k] for k in FLOAT_KEYS], wg)))
+    finally:
+        torch.use_deterministic_algorithms(False)
+    torch.testing.assert_close(out_g.double().cpu(), out_c, atol=2e-5, rtol=2e-5)
+    for k in FLOAT_KEYS:
+        torch.testing.assert_close(g_g[k].double().cpu(), g_c[k], atol=2e-3, rtol=2e-4, msg=k)
+
+
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 @pytest.mark.parametrize("C", [64, 300])
 def test_cuda_deterministic_backward_is_bitwise_reproducible(C):

@@ -60,6 +60,30 @@ FDR_HD void geo_code_backward(const T* ggeo, const GeoCode<T>& c, T* dp, T* dq) 
   }
 }
 
+// The backward only needs d(loss)/d(geo) through 7 linear combinations (the chain rule above is
+// linear in ggeo): P_d = ggeo[d] - ggeo[6+d], Q_d = ggeo[3+d] + ggeo[6+d] and ggeo[9]. Folding the
+// geo weight of one channel the same way, w7 = fold(w10), gives P, Q, R = grad_row . w7 directly:
+// 7 dot products per row instead of 10 (and 7 reductions across lanes on the GPU).
+template <typename T>
+FDR_HD void geo_weight_fold(const T* w10, T* w7) {
+  for (int d = 0; d < 3; ++d) {
+    w7[d] = w10[d] - w10[6 + d];
+    w7[3 + d] = w10[3 + d] + w10[6 + d];
+  }
+  w7[6] = w10[9];
+}
+
+// geo_code_backward from the folded sums g7 = [P (3), Q (3), ggeo[9]].
+template <typename T>
+FDR_HD void geo_code_backward_folded(const T* g7, const GeoCode<T>& c, T* dp, T* dq) {
+  const T t = g7[6] * c.inv_dist;
+  for (int d = 0; d < 3; ++d) {
+    const T radial = t * c.g[6 + d];
+    dq[d] = g7[3 + d] + radial;
+    dp[d] = g7[d] - radial;
+  }
+}
+
 inline void check_cost_volume_args(const at::Tensor& feat1, const at::Tensor& feat2, const at::Tensor& xyz1,
                                    const at::Tensor& xyz2, const at::Tensor& idx, const at::Tensor& geo_weight,
                                    const at::Tensor* bias) {

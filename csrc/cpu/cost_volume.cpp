@@ -101,7 +101,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     const auto opts = feat1_in.options().dtype(at_acc);
     const at::Tensor g = grad_in.to(at_acc).contiguous();
     const at::Tensor x1 = xyz1_in.to(at_acc).contiguous(), x2 = xyz2_in.to(at_acc).contiguous();
-    const at::Tensor wr = w_in.to(at_acc).contiguous();  // [C, 10]
+    // [C, 7]: the geo weight folded to the 7 combinations the chain rule needs (geo_weight_fold)
+    const at::Tensor w10 = w_in.to(at_acc).contiguous();
+    at::Tensor wr = at::empty({C, 7}, opts);
+    for (int64_t c = 0; c < C; ++c) geo_weight_fold(w10.data_ptr<acc_t>() + c * 10, wr.data_ptr<acc_t>() + c * 7);
     const at::Tensor idx = idx_in.contiguous();
     at::Tensor gf1 = at::zeros({B, N, C}, opts), gf2 = at::zeros({B, M, C}, opts);
     at::Tensor gx1 = at::zeros({B, N, 3}, opts), gx2 = at::zeros({B, M, 3}, opts);
@@ -140,15 +143,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
               acc_t* pwm = pw + m * C;
               for (int64_t c = 0; c < C; ++c) pwm[c] += gm * gr[c];
             }
-            // d(loss)/d(geo) = grad_row . geo_weight: ten independent accumulators (no serial chain).
-            acc_t ggeo[10] = {};
+            // d(loss)/d(geo), folded: grad_row . folded weight, seven independent accumulators.
+            acc_t g7[7] = {};
             for (int64_t c = 0; c < C; ++c) {
               const acc_t gv = gr[c];
-              const acc_t* wc = wrp + c * 10;
-              for (int m = 0; m < 10; ++m) ggeo[m] += gv * wc[m];
+              const acc_t* wc = wrp + c * 7;
+              for (int m = 0; m < 7; ++m) g7[m] += gv * wc[m];
             }
             acc_t dp[3], dq[3];
-            geo_code_backward(ggeo, gc, dp, dq);
+            geo_code_backward_folded(g7, gc, dp, dq);
             for (int d = 0; d < 3; ++d) {
               gx1p[bn * 3 + d] += dp[d];
               gx2p[bj * 3 + d] += dq[d];
