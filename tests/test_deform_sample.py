@@ -257,6 +257,27 @@ def test_cuda_equals_cpu(dtype, D):
         assert_close_scaled(x, y, dtype, what)
 
 
+# A level whose per-head value plane exceeds 256 KB is read with ld.global.cg (L1 bypass), the
+# others through L1: both load paths of every vector width (float4, 8 halves, double2, scalar),
+# forward and both backward paths, against the CPU kernels. Rows run head-major on the GPU.
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize("D", [30, 64])
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_cuda_large_and_small_levels_equal_cpu(dtype, D, deterministic):
+    shapes = [(40, 72), (3, 5)]  # 2880 px * 64 ch * 2..8 bytes > 256 KB for D = 64 in every dtype
+    inp = make_inputs(2, 40, 3, D, shapes, 3, dtype=dtype, seed=21)
+    go = torch.randn(2, 40, 3 * D, dtype=torch.float64).to(dtype)
+    c = grads(deform_sample, *inp, go)
+    torch.use_deterministic_algorithms(deterministic)
+    try:
+        g = grads(deform_sample, *[t.cuda() for t in inp], go.cuda())
+    finally:
+        torch.use_deterministic_algorithms(False)
+    for x, y, what in zip(g, c, ("out", "grad_value", "grad_loc", "grad_weight")):
+        assert_close_scaled(x, y, dtype, what)
+
+
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
 def test_cuda_deterministic_backward_is_bitwise_reproducible(dtype):

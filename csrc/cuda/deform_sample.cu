@@ -8,6 +8,11 @@
 // shuffling 8 values from one lane), then each lane gathers its channels of the valid corners with
 // vector loads and accumulates in float32 (float64 for float64). Rows whose D exceeds
 // G*VEC*NCH take several channel passes (the corner math is repeated per pass; only large D).
+// Groups take the rows head-major inside a batch element ((b, h, q) order, row_of_group): with
+// uniformly spread samples the value gathers are L2-bandwidth bound (B=8, Q=10000, 8 heads, 16
+// samples, D=32 float32: 5.2 GB of 128-byte corner lines per call), and this order keeps the few
+// (b, h) planes an SM works on at a time small enough for the small levels to be served from L1;
+// levels whose per-head plane exceeds L1 bypass it (ld.global.cg) so they do not evict those.
 // spatial_shapes and level_start_index are read on the device (a few cached loads per level): no
 // host synchronisation anywhere, so the op is CUDA-graph capturable. Inconsistent level values are
 // not detected here (that needs a device-to-host copy); common/bilinear.h bounds-checks every
@@ -38,7 +43,9 @@
 #include <torch/library.h>
 
 #include <cstdint>
+#include <cstring>
 #include <limits>
+#include <type_traits>
 #include <tuple>
 
 #include "common/bilinear.h"
@@ -121,9 +128,61 @@ __device__ __forceinline__ acc_t group_sum(acc_t v, unsigned mask, int G) {
 struct Dims {
   int64_t rows;  // B*Q*H
   int64_t QH;    // Q*H
+  int64_t Q;
   int S, H, D, L, P;
   int G, log2G;
 };
+
+// Groups walk the rows head-major inside a batch element: group t -> (b, h, q), so the blocks
+// resident on an SM at a time work on a few (b, h) value planes and the small levels' planes
+// (Deformable-DETR: 25x38 and 13x19 pixels x D = 122 KB and 32 KB per head in float32) stay in L1.
+// Returns the row index of (b, q, h) in loc / weight / out / grad_out ([B, Q, H, ...]).
+__device__ __forceinline__ int64_t row_of_group(int64_t t, const Dims& d, int64_t& b, int64_t& h) {
+  b = t / d.QH;
+  const int64_t rem = t - b * d.QH;
+  h = rem / d.Q;
+  const int64_t q = rem - h * d.Q;
+  return (b * d.Q + q) * d.H + h;
+}
+
+// A level whose value plane of one head is larger than L1 (256 KB on sm_90) cannot be reused from
+// it; its corner loads bypass L1 (ld.global.cg) so they do not evict the small levels' lines.
+constexpr int64_t kL1PlaneBytes = 256 * 1024;
+
+template <int VEC, typename scalar_t, typename acc_t>
+__device__ __forceinline__ void load_vec_l2(const scalar_t* __restrict__ p, acc_t (&out)[VEC]) {
+  if constexpr (std::is_same<scalar_t, float>::value && VEC == 4) {
+    const float4 u = __ldcg(reinterpret_cast<const float4*>(p));
+    out[0] = u.x, out[1] = u.y, out[2] = u.z, out[3] = u.w;
+  } else if constexpr (std::is_same<scalar_t, double>::value && VEC == 2) {
+    const double2 u = __ldcg(reinterpret_cast<const double2*>(p));
+    out[0] = u.x, out[1] = u.y;
+  } else if constexpr (std::is_same<scalar_t, float>::value || std::is_same<scalar_t, double>::value) {
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) out[e] = __ldcg(p + e);
+  } else if constexpr (sizeof(Pack<scalar_t, VEC>) == 16) {  // 8 halves / bfloat16s
+    const uint4 u = __ldcg(reinterpret_cast<const uint4*>(p));
+    Pack<scalar_t, VEC> pk;
+    memcpy(&pk, &u, 16);
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) out[e] = static_cast<acc_t>(pk.v[e]);
+  } else {
+    load_vec<VEC>(p, out);  // a scalar half / bfloat16: the plain load
+  }
+}
+
+// via_l1 is uniform over a level (and so over the group): the branch does not diverge, and costs
+// fewer registers than two template instantiations of the sample loop.
+template <int VEC, typename scalar_t, typename acc_t>
+__device__ __forceinline__ void load_value(const scalar_t* __restrict__ p, bool via_l1, acc_t (&out)[VEC]) {
+  if (via_l1) {
+    load_vec<VEC>(p, out);
+  } else {
+    load_vec_l2<VEC>(p, out);
+  }
+}
+
+
 
 template <typename scalar_t, typename acc_t, int VEC, int NCH>
 __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __restrict__ value,
@@ -133,11 +192,13 @@ __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __
                                                               const scalar_t* __restrict__ weight,
                                                               scalar_t* __restrict__ out, Dims d) {
   const int64_t t = int64_t(blockIdx.x) * kThreads + threadIdx.x;
-  const int64_t row = t >> d.log2G;
-  if (row >= d.rows) return;  // the whole group leaves together
+  const int64_t grp = t >> d.log2G;
+  if (grp >= d.rows) return;  // the whole group leaves together
   const int lane = int(t & (d.G - 1));
-  const int64_t b = row / d.QH, h = row % d.H;
+  int64_t b, h;
+  const int64_t row = row_of_group(grp, d, b, h);
   const int64_t pix_stride = int64_t(d.H) * d.D;
+  const int64_t plane_bytes_per_pixel = int64_t(d.D) * int64_t(sizeof(scalar_t));
   const scalar_t* vb = value + (b * d.S * d.H + h) * d.D;
   const int span = d.G * VEC * NCH;
   for (int c0 = 0; c0 < d.D; c0 += span) {
@@ -146,10 +207,8 @@ __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __
     for (int j = 0; j < NCH; ++j)
 #pragma unroll
       for (int e = 0; e < VEC; ++e) acc[j][e] = acc_t(0);
-    for (int l = 0; l < d.L; ++l) {
-      const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
-      if (!deform_level_ok(Hl, Wl, st, int64_t(d.S))) continue;
-      const int64_t i0 = (row * d.L + l) * d.P;
+    // One level's samples; via_l1: the L1 policy of its corner loads.
+    auto level = [&](bool via_l1, int64_t Hl, int64_t Wl, int64_t st, int64_t i0) {
       for (int p = 0; p < d.P; ++p) {
         const int64_t i = i0 + p;
         BilinearCorners<acc_t> c;
@@ -167,13 +226,19 @@ __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __
             const int ch = c0 + (j * d.G + lane) * VEC;
             if (ch < d.D) {
               acc_t v[VEC];
-              load_vec<VEC>(vr + ch, v);
+              load_value<VEC>(vr + ch, via_l1, v);
 #pragma unroll
               for (int e = 0; e < VEC; ++e) acc[j][e] += cw * v[e];
             }
           }
         }
       }
+    };
+    for (int l = 0; l < d.L; ++l) {
+      const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
+      if (!deform_level_ok(Hl, Wl, st, int64_t(d.S))) continue;
+      const int64_t i0 = (row * d.L + l) * d.P;
+      level(Hl * Wl * plane_bytes_per_pixel <= kL1PlaneBytes, Hl, Wl, st, i0);  // Hl, Wl <= S < 2^31
     }
 #pragma unroll
     for (int j = 0; j < NCH; ++j) {
@@ -191,12 +256,14 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
     acc_t* __restrict__ gv, acc_t* __restrict__ coef, void* __restrict__ keys, bool key32,
     scalar_t* __restrict__ grad_loc, scalar_t* __restrict__ grad_weight, Dims d) {
   const int64_t t = int64_t(blockIdx.x) * kThreads + threadIdx.x;
-  const int64_t row = t >> d.log2G;
-  if (row >= d.rows) return;  // the whole group leaves together, the shuffles below stay in-group
+  const int64_t grp = t >> d.log2G;
+  if (grp >= d.rows) return;  // the whole group leaves together, the shuffles below stay in-group
   const int lane = int(t & (d.G - 1));
   const unsigned mask = group_mask(d.G);
-  const int64_t b = row / d.QH, h = row % d.H;
+  int64_t b, h;
+  const int64_t row = row_of_group(grp, d, b, h);
   const int64_t pix_stride = int64_t(d.H) * d.D;
+  const int64_t plane_bytes_per_pixel = int64_t(d.D) * int64_t(sizeof(scalar_t));
   const int64_t vrow0 = (b * d.S * d.H + h) * d.D;  // value / grad_value offset of pixel 0
   const int64_t key_none = int64_t(d.rows / d.QH) * d.S * d.H;  // B*S*H: sorts after every real key
   const int span = d.G * VEC * NCH;
@@ -212,10 +279,8 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
       for (int e = 0; e < VEC; ++e) greg[j][e] = acc_t(0);
     }
   }
-  for (int l = 0; l < d.L; ++l) {
-    const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
-    const bool level_ok = deform_level_ok(Hl, Wl, st, int64_t(d.S));
-    const int64_t i0 = (row * d.L + l) * d.P;
+  // One level's samples; via_l1: the L1 policy of its corner loads.
+  auto level = [&](bool via_l1, bool level_ok, int64_t Hl, int64_t Wl, int64_t st, int64_t i0) {
     for (int p = 0; p < d.P; ++p) {
       const int64_t i = i0 + p;
       BilinearCorners<acc_t> c;
@@ -256,7 +321,7 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
             if (!(c.mask >> k & 1)) continue;
             const int64_t off = vrow0 + int64_t(c.idx[k]) * pix_stride + ch;
             acc_t v[VEC];
-            load_vec<VEC>(value + off, v);
+            load_value<VEC>(value + off, via_l1, v);
             acc_t s = acc_t(0);
 #pragma unroll
             for (int e = 0; e < VEC; ++e) s += g[e] * v[e];
@@ -293,6 +358,12 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
         }
       }
     }
+  };
+  for (int l = 0; l < d.L; ++l) {
+    const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
+    const bool level_ok = deform_level_ok(Hl, Wl, st, int64_t(d.S));
+    const int64_t i0 = (row * d.L + l) * d.P;
+    level(level_ok && Hl * Wl * plane_bytes_per_pixel <= kL1PlaneBytes, level_ok, Hl, Wl, st, i0);
   }
 }
 
@@ -331,7 +402,7 @@ Config make_config(int64_t B, int64_t S, int64_t H, int64_t D, int64_t L, int64_
   int G = pow2_at_least(std::max<int64_t>(1, (nvec + cfg.nch - 1) / cfg.nch), 1, 32);
   int log2G = 0;
   while ((1 << log2G) < G) ++log2G;
-  cfg.d = Dims{B * Q * H, Q * H, int(S), int(H), int(D), int(L), int(P), G, log2G};
+  cfg.d = Dims{B * Q * H, Q * H, Q, int(S), int(H), int(D), int(L), int(P), G, log2G};
   return cfg;
 }
 
