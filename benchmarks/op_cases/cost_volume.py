@@ -15,9 +15,28 @@ from torch import nn
 
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
-from fourdrvo_ops.cost_volume import _gather_rows, geometric_code
 
 from . import Case
+
+
+# The baseline is plain PyTorch throughout (as when the first H100 numbers were taken): the package's
+# geometric_code now gathers with the fourdrvo gather op, so the torch versions live here.
+def _gather_rows(features, idx):
+    """``features[b, idx[b, ...]]`` -> ``[B, ..., C]`` with zero rows for idx -1 (torch.gather)."""
+    B, _, C = features.shape
+    flat = idx.reshape(B, -1)
+    g = torch.gather(features, 1, flat.clamp(min=0)[..., None].expand(-1, -1, C))
+    g = torch.where((flat >= 0)[..., None], g, torch.zeros((), dtype=g.dtype, device=g.device))
+    return g.reshape(*idx.shape, C)
+
+
+def geometric_code(xyz1, xyz2, idx):
+    q = _gather_rows(xyz2, idx)
+    p = xyz1[:, :, None, :].expand_as(q)
+    diff = q - p
+    dist = torch.sqrt((diff * diff).sum(-1, keepdim=True).clamp(min=1e-20))
+    code = torch.cat([p, q, diff, dist], -1)
+    return torch.where((idx >= 0)[..., None], code, torch.zeros((), dtype=code.dtype, device=code.device))
 
 
 def _unfused_layer1(lin, f1, f2, x1, x2, idx):

@@ -9,7 +9,16 @@
 //
 // softmax_aggregate: parallel over (b, n); per channel a max pass and an exp/sum pass over the K
 // neighbours (padded neighbours skipped), all in the accumulation dtype; the backward recomputes
-// the softmax the same way and needs no scatter (everything is per (b, n, c)).
+// the softmax the same way and needs no scatter (everything is per (b, n, c)). In float the
+// channel loops vectorise (a polynomial exp_f32 instead of libm's scalar expf; AVX-512 / AVX2
+// clones picked at load time).
+// This file is compiled without -ftrapping-math (the pragma must precede the includes to take
+// effect): under it GCC does not if-convert the clamps / selects of the softmax's exp and leaves
+// those loops scalar. Only the guarantee about FP exception flags goes; results are the same IEEE
+// operations in the same order (no reassociation; -ffp-contract=off still holds).
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("no-trapping-math")
+#endif
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
@@ -17,12 +26,17 @@
 #include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
+#include <bit>
+#include <cstring>
 #include <cmath>
+#include <cstdint>
 #include <limits>
 #include <tuple>
+#include <type_traits>
 #include <vector>
 
 #include "common/cost_volume_checks.h"
+
 
 namespace fourdrvo {
 namespace {
@@ -185,36 +199,214 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
   return {g_f1, g_f2, g_x1, g_x2, g_w, g_b};
 }
 
+
+// float exp for the softmax loops, written so that GCC vectorises the channel loops it sits in
+// (std::exp is a scalar libm call per element). Cephes expf: x = n ln2 + r, |r| <= ln2 / 2, a
+// degree-6 polynomial for e^r (about 1 ulp), 2^n built in the exponent bits. n comes from the
+// 1.5 * 2^23 rounding trick (no float -> int conversion). Valid for x <= 88; x < -87.3 (results
+// below FLT_MIN, and -inf) gives 0. The softmax only evaluates it at x - max <= 0.
+inline float exp_f32(float x) {
+  const float hi = 88.0f, lo = -87.3f;
+  float xc = x > hi ? hi : x;
+  xc = xc < lo ? lo : xc;
+  const float t = xc * 1.44269504088896341f + 12582912.0f;  // round(x / ln2) in the low mantissa bits
+  const float fn = t - 12582912.0f;
+  const int32_t n = std::bit_cast<int32_t>(t) - 0x4B400000;  // the integer, -126 <= n <= 127
+  const float r = (xc - fn * 0.693359375f) - fn * -2.12194440e-4f;
+  float y = 1.9875691500e-4f;
+  y = y * r + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = (y * (r * r) + r) + 1.0f;
+  const float e = y * std::bit_cast<float>((n + 127) << 23);
+  return x < lo ? 0.0f : e;
+}
+
 // Per (b, n): max over the valid neighbours of each channel, then exp-sum and the weighted sum.
 // A channel whose neighbours are all padded (or all -inf) gets l = 0 and output 0.
 // `keep` (optional, [K, C]) receives the exps so the backward need not recompute them.
-template <typename scalar_t, typename acc_t>
-void softmax_stats(const scalar_t* s, const scalar_t* v, const int64_t* ip, int64_t K, int64_t C, acc_t* mx,
-                   acc_t* l, acc_t* acc, acc_t* keep = nullptr) {
-  const acc_t ninf = -std::numeric_limits<acc_t>::infinity();
+// float: blocks of 16 channels in registers over the K neighbours, branch-free; compiled for
+// AVX-512, AVX2 and baseline x86-64 and picked at load time (target_clones), since the extension
+// is built without -m flags.
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+#define FDR_SOFTMAX_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define FDR_SOFTMAX_CLONES
+#endif
+
+#if defined(__GNUC__) && !defined(__clang__)
+// 16 channels as one GCC vector (one zmm under AVX-512, two ymm under AVX2, four xmm baseline): the
+// channel block's max / sum / weighted sum stay in registers over the K neighbours.
+// (-Wpsabi: GCC notes that a 64-byte vector passed by value has an ISA-dependent ABI; these are
+// only ever inlined, see below.)
+#pragma GCC diagnostic ignored "-Wpsabi"
+typedef float v16f __attribute__((vector_size(64)));
+typedef int32_t v16i __attribute__((vector_size(64)));
+
+__attribute__((always_inline)) inline v16f load16(const float* p) {
+  v16f x;
+  std::memcpy(&x, p, sizeof x);
+  return x;
+}
+__attribute__((always_inline)) inline void store16(float* p, v16f x) { std::memcpy(p, &x, sizeof x); }
+__attribute__((always_inline)) inline v16f splat16(float f) { return v16f{} + f; }
+
+// exp_f32 on 16 lanes, the same operations. These helpers take and return vectors by value: they
+// must be inlined into the target_clones callers (an out-of-line call would cross ISAs' vector
+// ABIs), hence always_inline.
+__attribute__((always_inline)) inline v16f exp16(v16f x) {
+  const v16f hi = splat16(88.0f), lo = splat16(-87.3f), zero = splat16(0.0f);
+  v16f xc = x > hi ? hi : x;
+  xc = xc < lo ? lo : xc;
+  const v16f t = xc * 1.44269504088896341f + 12582912.0f;
+  const v16f fn = t - 12582912.0f;
+  const v16i n = (v16i)t - 0x4B400000;
+  const v16f r = (xc - fn * 0.693359375f) - fn * -2.12194440e-4f;
+  v16f y = splat16(1.9875691500e-4f);
+  y = y * r + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = (y * (r * r) + r) + 1.0f;
+  const v16f e = y * (v16f)((n + 127) << 23);
+  return x < lo ? zero : e;
+}
+#define FDR_SOFTMAX_V16 1
+#endif
+
+FDR_SOFTMAX_CLONES
+void softmax_stats_f32(const float* __restrict s, const float* __restrict v, const int64_t* ip, int64_t K, int64_t C,
+                       float* __restrict mx, float* __restrict l, float* __restrict acc, float* __restrict keep) {
+  const float ninf = -std::numeric_limits<float>::infinity();
+  int64_t c0 = 0;
+#if defined(FDR_SOFTMAX_V16)
+  for (; c0 + 16 <= C; c0 += 16) {
+    const v16f vninf = splat16(ninf), vzero = splat16(0.0f);
+    v16f m = vninf;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      const v16f x = load16(s + k * C + c0);
+      m = x > m ? x : m;
+    }
+    m = m == vninf ? vzero : m;  // all -inf: every exp is 0
+    v16f sl = vzero, sa = vzero;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      const v16f e = exp16(load16(s + k * C + c0) - m);
+      if (keep) store16(keep + k * C + c0, e);
+      sl += e;
+      sa += e * load16(v + k * C + c0);
+    }
+    store16(mx + c0, m);
+    store16(l + c0, sl);
+    store16(acc + c0, sa);
+  }
+#endif
+  // the remaining channels (all of them without GCC vectors), one at a time
+  for (int64_t c = c0; c < C; ++c) {
+    float m = ninf;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      m = s[k * C + c] > m ? s[k * C + c] : m;
+    }
+    m = m == ninf ? 0.0f : m;
+    float sl = 0.0f, sa = 0.0f;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      const float e = exp_f32(s[k * C + c] - m);
+      if (keep) keep[k * C + c] = e;
+      sl += e;
+      sa += e * v[k * C + c];
+    }
+    mx[c] = m;
+    l[c] = sl;
+    acc[c] = sa;
+  }
+}
+
+// The backward's per-row pass from the stats: gv = w g, gs = w g (v - out), w = e / l.
+FDR_SOFTMAX_CLONES
+void softmax_grads_f32(const float* __restrict v, const float* __restrict ex, const float* __restrict inv,
+                       const float* __restrict out, const float* __restrict go, int64_t C, float* __restrict gs,
+                       float* __restrict gv) {
+  for (int64_t c = 0; c < C; ++c) {
+    const float wg = (ex[c] * inv[c]) * go[c];
+    gv[c] = wg;
+    gs[c] = wg * (v[c] - out[c]);
+  }
+}
+
+
+// Double: the same passes with std::exp.
+void softmax_stats_f64(const double* s, const double* v, const int64_t* ip, int64_t K, int64_t C, double* mx,
+                       double* l, double* acc, double* keep) {
+  const double ninf = -std::numeric_limits<double>::infinity();
   for (int64_t c = 0; c < C; ++c) {
     mx[c] = ninf;
-    l[c] = acc_t(0);
-    acc[c] = acc_t(0);
+    l[c] = 0.0;
+    acc[c] = 0.0;
   }
   for (int64_t k = 0; k < K; ++k) {
     if (ip && ip[k] < 0) continue;
-    const scalar_t* sk = s + k * C;
-    for (int64_t c = 0; c < C; ++c) {
-      const acc_t x = static_cast<acc_t>(sk[c]);
-      mx[c] = x > mx[c] ? x : mx[c];
-    }
+    const double* sk = s + k * C;
+    for (int64_t c = 0; c < C; ++c) mx[c] = sk[c] > mx[c] ? sk[c] : mx[c];
   }
-  for (int64_t c = 0; c < C; ++c) mx[c] = mx[c] == ninf ? acc_t(0) : mx[c];  // all -inf: every exp is 0
+  for (int64_t c = 0; c < C; ++c) mx[c] = mx[c] == ninf ? 0.0 : mx[c];
   for (int64_t k = 0; k < K; ++k) {
     if (ip && ip[k] < 0) continue;
-    const scalar_t* sk = s + k * C;
-    const scalar_t* vk = v + k * C;
+    const double* sk = s + k * C;
+    const double* vk = v + k * C;
     for (int64_t c = 0; c < C; ++c) {
-      const acc_t e = std::exp(static_cast<acc_t>(sk[c]) - mx[c]);
+      const double e = std::exp(sk[c] - mx[c]);
       if (keep) keep[k * C + c] = e;
       l[c] += e;
-      acc[c] += e * static_cast<acc_t>(vk[c]);
+      acc[c] += e * vk[c];
+    }
+  }
+}
+
+inline void softmax_stats(const float* s, const float* v, const int64_t* ip, int64_t K, int64_t C, float* mx,
+                          float* l, float* acc, float* keep = nullptr) {
+  softmax_stats_f32(s, v, ip, K, C, mx, l, acc, keep);
+}
+inline void softmax_stats(const double* s, const double* v, const int64_t* ip, int64_t K, int64_t C, double* mx,
+                          double* l, double* acc, double* keep = nullptr) {
+  softmax_stats_f64(s, v, ip, K, C, mx, l, acc, keep);
+}
+
+// Rows of scalar_t as acc_t: the input itself when they agree, else converted into `tmp`.
+template <typename scalar_t, typename acc_t>
+const acc_t* as_acc(const scalar_t* p, int64_t n, acc_t* tmp) {
+  if constexpr (std::is_same<scalar_t, acc_t>::value) {
+    (void)n;
+    (void)tmp;
+    return p;
+  } else {
+    for (int64_t i = 0; i < n; ++i) tmp[i] = static_cast<acc_t>(p[i]);
+    return tmp;
+  }
+}
+
+// One neighbour row of the backward: gv = w g, gs = w g (v - out), w = e * inv.
+template <typename scalar_t, typename acc_t>
+void softmax_grads_row(const acc_t* v, const acc_t* ex, const acc_t* inv, const acc_t* out, const acc_t* go,
+                       int64_t C, acc_t* tgs, acc_t* tgv, scalar_t* gs, scalar_t* gv) {
+  if constexpr (std::is_same<acc_t, float>::value && std::is_same<scalar_t, float>::value) {
+    softmax_grads_f32(v, ex, inv, out, go, C, gs, gv);
+  } else if constexpr (std::is_same<acc_t, float>::value) {
+    softmax_grads_f32(v, ex, inv, out, go, C, tgs, tgv);
+    for (int64_t c = 0; c < C; ++c) {
+      gs[c] = static_cast<scalar_t>(tgs[c]);
+      gv[c] = static_cast<scalar_t>(tgv[c]);
+    }
+  } else {
+    for (int64_t c = 0; c < C; ++c) {
+      const acc_t wg = (ex[c] * inv[c]) * go[c];
+      gv[c] = static_cast<scalar_t>(wg);
+      gs[c] = static_cast<scalar_t>(wg * (v[c] - out[c]));
     }
   }
 }
@@ -233,11 +425,14 @@ at::Tensor softmax_aggregate_cpu(const at::Tensor& scores_in, const at::Tensor& 
     const int64_t* ip = idx.defined() ? idx.data_ptr<int64_t>() : nullptr;
     scalar_t* op = out.data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
+    constexpr bool convert = !std::is_same<scalar_t, acc_t>::value;
     at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
-      std::vector<acc_t> buf(3 * C);
-      acc_t *mx = buf.data(), *l = mx + C, *acc = l + C;
+      std::vector<acc_t> buf(3 * C + (convert ? 2 * K * C : 0));
+      acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *ts = acc + C, *tv = ts + K * C;
       for (int64_t bn = r0; bn < r1; ++bn) {
-        softmax_stats(sp + bn * K * C, vp + bn * K * C, ip ? ip + bn * K : nullptr, K, C, mx, l, acc);
+        const acc_t* s = as_acc(sp + bn * K * C, K * C, ts);
+        const acc_t* v = as_acc(vp + bn * K * C, K * C, tv);
+        softmax_stats(s, v, ip ? ip + bn * K : nullptr, K, C, mx, l, acc);
         scalar_t* o = op + bn * C;
         for (int64_t c = 0; c < C; ++c) o[c] = static_cast<scalar_t>(l[c] > acc_t(0) ? acc[c] / l[c] : acc_t(0));
       }
@@ -269,12 +464,14 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tens
     const int64_t* ip = idx.defined() ? idx.data_ptr<int64_t>() : nullptr;
     scalar_t *gsp = gs.data_ptr<scalar_t>(), *gvp = gv.data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
+    constexpr bool convert = !std::is_same<scalar_t, acc_t>::value;
     at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
-      std::vector<acc_t> buf((4 + K) * C);
+      std::vector<acc_t> buf((4 + K) * C + (convert ? 2 * K * C + 2 * C : 0));
       acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *go = acc + C, *ex = go + C;
+      acc_t *ts = ex + K * C, *tv = ts + K * C, *tgs = tv + K * C, *tgv = tgs + C;
       for (int64_t bn = r0; bn < r1; ++bn) {
-        const scalar_t* s = sp + bn * K * C;
-        const scalar_t* v = vp + bn * K * C;
+        const acc_t* s = as_acc(sp + bn * K * C, K * C, ts);
+        const acc_t* v = as_acc(vp + bn * K * C, K * C, tv);
         const int64_t* ik = ip ? ip + bn * K : nullptr;
         softmax_stats(s, v, ik, K, C, mx, l, acc, ex);
         // d out / d v_k = w_k, d out / d s_k = w_k (v_k - out); l[c] becomes 1/l, acc[c] the output.
@@ -291,14 +488,9 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tens
             for (int64_t c = 0; c < C; ++c) gsk[c] = gvk[c] = scalar_t(0);
             continue;
           }
-          const scalar_t* vk = v + k * C;
+          const acc_t* vk = v + k * C;
           const acc_t* ek = ex + k * C;
-          for (int64_t c = 0; c < C; ++c) {
-            const acc_t w = ek[c] * l[c];
-            const acc_t wg = w * go[c];
-            gvk[c] = static_cast<scalar_t>(wg);
-            gsk[c] = static_cast<scalar_t>(wg * (static_cast<acc_t>(vk[c]) - acc[c]));
-          }
+          softmax_grads_row(vk, ek, l, acc, go, C, tgs, tgv, gsk, gvk);
         }
       }
     });
