@@ -162,10 +162,17 @@ def _save_nothing(ctx, inputs, output):
     pass
 
 
-torch.library.register_autograd("fourdrvo::cost_volume_preact", _cv_backward, setup_context=_cv_setup_context)
+# The autograd of cost_volume_preact and softmax_aggregate themselves is registered in C++
+# (csrc/autograd_cost_volume.cpp: the Python autograd path costs more host time than the kernels
+# at radar scale); _cv_backward / _sa_backward above are the same formulas, kept for reference and
+# as the registration to fall back to if the C++ one is absent (a build without it).
+if not torch._C._dispatch_has_kernel_for_dispatch_key("fourdrvo::cost_volume_preact", "Autograd"):
+    torch.library.register_autograd("fourdrvo::cost_volume_preact", _cv_backward, setup_context=_cv_setup_context)
+if not torch._C._dispatch_has_kernel_for_dispatch_key("fourdrvo::softmax_aggregate", "Autograd"):
+    torch.library.register_autograd("fourdrvo::softmax_aggregate", _sa_backward, setup_context=_sa_setup_context)
+# The backward ops: the C++ backward records them under create_graph, and these raise.
 torch.library.register_autograd("fourdrvo::_cost_volume_preact_backward", _no_double_backward_cv,
                                 setup_context=_save_nothing)
-torch.library.register_autograd("fourdrvo::softmax_aggregate", _sa_backward, setup_context=_sa_setup_context)
 torch.library.register_autograd("fourdrvo::_softmax_aggregate_backward", _no_double_backward_sa,
                                 setup_context=_save_nothing)
 

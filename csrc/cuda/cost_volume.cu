@@ -129,7 +129,7 @@ __global__ void __launch_bounds__(kThreads) cv_forward_kernel(
     const scalar_t* __restrict__ f1, const scalar_t* __restrict__ f2, const scalar_t* __restrict__ x1,
     const scalar_t* __restrict__ x2, const int64_t* __restrict__ idx, const scalar_t* __restrict__ w,
     const scalar_t* __restrict__ bias, scalar_t* __restrict__ out, int64_t rows, int N, int M, int K, int C,
-    int log2_tpr) {
+    int log2_tpr, int64_t w_s0, int64_t w_s1) {
   __shared__ __align__(16) acc_t s_geo[kTile][12];  // 10 used; 12 keeps each row 16-byte aligned
   __shared__ int64_t s_f1[kTile];                   // feat1 row offset bn * C
   __shared__ int64_t s_f2[kTile];                   // feat2 row offset bj * C, -1: padding
@@ -179,7 +179,7 @@ __global__ void __launch_bounds__(kThreads) cv_forward_kernel(
         for (int e = 0; e < V; ++e) {
           br[e] = ld<acc_t>(bias + c + e);
 #pragma unroll
-          for (int m = 0; m < 10; ++m) wr[e][m] = ld<acc_t>(w + int64_t(c + e) * 10 + m);
+          for (int m = 0; m < 10; ++m) wr[e][m] = ld<acc_t>(w + int64_t(c + e) * w_s0 + m * w_s1);
         }
         loaded = cg;
       }
@@ -281,7 +281,7 @@ __global__ void __launch_bounds__(kThreads) cv_backward_kernel(
     const int64_t* __restrict__ idx, const scalar_t* __restrict__ w, acc_t* __restrict__ gf1,
     acc_t* __restrict__ gf2_atomic, acc_t* __restrict__ gx1, acc_t* __restrict__ gx2_atomic,
     acc_t* __restrict__ gx2_contrib, int64_t* __restrict__ dest, acc_t* __restrict__ partial, int64_t BN, int N,
-    int M, int K, int ld_c, int c0, int cn, bool accumulate) {
+    int M, int K, int ld_c, int c0, int cn, bool accumulate, int64_t w_s0, int64_t w_s1) {
   constexpr int RPW = 32 / TPR;
   constexpr int CH = TPR * CPT * V;
   __shared__ __align__(16) acc_t ws[7][CH];                // folded geo weight of the slice, [m][channel]
@@ -294,7 +294,7 @@ __global__ void __launch_bounds__(kThreads) cv_backward_kernel(
     if (e < cn) {
       acc_t w10[10];
 #pragma unroll
-      for (int m = 0; m < 10; ++m) w10[m] = ld<acc_t>(w + int64_t(c0 + e) * 10 + m);
+      for (int m = 0; m < 10; ++m) w10[m] = ld<acc_t>(w + int64_t(c0 + e) * w_s0 + m * w_s1);
       geo_weight_fold(w10, f);
     }
 #pragma unroll
@@ -621,8 +621,10 @@ at::Tensor cost_volume_preact_cuda(const at::Tensor& feat1_in, const at::Tensor&
   at::Tensor out = at::empty({B, N, K, C}, feat1_in.options());
   if (out.numel() == 0) return out;
   const at::Tensor f1 = feat1_in.contiguous(), f2 = feat2_in.contiguous(), x1 = xyz1_in.contiguous(),
-                   x2 = xyz2_in.contiguous(), idx = idx_in.contiguous(), w = w_in.contiguous(),
-                   bias = bias_in.contiguous();
+                   x2 = xyz2_in.contiguous(), idx = idx_in.contiguous(), bias = bias_in.contiguous();
+  // geo_weight is read with its strides: cost_volume_linear passes a column slice of the Linear
+  // weight, and a copy would be one more launch per call (the kernel reads it once per thread).
+  const at::Tensor& w = w_in;
   const int64_t rows = B * N * K;
   const int dev = f1.get_device();
   auto stream = c10::cuda::getCurrentCUDAStream();
@@ -641,7 +643,7 @@ at::Tensor cost_volume_preact_cuda(const at::Tensor& feat1_in, const at::Tensor&
       kernel<<<blocks, kThreads, 0, stream>>>(f1.data_ptr<scalar_t>(), f2.data_ptr<scalar_t>(), x1.data_ptr<scalar_t>(),
                                               x2.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), w.data_ptr<scalar_t>(),
                                               bias.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), rows, int(N),
-                                              int(M), int(K), int(C), log2_tpr);
+                                              int(M), int(K), int(C), log2_tpr, w.stride(0), w.stride(1));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if (vec) {
@@ -658,7 +660,7 @@ template <typename scalar_t, typename acc_t, int V, int TPR, int CPT>
 void launch_backward(int dev, cudaStream_t stream, const scalar_t* g, const scalar_t* x1, const scalar_t* x2,
                      const int64_t* idx, const scalar_t* w, acc_t* gf1, acc_t* gf2a, acc_t* gx1, acc_t* gx2a,
                      acc_t* contrib, int64_t* dest, const at::TensorOptions& opts, acc_t* gw, acc_t* gb, int64_t BN,
-                     int N, int M, int K, int C) {
+                     int N, int M, int K, int C, int64_t w_s0, int64_t w_s1) {
   constexpr int CH = TPR * CPT * V;
   constexpr auto kernel = cv_backward_kernel<scalar_t, acc_t, V, TPR, CPT>;
   const int64_t cap = int64_t(sm_count(dev)) * resident_blocks<kernel>();
@@ -667,7 +669,7 @@ void launch_backward(int dev, cudaStream_t stream, const scalar_t* g, const scal
   for (int c0 = 0; c0 < C; c0 += CH) {
     const int cn = std::min(CH, C - c0);
     kernel<<<blocks, kThreads, 0, stream>>>(g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, dest,
-                                            partial.data_ptr<acc_t>(), BN, N, M, K, C, c0, cn, c0 > 0);
+                                            partial.data_ptr<acc_t>(), BN, N, M, K, C, c0, cn, c0 > 0, w_s0, w_s1);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     cv_reduce_partials_kernel<acc_t><<<unsigned(ceil_div(11 * cn * 32, 256)), 256, 0, stream>>>(
         partial.data_ptr<acc_t>(), int(blocks), c0, cn, gw, gb);
@@ -682,10 +684,10 @@ template <typename scalar_t, typename acc_t>
 void dispatch_backward(int dev, cudaStream_t stream, const scalar_t* g, const scalar_t* x1, const scalar_t* x2,
                        const int64_t* idx, const scalar_t* w, acc_t* gf1, acc_t* gf2a, acc_t* gx1, acc_t* gx2a,
                        acc_t* contrib, int64_t* dest, const at::TensorOptions& opts, acc_t* gw, acc_t* gb, int64_t BN,
-                       int N, int M, int K, int C) {
+                       int N, int M, int K, int C, int64_t w_s0, int64_t w_s1) {
 #define FDR_CV_BWD(V, TPR, CPT)                                                                                \
   launch_backward<scalar_t, acc_t, V, TPR, CPT>(dev, stream, g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, \
-                                                dest, opts, gw, gb, BN, N, M, K, C)
+                                                dest, opts, gw, gb, BN, N, M, K, C, w_s0, w_s1)
   if constexpr (std::is_same<scalar_t, float>::value) {
     if (C > 32 && C % 4 == 0 && aligned_to(g, 16)) {
       if (C <= 64) {
@@ -722,7 +724,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
     at::globalContext().alertNotDeterministic("fourdrvo::_cost_volume_preact_backward (CUDA atomicAdd)");
   }
   const at::Tensor grad = grad_in.contiguous(), x1 = xyz1_in.contiguous(), x2 = xyz2_in.contiguous(),
-                   idx = idx_in.contiguous(), w = w_in.contiguous();
+                   idx = idx_in.contiguous();
+  const at::Tensor& w = w_in;  // read with its strides (see the forward)
   const int64_t BN = B * N, R = B * N * K;
   const auto st = feat1_in.scalar_type();
   at::Tensor r_f1, r_f2, r_x1, r_x2, r_w, r_b;
@@ -754,7 +757,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
       acc_t *gf1p = gf1.data_ptr<acc_t>(), *gx1p = gx1.data_ptr<acc_t>(), *gwp = gw.data_ptr<acc_t>(),
             *gbp = gb.data_ptr<acc_t>();
       dispatch_backward<scalar_t, acc_t>(dev, stream, gp, x1p, x2p, ip, wp, gf1p, gf2a, gx1p, gx2a, cp, dp, opts,
-                                         gwp, gbp, BN, int(N), int(M), int(K), int(C));
+                                         gwp, gbp, BN, int(N), int(M), int(K), int(C), w.stride(0), w.stride(1));
     } else if (BN > 0) {
       gx1.zero_();
     }
