@@ -327,18 +327,76 @@ void softmax_stats_f32(const float* __restrict s, const float* __restrict v, con
   }
 }
 
-// The backward's per-row pass from the stats: gv = w g, gs = w g (v - out), w = e / l.
+// The whole backward of one (b, n) in float, block by block: the block's stats (its exps kept in
+// ex, [K, C] scratch), then gv = w g and gs = w g (v - out), w = e / l, while the block is in L1.
+// gs / gv are [K, C] rows; padded neighbours get zeros.
 FDR_SOFTMAX_CLONES
-void softmax_grads_f32(const float* __restrict v, const float* __restrict ex, const float* __restrict inv,
-                       const float* __restrict out, const float* __restrict go, int64_t C, float* __restrict gs,
-                       float* __restrict gv) {
-  for (int64_t c = 0; c < C; ++c) {
-    const float wg = (ex[c] * inv[c]) * go[c];
-    gv[c] = wg;
-    gs[c] = wg * (v[c] - out[c]);
+void softmax_backward_f32(const float* __restrict s, const float* __restrict v, const int64_t* ip,
+                          const float* __restrict go, int64_t K, int64_t C, float* __restrict ex,
+                          float* __restrict gs, float* __restrict gv) {
+  const float ninf = -std::numeric_limits<float>::infinity();
+  int64_t c0 = 0;
+#if defined(FDR_SOFTMAX_V16)
+  for (; c0 + 16 <= C; c0 += 16) {
+    const v16f vninf = splat16(ninf), vzero = splat16(0.0f), vone = splat16(1.0f);
+    v16f m = vninf;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      const v16f x = load16(s + k * C + c0);
+      m = x > m ? x : m;
+    }
+    m = m == vninf ? vzero : m;
+    v16f sl = vzero, sa = vzero;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      const v16f e = exp16(load16(s + k * C + c0) - m);
+      store16(ex + k * C + c0, e);
+      sl += e;
+      sa += e * load16(v + k * C + c0);
+    }
+    const v16f inv = sl > vzero ? vone / sl : vzero;
+    const v16f out = sa * inv;
+    const v16f g = load16(go + c0);
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) {
+        store16(gs + k * C + c0, vzero);
+        store16(gv + k * C + c0, vzero);
+        continue;
+      }
+      const v16f wg = (load16(ex + k * C + c0) * inv) * g;
+      store16(gv + k * C + c0, wg);
+      store16(gs + k * C + c0, wg * (load16(v + k * C + c0) - out));
+    }
+  }
+#endif
+  for (int64_t c = c0; c < C; ++c) {
+    float m = ninf;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      m = s[k * C + c] > m ? s[k * C + c] : m;
+    }
+    m = m == ninf ? 0.0f : m;
+    float sl = 0.0f, sa = 0.0f;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) continue;
+      const float e = exp_f32(s[k * C + c] - m);
+      ex[k * C + c] = e;
+      sl += e;
+      sa += e * v[k * C + c];
+    }
+    const float inv = sl > 0.0f ? 1.0f / sl : 0.0f;
+    const float out = sa * inv;
+    for (int64_t k = 0; k < K; ++k) {
+      if (ip && ip[k] < 0) {
+        gs[k * C + c] = gv[k * C + c] = 0.0f;
+        continue;
+      }
+      const float wg = (ex[k * C + c] * inv) * go[c];
+      gv[k * C + c] = wg;
+      gs[k * C + c] = wg * (v[k * C + c] - out);
+    }
   }
 }
-
 
 // Double: the same passes with std::exp.
 void softmax_stats_f64(const double* s, const double* v, const int64_t* ip, int64_t K, int64_t C, double* mx,
@@ -390,24 +448,37 @@ const acc_t* as_acc(const scalar_t* p, int64_t n, acc_t* tmp) {
   }
 }
 
-// One neighbour row of the backward: gv = w g, gs = w g (v - out), w = e * inv.
+// One neighbour row of the backward (double): gv = w g, gs = w g (v - out), w = e * inv.
 template <typename scalar_t, typename acc_t>
 void softmax_grads_row(const acc_t* v, const acc_t* ex, const acc_t* inv, const acc_t* out, const acc_t* go,
-                       int64_t C, acc_t* tgs, acc_t* tgv, scalar_t* gs, scalar_t* gv) {
-  if constexpr (std::is_same<acc_t, float>::value && std::is_same<scalar_t, float>::value) {
-    softmax_grads_f32(v, ex, inv, out, go, C, gs, gv);
-  } else if constexpr (std::is_same<acc_t, float>::value) {
-    softmax_grads_f32(v, ex, inv, out, go, C, tgs, tgv);
-    for (int64_t c = 0; c < C; ++c) {
-      gs[c] = static_cast<scalar_t>(tgs[c]);
-      gv[c] = static_cast<scalar_t>(tgv[c]);
-    }
+                       int64_t C, scalar_t* gs, scalar_t* gv) {
+  for (int64_t c = 0; c < C; ++c) {
+    const acc_t wg = (ex[c] * inv[c]) * go[c];
+    gv[c] = static_cast<scalar_t>(wg);
+    gs[c] = static_cast<scalar_t>(wg * (v[c] - out[c]));
+  }
+}
+
+// The float backward of one (b, n) (softmax_backward_f32), writing scalar_t rows: directly for
+// float, through the [K, C] float rows tgs / tgv for half / bfloat16. go_acc: C floats of scratch.
+// Returns false (and does nothing) for double, which takes the generic path.
+template <typename scalar_t, typename acc_t>
+bool softmax_backward_row(const acc_t* s, const acc_t* v, const int64_t* ik, const scalar_t* grad_row, int64_t K,
+                          int64_t C, acc_t* go_acc, acc_t* ex, acc_t* tgs, acc_t* tgv, scalar_t* gs, scalar_t* gv) {
+  if constexpr (!std::is_same<acc_t, float>::value) {
+    return false;
   } else {
-    for (int64_t c = 0; c < C; ++c) {
-      const acc_t wg = (ex[c] * inv[c]) * go[c];
-      gv[c] = static_cast<scalar_t>(wg);
-      gs[c] = static_cast<scalar_t>(wg * (v[c] - out[c]));
+    const float* go = as_acc(grad_row, C, go_acc);
+    if constexpr (std::is_same<scalar_t, float>::value) {
+      softmax_backward_f32(s, v, ik, go, K, C, ex, gs, gv);
+    } else {
+      softmax_backward_f32(s, v, ik, go, K, C, ex, tgs, tgv);
+      for (int64_t i = 0; i < K * C; ++i) {
+        gs[i] = static_cast<scalar_t>(tgs[i]);
+        gv[i] = static_cast<scalar_t>(tgv[i]);
+      }
     }
+    return true;
   }
 }
 
@@ -466,13 +537,15 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tens
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
     constexpr bool convert = !std::is_same<scalar_t, acc_t>::value;
     at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
-      std::vector<acc_t> buf((4 + K) * C + (convert ? 2 * K * C + 2 * C : 0));
+      std::vector<acc_t> buf((4 + K) * C + (convert ? 4 * K * C : 0));
       acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *go = acc + C, *ex = go + C;
-      acc_t *ts = ex + K * C, *tv = ts + K * C, *tgs = tv + K * C, *tgv = tgs + C;
+      acc_t *ts = ex + K * C, *tv = ts + K * C, *tgs = tv + K * C, *tgv = tgs + K * C;
       for (int64_t bn = r0; bn < r1; ++bn) {
         const acc_t* s = as_acc(sp + bn * K * C, K * C, ts);
         const acc_t* v = as_acc(vp + bn * K * C, K * C, tv);
         const int64_t* ik = ip ? ip + bn * K : nullptr;
+        if (softmax_backward_row(s, v, ik, gp + bn * C, K, C, go, ex, tgs, tgv, gsp + bn * K * C, gvp + bn * K * C))
+          continue;
         softmax_stats(s, v, ik, K, C, mx, l, acc, ex);
         // d out / d v_k = w_k, d out / d s_k = w_k (v_k - out); l[c] becomes 1/l, acc[c] the output.
         for (int64_t c = 0; c < C; ++c) {
@@ -490,7 +563,7 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tens
           }
           const acc_t* vk = v + k * C;
           const acc_t* ek = ex + k * C;
-          softmax_grads_row(vk, ek, l, acc, go, C, tgs, tgv, gsk, gvk);
+          softmax_grads_row(vk, ek, l, acc, go, C, gsk, gvk);
         }
       }
     });
