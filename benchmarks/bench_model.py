@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from common import device_slug, environment, markdown_table, time_fn, write_atomic  # noqa: E402
 
-from fourdrvo.model import FourDRVONet, ModelConfig, get_backend  # noqa: E402
+from fourdrvo.model import FourDRVONet, ModelConfig, fold_batchnorm, get_backend  # noqa: E402
 from fourdrvo.model.backend import OpBackend  # noqa: E402
 
 LABELS = ["radar_pointnet", "image_pyramid", "fusion", "cost_volume", "confidence", "pose_head", "refinement"]
@@ -95,8 +95,8 @@ class Bench:
               warmup: int = 5, pairs: Optional[int] = None) -> Optional[Dict[str, object]]:
         rec: Dict[str, object] = {"row": row, "backend": backend, "batch": batch}
         try:
-            t = time_fn(fn, self.device, runs=self.args.runs, warmup=warmup, min_runs=self.args.runs,
-                        budget_s=budget)
+            runs = self.args.runs if backend != "reference" else min(self.args.runs, self.args.reference_runs)
+            t = time_fn(fn, self.device, runs=runs, warmup=warmup, min_runs=runs, budget_s=budget)
             rec.update(t)
             if pairs:
                 rec["pairs_per_s"] = pairs / (t["median_ms"] / 1e3)
@@ -118,13 +118,18 @@ class Bench:
         return 120.0 if not slow else 240.0
 
     # ---- rows -------------------------------------------------------------------------------------
-    def eager(self, backend: str, B: int, row: str = "eager") -> None:
-        self.model.set_backend(make_backend(backend)).eval()
+    def folded(self) -> FourDRVONet:
+        """The BatchNorm-folded inference copy the Predictor runs (``fold_batchnorm``), custom ops."""
+        self.model.set_backend(make_backend("custom")).eval()
+        return fold_batchnorm(self.model)
+
+    def eager(self, backend: str, B: int, row: str = "eager", model: Optional[FourDRVONet] = None) -> None:
+        model = model if model is not None else self.model.set_backend(make_backend(backend)).eval()
         batch = make_batch(B, self.cfg, self.device)
 
         def fn():
             with torch.inference_mode():
-                return self.model(batch)
+                return model(batch)
         self.timed(row, backend, B, fn, self.budget(backend == "reference"), pairs=B)
 
     def compiled(self, B: int = 1) -> None:
@@ -138,8 +143,8 @@ class Bench:
                 return cm(batch)
         self.timed(f"torch.compile ({self.args.compile_mode})", "custom", B, fn, self.budget(), warmup=3, pairs=B)
 
-    def cuda_graph(self, B: int) -> None:
-        self.model.set_backend(make_backend("custom")).eval()
+    def cuda_graph(self, B: int, row: str = "cuda graph replay", model: Optional[FourDRVONet] = None) -> None:
+        model = model if model is not None else self.model.set_backend(make_backend("custom")).eval()
         static = make_batch(B, self.cfg, self.device)
         rec_fn = None
         try:
@@ -147,25 +152,25 @@ class Bench:
             s.wait_stream(torch.cuda.current_stream())
             with torch.cuda.stream(s), torch.inference_mode():
                 for _ in range(3):
-                    self.model(static)
+                    model(static)
             torch.cuda.current_stream().wait_stream(s)
             graph = torch.cuda.CUDAGraph()
             with torch.inference_mode(), torch.cuda.graph(graph):
-                static_out = self.model(static)
+                static_out = model(static)
             graph.replay()
             torch.cuda.synchronize()
             with torch.inference_mode():
-                ref = self.model(static)
+                ref = model(static)
             err = (ref["T"] - static_out["T"]).abs().max().item()
             if not err < 1e-3:
                 raise RuntimeError(f"graph replay differs from eager by {err:.3g}")
             rec_fn = graph.replay
         except Exception as exc:
-            self.rows.append({"row": "cuda graph replay", "backend": "custom", "batch": B, "status": _status(exc)})
+            self.rows.append({"row": row, "backend": "custom", "batch": B, "status": _status(exc)})
             print(self.rows[-1], flush=True)
             torch.cuda.synchronize()
             return
-        self.timed("cuda graph replay", "custom", B, rec_fn, self.budget(), pairs=B)
+        self.timed(row, "custom", B, rec_fn, self.budget(), pairs=B)
 
     def train_step(self, backend: str, B: int = 8) -> None:
         torch.manual_seed(0)
@@ -224,12 +229,17 @@ def run_device(args, device: str) -> Dict[str, object]:
         if not args.skip_compile:
             bench.compiled(1)
         bench.cuda_graph(1)
+        folded = bench.folded()
+        bench.eager("custom", 1, row="eager, BN folded", model=folded)
+        bench.cuda_graph(1, row="cuda graph replay, BN folded", model=folded)
         bench.eager("custom", 64, row="throughput")
         if args.graph_b64:
             bench.cuda_graph(64)
         for be in backends:
             bench.train_step(be, 8)
-    elif args.cpu_train:
+    else:
+        bench.eager("custom", 1, row="eager, BN folded", model=bench.folded())
+    if device == "cpu" and args.cpu_train:
         bench.train_step(backends[0], 8)
     breakdown = []
     for be in backends:
@@ -278,6 +288,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="all", choices=["cpu", "cuda", "all"])
     ap.add_argument("--runs", type=int, default=100, help="timed runs per row (>= 100 for reported numbers)")
+    ap.add_argument("--reference-runs", type=int, default=100,
+                    help="timed runs of the (slow) reference-backend rows, at most --runs")
     ap.add_argument("--backend", default="custom,reference", help="comma list of op backends for the eager rows")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     ap.add_argument("--quick", action="store_true", help="few runs with short time budgets (smoke test)")

@@ -31,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench_model import make_backend, make_batch  # noqa: E402
 
-from fourdrvo.model import FourDRVONet, ModelConfig  # noqa: E402
+from fourdrvo.model import FourDRVONet, ModelConfig, fold_batchnorm  # noqa: E402
 
 
 KINDS = ("compute", "views", "no-ops")
@@ -118,12 +118,16 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--depth", type=int, default=1, help="module name parts to attribute ops to")
     ap.add_argument("--top", type=int, default=0, help="also list the N most frequent ops")
+    ap.add_argument("--fold-bn", action="store_true", help="count the BatchNorm-folded inference copy "
+                    "(fourdrvo.model.fold_batchnorm, what the Predictor runs)")
     args = ap.parse_args()
     cfg = ModelConfig()
     torch.manual_seed(0)
     model = FourDRVONet(cfg, make_backend(args.backend)).eval()
+    if args.fold_bn:
+        model = fold_batchnorm(model)
     counter = count_forward(model, make_batch(args.batch, cfg, "cpu"), args.depth)
-    print(f"4DRVO-Net forward, {args.backend} backend, B={args.batch}, N={cfg.num_points}, "
+    print(f"4DRVO-Net forward{' (BatchNorm folded)' if args.fold_bn else ''}, {args.backend} backend, B={args.batch}, N={cfg.num_points}, "
           f"{cfg.image_size[1]}x{cfg.image_size[0]}, eval + inference_mode")
     report(counter, args.top)
 

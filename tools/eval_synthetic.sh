@@ -5,6 +5,8 @@
 #   tools/eval_synthetic.sh                       # every run under runs/synthetic -> results/synthetic/table
 #   RUNS="4drvo-net=runs/cpu-ft/4drvo-net 4drvo-net-gpu-only=runs/synthetic/4drvo-net runs/synthetic/radar-only" \
 #     tools/eval_synthetic.sh                     # RUNS entries: DIR (named after it) or NAME=DIR
+# BASELINES=DIR with an earlier run's baseline output (DIR/latest/trajectories) skips re-running them
+# (they are deterministic: same clips, same code, same trajectories).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${RUNS:-$(ls -d runs/synthetic/*/ | tr '\n' ' ')}
@@ -27,9 +29,14 @@ for entry in $RUNS; do
   preds+=(--pred "$name=$OUT/models/$name/latest/trajectories/4drvo-net")
   echo "evaluated $name ($stem)"
 done
-$PY -m fourdrvo baselines --data "vod:$HELD" --sequences "$SEQS" --out "$OUT/baselines" --no-plots --no-progress > /dev/null
-for m in "$OUT"/baselines/latest/trajectories/*/; do
+BASE=${BASELINES:-$OUT/baselines}
+if [ -z "${BASELINES:-}" ]; then
+  $PY -m fourdrvo baselines --data "vod:$HELD" --sequences "$SEQS" --out "$BASE" --no-plots --no-progress > /dev/null
+elif [ ! -d "$BASE/latest/trajectories/gt" ]; then
+  echo "BASELINES=$BASE: no $BASE/latest/trajectories/gt" >&2; exit 2
+fi
+for m in "$BASE"/latest/trajectories/*/; do
   m=$(basename "$m"); [ "$m" = gt ] && continue
-  preds+=(--pred "$m=$OUT/baselines/latest/trajectories/$m")
+  preds+=(--pred "$m=$BASE/latest/trajectories/$m")
 done
-$PY -m fourdrvo eval --gt "$OUT/baselines/latest/trajectories/gt" "${preds[@]}" --format kitti --out "$OUT/table" --no-progress
+$PY -m fourdrvo eval --gt "$BASE/latest/trajectories/gt" "${preds[@]}" --format kitti --out "$OUT/table" --no-progress

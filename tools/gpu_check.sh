@@ -21,7 +21,7 @@ stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 has() { [[ " $STAGES " == *" $1 "* ]]; }
 
 OPS_TESTS=$(ls tests/test_{fps,knn,gather,weighted_gather_sum,composites,deform_sample,cost_volume}.py 2>/dev/null | tr '\n' ' ')
-MODEL_TESTS=$(ls tests/test_model*.py tests/test_demo.py tests/test_eval_checkpoint.py 2>/dev/null | tr '\n' ' ')
+MODEL_TESTS=$(ls tests/test_model*.py tests/test_fold.py tests/test_demo.py tests/test_eval_checkpoint.py 2>/dev/null | tr '\n' ' ')
 SAN_TESTS=${SAN_TESTS:-$OPS_TESTS}
 
 if has build; then

@@ -7,6 +7,7 @@ Public API:
     OdometryLoss                              -- loss.py (eq. 10-12)
     save_checkpoint, load_checkpoint          -- checkpoint.py (safetensors + JSON config sidecar)
     Predictor, load_predictor                 -- predictor.py (inference on consecutive frames)
+    fold_batchnorm                            -- fold.py (inference copy with BatchNorms folded)
 Modules named as in the paper: RadarPointNetPP, ImagePyramid, ARCFM, CostVolume,
 PointConfidence, PoseHead, PoseWarpRefinement.
 """
@@ -15,6 +16,7 @@ from .checkpoint import CheckpointMismatchError, load_checkpoint, save_checkpoin
 from .confidence import PointConfidence, velocity_features
 from .config import ModelConfig, paper_config
 from .cost_volume import CostVolume, EmbeddingSetConv
+from .fold import fold_batchnorm, is_folded
 from .fusion import ARCFM, ConcatFusion, TransformerFusion
 from .image_pyramid import ImagePyramid
 from .loss import OdometryLoss
@@ -29,5 +31,5 @@ __all__ = [
     "save_checkpoint", "load_checkpoint", "CheckpointMismatchError", "Predictor", "load_predictor",
     "RadarPointNetPP", "ImagePyramid", "ARCFM", "ConcatFusion", "TransformerFusion", "CostVolume",
     "EmbeddingSetConv", "PointConfidence", "velocity_features", "PoseHead", "PoseWarpRefinement",
-    "compose_residual", "warp_points",
+    "compose_residual", "warp_points", "fold_batchnorm", "is_folded",
 ]

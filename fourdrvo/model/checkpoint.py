@@ -55,6 +55,9 @@ def _tmp_in(folder: str, suffix: str) -> str:
 
 def save_checkpoint(model: torch.nn.Module, path: str, extra: Optional[Dict[str, Any]] = None) -> Tuple[str, str]:
     """Write weights and config of ``model`` (a ``FourDRVONet``); returns (weights_path, sidecar_path)."""
+    if getattr(model, "bn_folded", False):
+        raise ValueError("save_checkpoint: this model has its BatchNorms folded (an inference copy with "
+                         "another state_dict layout); save the original, unfolded model")
     weights_path, meta_path = _paths(path)
     folder = os.path.dirname(os.path.abspath(weights_path))
     os.makedirs(folder, exist_ok=True)

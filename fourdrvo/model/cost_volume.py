@@ -20,7 +20,7 @@ into the level-4 embedding (PWCLO-Net's ``layer3_flow``, input features grouped)
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -53,7 +53,10 @@ class _FusedFirstLayer(nn.Module):
                                       idx, self.geo_weight, self.bias)
 
 
-def _bn_relu(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+def _bn_relu(bn: Optional[nn.BatchNorm1d], x: torch.Tensor) -> torch.Tensor:
+    """ReLU(BN(x)) over the last dim; ``bn`` is None once folded into the first layer (``fold.py``)."""
+    if bn is None:
+        return torch.relu(x)
     return torch.relu(bn(x.reshape(-1, x.shape[-1])).reshape(x.shape))
 
 

@@ -84,6 +84,12 @@ class FourDRVONet(nn.Module):
         self.ops = backend if isinstance(backend, OpBackend) else get_backend(backend)
         return self
 
+    def train(self, mode: bool = True) -> "FourDRVONet":
+        if mode and getattr(self, "bn_folded", False):
+            raise RuntimeError("this FourDRVONet has its BatchNorms folded (fourdrvo.model.fold_batchnorm): "
+                               "it is an inference copy and cannot be trained; train the original model")
+        return super().train(mode)
+
     @property
     def estimate_levels(self):
         return self.cfg.estimate_levels

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from ..geometry import orthonormalize
 from .backend import OpBackend, get_backend
 from .checkpoint import load_checkpoint
+from .fold import fold_batchnorm, is_folded
 from .net import FourDRVONet
 
 
@@ -55,9 +56,14 @@ class Predictor:
 
     name = "4drvo-net"
 
-    def __init__(self, model: FourDRVONet, device: Union[str, torch.device] = "cpu", seed: int = 0) -> None:
+    def __init__(self, model: FourDRVONet, device: Union[str, torch.device] = "cpu", seed: int = 0,
+                 fold_bn: bool = True) -> None:
+        """``fold_bn``: run an inference copy with the BatchNorms folded into the layers before them
+        (``fold_batchnorm``: the same outputs up to float32 rounding, ~70 fewer kernels per pair);
+        ``model`` is moved to ``device`` and put in eval mode, but its weights are not changed."""
         self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
+        model = model.to(self.device).eval()
+        self.model = fold_batchnorm(model) if fold_bn and not is_folded(model) else model
         self.cfg = model.cfg
         self.seed = seed
         self._cache: Dict[Tuple[str, int], Dict[str, torch.Tensor]] = {}
@@ -165,7 +171,7 @@ class Predictor:
 
 
 def load_predictor(checkpoint_path: str, device: Union[str, torch.device] = "cpu",
-                   backend: Optional[Union[str, OpBackend]] = None) -> Predictor:
+                   backend: Optional[Union[str, OpBackend]] = None, fold_bn: bool = True) -> Predictor:
     """A ``Predictor`` for a checkpoint written by ``save_checkpoint``.
 
     ``backend`` defaults to the custom ops, with the reference implementation for any op this build
@@ -173,7 +179,7 @@ def load_predictor(checkpoint_path: str, device: Union[str, torch.device] = "cpu
     """
     ops = backend if backend is not None else get_backend("custom", fallback="reference")
     model, _ = load_checkpoint(checkpoint_path, device="cpu", backend=ops)
-    return Predictor(model, device)
+    return Predictor(model, device, fold_bn=fold_bn)
 
 
 __all__ = ["Predictor", "load_predictor"]
