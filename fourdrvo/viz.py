@@ -42,6 +42,16 @@ def save_figure(fig, path: PathLike, dpi: int = 120) -> Path:
     return path
 
 
+def method_styles(names) -> Dict[str, Dict[str, object]]:
+    """A distinct (color, linestyle) per method: matplotlib's default cycle repeats after 10
+    colours, and a result table easily has more methods than that (models, variants, baselines)."""
+    names = list(names)
+    cmap = plt.get_cmap("tab10" if len(names) <= 10 else "tab20")
+    dashes = ["-", "--", "-.", ":"]
+    return {n: {"color": cmap(i % cmap.N), "linestyle": dashes[(i // cmap.N) % len(dashes)]}
+            for i, n in enumerate(names)}
+
+
 def plot_trajectories_xy(gt, preds: Mapping[str, np.ndarray], path: PathLike, title: str = "") -> Path:
     """Fig. 6: x-y projection of the ground truth and of each method's trajectory.
 
@@ -55,9 +65,10 @@ def plot_trajectories_xy(gt, preds: Mapping[str, np.ndarray], path: PathLike, ti
     fig, ax = plt.subplots(figsize=(6, 6))
     # drawn last-on-top (zorder) so a good estimate cannot hide the reference
     ax.plot(G[:, 0, 3], G[:, 1, 3], "k--", lw=2, label="ground truth", zorder=5)
+    styles = method_styles(preds)
     for name, P in preds.items():
         P = as_poses(P, f"preds[{name!r}]")
-        ax.plot(P[:, 0, 3], P[:, 1, 3], lw=1.5, label=name)
+        ax.plot(P[:, 0, 3], P[:, 1, 3], lw=1.5, label=name, **styles[name])
     ax.plot(G[0, 0, 3], G[0, 1, 3], "ko", ms=5)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -77,12 +88,13 @@ def plot_errors_vs_length(results: Mapping[str, RelativeErrors], path: PathLike,
             means (use :func:`fourdrvo.metrics.pooled_relative_errors` to pool a test set).
     """
     fig, (at, ar) = plt.subplots(1, 2, figsize=(10, 4))
+    styles = method_styles(results)
     for name, res in results.items():
         Ls = sorted(res.per_length)
         t = [res.per_length[L][0] * 100.0 for L in Ls]
         r = [res.per_length[L][1] for L in Ls]
-        at.plot(Ls, t, "o-", label=name)
-        ar.plot(Ls, r, "o-", label=name)
+        at.plot(Ls, t, marker="o", label=name, **styles[name])
+        ar.plot(Ls, r, marker="o", label=name, **styles[name])
     at.set_xlabel("path length [m]")
     at.set_ylabel("translation error [%]")
     ar.set_xlabel("path length [m]")

@@ -214,3 +214,12 @@ def test_confidence_overlay_checks_its_inputs(tmp_path):
     p = viz.plot_confidence_overlay(img, np.array([[10.0, 10], [500, 5], [20, 30]]), [0.1, 0.5, 0.9],
                                     tmp_path / "c.png", depth=[1.0, 1.0, -1.0])
     assert p.read_bytes()[:8] == PNG and sorted(os.listdir(tmp_path)) == ["c.png"]
+
+
+def test_method_styles_stay_distinct_past_ten_methods():
+    # matplotlib's default cycle repeats after 10 colours: an 11-method table drew two methods alike
+    from fourdrvo.viz import method_styles
+    for n in (3, 11, 25):
+        styles = method_styles([f"m{i}" for i in range(n)])
+        keys = {(tuple(s["color"]), s["linestyle"]) for s in styles.values()}
+        assert len(keys) == n
