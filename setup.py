@@ -48,6 +48,12 @@ def main() -> None:
     cxx = ["-O0", "-g"] if debug else ["-O3"]
     # No FMA contraction: CPU and CUDA must compute bit-identical distances so that FPS/KNN indices agree.
     cxx += ["-std=c++20", "-ffp-contract=off", "-fvisibility=hidden"]
+    # at::parallel_for is an inline `#pragma omp parallel` (ATen/ParallelOpenMP.h): without -fopenmp
+    # the pragma is ignored and every CPU kernel runs on one thread whatever torch.set_num_threads
+    # says. Linking with -fopenmp resolves libgomp.so.1 to the copy torch has already loaded (same
+    # soname), so the kernels share torch's OpenMP thread pool.
+    openmp = [] if sys.platform == "darwin" else ["-fopenmp"]
+    cxx += openmp
     define_macros = [("TORCH_VERSION_BUILT", f'"{torch.__version__}"')]
     if use_cuda:
         if not os.environ.get("TORCH_CUDA_ARCH_LIST") and not torch.cuda.is_available():
@@ -67,6 +73,7 @@ def main() -> None:
             include_dirs=[os.path.join(ROOT, "csrc")],
             define_macros=define_macros,
             extra_compile_args={"cxx": cxx, "nvcc": nvcc},
+            extra_link_args=openmp,
         )
     else:
         ext = CppExtension(
@@ -74,6 +81,7 @@ def main() -> None:
             include_dirs=[os.path.join(ROOT, "csrc")],
             define_macros=define_macros,
             extra_compile_args={"cxx": cxx},
+            extra_link_args=openmp,
         )
     print(f"fourdrvo: building fourdrvo_ops._C with {'CPU+CUDA' if use_cuda else 'CPU only'} "
           f"against torch {torch.__version__}", flush=True)

@@ -26,6 +26,12 @@ static std::string build_info() {
 #else
   s += ";cuda=0";
 #endif
+  // Without OpenMP every at::parallel_for in the CPU kernels runs on one thread (see setup.py).
+#ifdef _OPENMP
+  s += ";openmp=1";
+#else
+  s += ";openmp=0";
+#endif
   return s;
 }
 

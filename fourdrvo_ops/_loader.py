@@ -37,13 +37,15 @@ def build_info() -> Dict[str, object]:
     """What the binary was compiled with: torch version, CUDA kernels and their archs.
 
     Returns a dict with ``torch_built`` (str), ``cuda`` (bool: CUDA kernels compiled in),
-    ``cuda_archs`` (str, e.g. "9.0"; empty without CUDA), ``torch_installed`` (str).
+    ``cuda_archs`` (str, e.g. "9.0"; empty without CUDA), ``openmp`` (bool: the CPU kernels run
+    on torch's thread pool; False means one thread), ``torch_installed`` (str).
     """
     fields = dict(kv.split("=", 1) for kv in torch.ops.fourdrvo._build_info().split(";"))
     return {
         "torch_built": fields.get("torch", "unknown"),
         "cuda": fields.get("cuda") == "1",
         "cuda_archs": fields.get("archs", ""),
+        "openmp": fields.get("openmp") == "1",
         "torch_installed": torch.__version__,
     }
 

@@ -1,4 +1,5 @@
 """knn: parity with the reference, ties, padding, gradients, dtypes, compile, determinism, bad input."""
+import sys
 import pytest
 import torch
 
@@ -245,3 +246,11 @@ class TestBadInput:
 
         with pytest.raises(RuntimeError, match="no CUDA kernels"):
             _loader.require_kernels(T(), "knn")
+
+
+@pytest.mark.skipif(sys.platform == "darwin", reason="macOS builds without OpenMP")
+def test_cpu_kernels_are_built_with_openmp():
+    # at::parallel_for is an inline `#pragma omp parallel`: a build without -fopenmp silently runs
+    # every CPU kernel on one thread (it did until session 3; the CPU ops were 2-3x slower).
+    import fourdrvo_ops
+    assert fourdrvo_ops.build_info()["openmp"], fourdrvo_ops.build_info()
