@@ -20,3 +20,13 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "cuda" in item.name.lower():
             item.add_marker(pytest.mark.cuda)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """torch on one thread for a module: model tests run many tiny ops, where a second OpenMP
+    thread only spins against the first on a shared 2-core box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -1,5 +1,13 @@
-"""Helpers for the op tests."""
+"""Helpers for the op and model tests."""
+import pytest
 import torch
+
+
+def skip_without_cuda():
+    """Skip the calling test where no CUDA device is visible (for tests whose parameters are
+    built before a skipif mark could apply)."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA device")
 
 
 def random_points(B, N, D=3, device="cpu", dtype=torch.float32, seed=0, scale=10.0):

@@ -259,6 +259,31 @@ def test_softmax_aggregate_matches_reference(device, dtype, with_idx):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("C", [16, 33, 64])
+def test_softmax_aggregate_channel_blocks_match_reference(device, dtype, C):
+    # The CPU float path runs 16-channel vector blocks, then the remaining channels one at a time
+    # (C = 7 above never reaches the blocks): padded neighbours, an all-padded row and a channel
+    # whose scores are all -inf in both parts.
+    s, v, idx = sa_inputs(N=9, K=11, C=C, device=device, dtype=dtype, seed=3)
+    s[0, 0, :, 0] = float("-inf")
+    s[0, 0, :, C - 1] = float("-inf")
+    w = torch.randn(2, 9, C).to(device)
+    out, gs, gv = sa_grads(sagg, s, v, idx, w)
+    ref, gsr, gvr = sa_grads(R.softmax_aggregate, s.cpu().double(), v.cpu().double(), idx.cpu(), w.cpu())
+    tol = TOL[torch.float32] if dtype == torch.float32 else dict(atol=5e-2, rtol=5e-2)
+    torch.testing.assert_close(out.cpu().double(), ref, **tol)
+    torch.testing.assert_close(gv.cpu().double(), gvr, **tol)
+    # the reference's score gradient is NaN in an all -inf channel (softmax of -inf); ours is 0
+    inf_ch = torch.zeros_like(gsr, dtype=torch.bool)
+    inf_ch[0, 0, :, 0] = inf_ch[0, 0, :, C - 1] = True
+    assert (gs.cpu()[inf_ch] == 0).all()
+    torch.testing.assert_close(gs.cpu().double()[~inf_ch], gsr[~inf_ch], **tol)
+    assert (out[1, 2] == 0).all() and (out[0, 0, 0] == 0) and (out[0, 0, C - 1] == 0)
+    assert (gs[idx < 0] == 0).all() and (gv[idx < 0] == 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_softmax_aggregate_stable_and_minus_inf(device):
     s, v, idx = sa_inputs(device=device, dtype=torch.float32, seed=1, pad=False)
     s = s + 1e4  # exp would overflow without the max subtraction

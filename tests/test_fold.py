@@ -14,6 +14,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from fourdrvo.model import (FourDRVONet, Predictor, fold_batchnorm, get_backend, is_folded, load_checkpoint,
                             load_predictor, save_checkpoint)
 from fourdrvo.model.radar_pointnet import RadarSetAbstraction
+from helpers import skip_without_cuda
 from test_model import camera, small_config, synthetic_batch
 
 HW = (64, 96)
@@ -35,13 +36,7 @@ CONFIGS = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # many tiny ops: one thread avoids OpenMP spin contention on a shared 2-core box (as test_model)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _bns(model):
@@ -386,15 +381,10 @@ def test_compile_fullgraph_folded_matches_eager():
 # ------------------------------------------------------------------------------------------------
 # CUDA (run on the GPU machine; skipped where no GPU is visible)
 # ------------------------------------------------------------------------------------------------
-def _cuda_or_skip():
-    if not torch.cuda.is_available():
-        pytest.skip("needs a CUDA device")
-
-
 @pytest.mark.cuda
 @pytest.mark.parametrize("name", ["default", "unified_mlp", "fusion_none"])
 def test_cuda_folded_matches_unfolded(name, monkeypatch):
-    _cuda_or_skip()
+    skip_without_cuda()
     # TF32 convolutions / matmuls (Hopper default for cuDNN) are ~1e-3 relative per op
     monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)

@@ -18,18 +18,13 @@ from fourdrvo.model.confidence import velocity_features
 from fourdrvo.model.fusion import project_to_level
 from fourdrvo.model.image_pyramid import feature_map_sizes
 from fourdrvo.model.refinement import compose_residual, warp_points
+from helpers import skip_without_cuda
 
 SMALL_HW = (40, 64)
 T_CAM_RADAR_R = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # radar x-fwd -> camera z
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The CPU tests are many tiny ops: one thread avoids OpenMP spin contention on a shared 2-core box.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def small_config(**kw) -> ModelConfig:
@@ -499,14 +494,9 @@ def test_compile_fullgraph_model_code_with_opaque_ops():
 # ------------------------------------------------------------------------------------------------
 # CUDA (run on the GPU machine; skipped where no GPU is visible)
 # ------------------------------------------------------------------------------------------------
-def _cuda_or_skip():
-    if not torch.cuda.is_available():
-        pytest.skip("needs a CUDA device")
-
-
 @pytest.mark.cuda
 def test_cuda_forward_backward_matches_cpu(monkeypatch):
-    _cuda_or_skip()
+    skip_without_cuda()
     # cuDNN convolutions and matmuls default to TF32 on Hopper (~1e-3 relative per op): compare in
     # full float32, otherwise the image-stem gradients differ by a few percent (seen on an H100).
     monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
@@ -531,7 +521,7 @@ def test_cuda_forward_backward_matches_cpu(monkeypatch):
 
 @pytest.mark.cuda
 def test_cuda_graph_capture_of_whole_forward_matches_eager():
-    _cuda_or_skip()
+    skip_without_cuda()
     be = get_backend("custom")
     assert not be.missing_ops(), f"fourdrvo_ops lacks {be.missing_ops()}"
     model = FourDRVONet(small_config(), be).cuda().eval()

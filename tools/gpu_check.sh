@@ -39,17 +39,24 @@ if has test; then
   grep -E "^(FAILED|ERROR)" "$OUT/pytest.log" | head -30
 fi
 
+# One sanitizer process per tool, or with SAN_SPLIT=1 one per tool and test file (they run side by
+# side: the instrumented runs are CPU-bound, the GPU has room).
+san_groups=("$SAN_TESTS")
+[ "${SAN_SPLIT:-0}" = 1 ] && read -ra san_groups <<< "$SAN_TESTS"
 san_pids=()
 for tool in memcheck racecheck; do
   has $tool || continue
-  ( timeout $T_SAN compute-sanitizer --tool $tool --error-exitcode 9 --print-limit 20 \
-      python -m pytest -q -p no:cacheprovider -m cuda $SAN_TESTS -k "$SAN_SELECT" -rA \
-      > "$OUT/sanitizer-$tool.log" 2>&1
-    rc=$?
-    stamp "compute-sanitizer $tool exit=$rc (9 = errors found, 124 = time limit):" \
-      "$(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' "$OUT/sanitizer-$tool.log" | tail -1)" \
-      "$(grep -E '[0-9]+ (passed|failed)' "$OUT/sanitizer-$tool.log" | tail -1)" ) &
-  san_pids+=($!)
+  for files in "${san_groups[@]}"; do
+    log="$OUT/sanitizer-$tool.log"
+    [ "${SAN_SPLIT:-0}" = 1 ] && log="$OUT/sanitizer-$tool-$(basename "$files" .py).log"
+    ( timeout $T_SAN compute-sanitizer --tool $tool --error-exitcode 9 --print-limit 20 \
+        python -m pytest -q -p no:cacheprovider -m cuda $files -k "$SAN_SELECT" -rA > "$log" 2>&1
+      rc=$?
+      stamp "compute-sanitizer $tool $files exit=$rc (9 = errors found, 124 = time limit):" \
+        "$(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' "$log" | tail -1)" \
+        "$(grep -E '[0-9]+ (passed|failed)' "$log" | tail -1)" ) &
+    san_pids+=($!)
+  done
 done
 for p in "${san_pids[@]}"; do wait "$p"; done
 

@@ -13,16 +13,12 @@ t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 STAGES=build tools/gpu_check.sh > $OUT/build.out 2>&1; tail -2 $OUT/build.out
 SEL="cuda_kernel_paths or large_and_small or cuda_equals_cpu or graph or deterministic or inconsistent or out_of_range"
 ( timeout ${TA:-60} python -m pytest -q -p no:cacheprovider -m cuda tests/test_model*.py tests/test_fold.py tests/test_demo.py \
-    tests/test_eval_checkpoint.py > $OUT/pytest.log 2>&1; echo "pytest model exit=$?" >> $OUT/san.out ) &
-pids=($!)
-for tool in memcheck racecheck; do for f in cost_volume deform_sample; do
-  ( timeout ${TA:-60} compute-sanitizer --tool $tool --error-exitcode 9 --print-limit 20 python -m pytest -q -p no:cacheprovider \
-      -m cuda tests/test_$f.py -k "$SEL" -rA > $OUT/san-$tool-$f.log 2>&1; echo "$tool $f exit=$?" >> $OUT/san.out ) &
-  pids+=($!)
-done; done
-for p in "${pids[@]}"; do wait $p; done
-stamp "tests + sanitizers done"; cat $OUT/san.out; tail -1 $OUT/pytest.log; grep -E "^(FAILED|ERROR)" $OUT/pytest.log | head
-for f in $OUT/san-*.log; do echo "$f: $(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' $f | tail -1) | $(grep -cE ' PASSED' $f) passed $(grep -cE ' FAILED' $f) failed"; done
+    tests/test_eval_checkpoint.py > $OUT/pytest.log 2>&1; echo "pytest model exit=$?" ) &
+tests_pid=$!
+SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume.py tests/test_deform_sample.py" SAN_SELECT="$SEL" T_SAN=${TA:-60} \
+  STAGES="memcheck racecheck" tools/gpu_check.sh
+wait $tests_pid
+stamp "tests + sanitizers done"; tail -1 $OUT/pytest.log; grep -E "^(FAILED|ERROR)" $OUT/pytest.log | head
 timeout ${TM:-60} python benchmarks/bench_model.py --device cuda --skip-compile --reference-runs 5 > $OUT/bench_model.log 2>&1; stamp "bench_model exit=$?"
 timeout ${TB:-40} python benchmarks/bench_ops.py --device cuda --quick --only cost_volume,softmax,deform > $OUT/bench_ops.log 2>&1; stamp "bench_ops exit=$?"
 grep -E '^\{"row"' $OUT/bench_model.log | cut -c1-220

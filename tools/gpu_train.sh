@@ -50,7 +50,8 @@ stamp "training done"
 for v in $VARIANTS; do
   name=${v%%:*}
   echo "== $name"; tail -3 "$RUNS/$name/train.log"
-  cut -d, -f1-6,13-15 "$RUNS/$name/log.csv" 2>/dev/null | column -t -s,
+  # (no `column` on the device machine: tab-separated)
+  cut -d, -f1-6,13-15 "$RUNS/$name/log.csv" 2>/dev/null | tr , "\t"
 done
 
 # Per run: log, config, the best and the last checkpoint (weights + JSON), and the optimizer state

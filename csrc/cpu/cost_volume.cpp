@@ -274,57 +274,70 @@ __attribute__((always_inline)) inline v16f exp16(v16f x) {
   const v16f e = y * (v16f)((n + 127) << 23);
   return x < lo ? zero : e;
 }
+
+// One 16-channel block [c0, c0 + 16) of one (b, n): max over the valid neighbours (0 when there
+// are none, so every exp is 0), exp-sum sl and weighted sum sa; the exps go to `keep` if given.
+// Shared by the forward and the fused backward.
+__attribute__((always_inline)) inline void stats_block16(const float* __restrict s, const float* __restrict v,
+                                                         const int64_t* ip, int64_t K, int64_t C, int64_t c0,
+                                                         float* __restrict keep, v16f& m, v16f& sl, v16f& sa) {
+  const v16f vninf = splat16(-std::numeric_limits<float>::infinity()), vzero = splat16(0.0f);
+  m = vninf;
+  for (int64_t k = 0; k < K; ++k) {
+    if (ip && ip[k] < 0) continue;
+    const v16f x = load16(s + k * C + c0);
+    m = x > m ? x : m;
+  }
+  m = m == vninf ? vzero : m;
+  sl = vzero;
+  sa = vzero;
+  for (int64_t k = 0; k < K; ++k) {
+    if (ip && ip[k] < 0) continue;
+    const v16f e = exp16(load16(s + k * C + c0) - m);
+    if (keep) store16(keep + k * C + c0, e);
+    sl += e;
+    sa += e * load16(v + k * C + c0);
+  }
+}
 #define FDR_SOFTMAX_V16 1
 #endif
+
+// The same for the single channel c (the channels past the last 16-block).
+inline void stats_channel(const float* __restrict s, const float* __restrict v, const int64_t* ip, int64_t K,
+                          int64_t C, int64_t c, float* __restrict keep, float& m, float& sl, float& sa) {
+  const float ninf = -std::numeric_limits<float>::infinity();
+  m = ninf;
+  for (int64_t k = 0; k < K; ++k) {
+    if (ip && ip[k] < 0) continue;
+    m = s[k * C + c] > m ? s[k * C + c] : m;
+  }
+  m = m == ninf ? 0.0f : m;
+  sl = 0.0f;
+  sa = 0.0f;
+  for (int64_t k = 0; k < K; ++k) {
+    if (ip && ip[k] < 0) continue;
+    const float e = exp_f32(s[k * C + c] - m);
+    if (keep) keep[k * C + c] = e;
+    sl += e;
+    sa += e * v[k * C + c];
+  }
+}
 
 FDR_SOFTMAX_CLONES
 void softmax_stats_f32(const float* __restrict s, const float* __restrict v, const int64_t* ip, int64_t K, int64_t C,
                        float* __restrict mx, float* __restrict l, float* __restrict acc, float* __restrict keep) {
-  const float ninf = -std::numeric_limits<float>::infinity();
   int64_t c0 = 0;
 #if defined(FDR_SOFTMAX_V16)
   for (; c0 + 16 <= C; c0 += 16) {
-    const v16f vninf = splat16(ninf), vzero = splat16(0.0f);
-    v16f m = vninf;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      const v16f x = load16(s + k * C + c0);
-      m = x > m ? x : m;
-    }
-    m = m == vninf ? vzero : m;  // all -inf: every exp is 0
-    v16f sl = vzero, sa = vzero;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      const v16f e = exp16(load16(s + k * C + c0) - m);
-      if (keep) store16(keep + k * C + c0, e);
-      sl += e;
-      sa += e * load16(v + k * C + c0);
-    }
+    v16f m, sl, sa;
+    stats_block16(s, v, ip, K, C, c0, keep, m, sl, sa);
     store16(mx + c0, m);
     store16(l + c0, sl);
     store16(acc + c0, sa);
   }
 #endif
   // the remaining channels (all of them without GCC vectors), one at a time
-  for (int64_t c = c0; c < C; ++c) {
-    float m = ninf;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      m = s[k * C + c] > m ? s[k * C + c] : m;
-    }
-    m = m == ninf ? 0.0f : m;
-    float sl = 0.0f, sa = 0.0f;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      const float e = exp_f32(s[k * C + c] - m);
-      if (keep) keep[k * C + c] = e;
-      sl += e;
-      sa += e * v[k * C + c];
-    }
-    mx[c] = m;
-    l[c] = sl;
-    acc[c] = sa;
-  }
+  for (int64_t c = c0; c < C; ++c) stats_channel(s, v, ip, K, C, c, keep, mx[c], l[c], acc[c]);
 }
 
 // The whole backward of one (b, n) in float, block by block: the block's stats (its exps kept in
@@ -334,26 +347,12 @@ FDR_SOFTMAX_CLONES
 void softmax_backward_f32(const float* __restrict s, const float* __restrict v, const int64_t* ip,
                           const float* __restrict go, int64_t K, int64_t C, float* __restrict ex,
                           float* __restrict gs, float* __restrict gv) {
-  const float ninf = -std::numeric_limits<float>::infinity();
   int64_t c0 = 0;
 #if defined(FDR_SOFTMAX_V16)
   for (; c0 + 16 <= C; c0 += 16) {
-    const v16f vninf = splat16(ninf), vzero = splat16(0.0f), vone = splat16(1.0f);
-    v16f m = vninf;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      const v16f x = load16(s + k * C + c0);
-      m = x > m ? x : m;
-    }
-    m = m == vninf ? vzero : m;
-    v16f sl = vzero, sa = vzero;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      const v16f e = exp16(load16(s + k * C + c0) - m);
-      store16(ex + k * C + c0, e);
-      sl += e;
-      sa += e * load16(v + k * C + c0);
-    }
+    const v16f vzero = splat16(0.0f), vone = splat16(1.0f);
+    v16f m, sl, sa;
+    stats_block16(s, v, ip, K, C, c0, ex, m, sl, sa);
     const v16f inv = sl > vzero ? vone / sl : vzero;
     const v16f out = sa * inv;
     const v16f g = load16(go + c0);
@@ -370,20 +369,8 @@ void softmax_backward_f32(const float* __restrict s, const float* __restrict v, 
   }
 #endif
   for (int64_t c = c0; c < C; ++c) {
-    float m = ninf;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      m = s[k * C + c] > m ? s[k * C + c] : m;
-    }
-    m = m == ninf ? 0.0f : m;
-    float sl = 0.0f, sa = 0.0f;
-    for (int64_t k = 0; k < K; ++k) {
-      if (ip && ip[k] < 0) continue;
-      const float e = exp_f32(s[k * C + c] - m);
-      ex[k * C + c] = e;
-      sl += e;
-      sa += e * v[k * C + c];
-    }
+    float m, sl, sa;
+    stats_channel(s, v, ip, K, C, c, ex, m, sl, sa);
     const float inv = sl > 0.0f ? 1.0f / sl : 0.0f;
     const float out = sa * inv;
     for (int64_t k = 0; k < K; ++k) {

@@ -24,6 +24,7 @@ from safetensors.torch import load_file, save_file
 
 from .backend import OpBackend
 from .config import ModelConfig
+from .fold import is_folded
 
 FORMAT = "fourdrvo-4drvo-net"
 VERSION = 1
@@ -55,7 +56,7 @@ def _tmp_in(folder: str, suffix: str) -> str:
 
 def save_checkpoint(model: torch.nn.Module, path: str, extra: Optional[Dict[str, Any]] = None) -> Tuple[str, str]:
     """Write weights and config of ``model`` (a ``FourDRVONet``); returns (weights_path, sidecar_path)."""
-    if getattr(model, "bn_folded", False):
+    if is_folded(model):
         raise ValueError("save_checkpoint: this model has its BatchNorms folded (an inference copy with "
                          "another state_dict layout); save the original, unfolded model")
     weights_path, meta_path = _paths(path)

@@ -31,6 +31,7 @@ from .backend import OpBackend, get_backend
 from .config import NUM_LEVELS, ModelConfig
 from .confidence import PointConfidence, cloud_speed_median, velocity_features
 from .cost_volume import CostVolume, EmbeddingSetConv
+from .fold import is_folded
 from .fusion import make_fusion, project_levels
 from .image_pyramid import ImagePyramid, feature_map_sizes
 from .layers import full_precision, region
@@ -85,7 +86,7 @@ class FourDRVONet(nn.Module):
         return self
 
     def train(self, mode: bool = True) -> "FourDRVONet":
-        if mode and getattr(self, "bn_folded", False):
+        if mode and is_folded(self):
             raise RuntimeError("this FourDRVONet has its BatchNorms folded (fourdrvo.model.fold_batchnorm): "
                                "it is an inference copy and cannot be trained; train the original model")
         return super().train(mode)
