@@ -2,7 +2,8 @@
 
 Rows (each with median and p90 over >= 100 timed runs after warm-up; CUDA events on the GPU):
   * eager B=1, per op backend ("custom" = fourdrvo_ops, "reference" = pure PyTorch), same run;
-  * GPU: torch.compile B=1 (fullgraph), CUDA-graph replay of the whole forward B=1, B=64
+  * GPU: torch.compile B=1 (fullgraph), CUDA-graph replay of the whole forward B=1 (also BN folded,
+    and through ``Predictor`` with its host copies), B=64
     throughput (frame pairs/s), training step at batch 8 (forward + loss + backward + Adam);
   * CPU: eager B=1 with the reported number of torch threads (2 by default), optional training step;
   * a per-module breakdown from the model's profiler labels (radar_pointnet, image_pyramid,
@@ -33,7 +34,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from common import device_slug, environment, markdown_table, time_fn, write_atomic  # noqa: E402
 
-from fourdrvo.model import FourDRVONet, ModelConfig, fold_batchnorm, get_backend  # noqa: E402
+from fourdrvo.model import FourDRVONet, ModelConfig, Predictor, fold_batchnorm, get_backend  # noqa: E402
+from fourdrvo.model.graphed import GraphedForward  # noqa: E402
 from fourdrvo.model.backend import OpBackend  # noqa: E402
 
 LABELS = ["radar_pointnet", "image_pyramid", "fusion", "cost_volume", "confidence", "pose_head", "refinement"]
@@ -144,33 +146,30 @@ class Bench:
         self.timed(f"torch.compile ({self.args.compile_mode})", "custom", B, fn, self.budget(), warmup=3, pairs=B)
 
     def cuda_graph(self, B: int, row: str = "cuda graph replay", model: Optional[FourDRVONet] = None) -> None:
+        """Replay of the whole forward captured by ``GraphedForward`` (what the Predictor runs on
+        CUDA), on static inputs: the graph alone, without the per-pair input copies."""
         model = model if model is not None else self.model.set_backend(make_backend("custom")).eval()
-        static = make_batch(B, self.cfg, self.device)
-        rec_fn = None
         try:
-            s = torch.cuda.Stream()
-            s.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(s), torch.inference_mode():
-                for _ in range(3):
-                    model(static)
-            torch.cuda.current_stream().wait_stream(s)
-            graph = torch.cuda.CUDAGraph()
-            with torch.inference_mode(), torch.cuda.graph(graph):
-                static_out = model(static)
-            graph.replay()
-            torch.cuda.synchronize()
-            with torch.inference_mode():
-                ref = model(static)
-            err = (ref["T"] - static_out["T"]).abs().max().item()
-            if not err < 1e-3:
-                raise RuntimeError(f"graph replay differs from eager by {err:.3g}")
-            rec_fn = graph.replay
+            graphed = GraphedForward(model, make_batch(B, self.cfg, self.device))
         except Exception as exc:
             self.rows.append({"row": row, "backend": "custom", "batch": B, "status": _status(exc)})
             print(self.rows[-1], flush=True)
             torch.cuda.synchronize()
             return
-        self.timed(row, "custom", B, rec_fn, self.budget(), pairs=B)
+        self.timed(row, "custom", B, graphed.graph.replay, self.budget(), pairs=B)
+
+    def predictor(self) -> None:
+        """What a user of ``Predictor.predict_pair`` waits for on two preprocessed frames: host to
+        device copies, the forward (CUDA graph, BN folded: the defaults), the pose back on the host
+        and its orthonormalisation."""
+        model = self.model.set_backend(make_backend("custom")).eval()
+        pred = Predictor(model, self.device)
+        b = make_batch(1, self.cfg, "cpu")
+        a = {"pc": b["pc1"][0], "img": b["img1"][0], "K": b["K"][0], "T_cam_radar": b["T_cam_radar"][0]}
+        c = {"pc": b["pc2"][0], "img": b["img2"][0], "K": b["K"][0], "T_cam_radar": b["T_cam_radar"][0]}
+        graph = "cuda graph" if pred.cuda_graph else "eager"
+        self.timed(f"predictor pair ({graph}, BN folded, incl. copies)", "custom", 1,
+                   lambda: pred._predict_prepared(a, c), self.budget(), pairs=1)
 
     def train_step(self, backend: str, B: int = 8) -> None:
         torch.manual_seed(0)
@@ -232,6 +231,7 @@ def run_device(args, device: str) -> Dict[str, object]:
         folded = bench.folded()
         bench.eager("custom", 1, row="eager, BN folded", model=folded)
         bench.cuda_graph(1, row="cuda graph replay, BN folded", model=folded)
+        bench.predictor()
         bench.eager("custom", 64, row="throughput")
         if args.graph_b64:
             bench.cuda_graph(64)
@@ -239,6 +239,7 @@ def run_device(args, device: str) -> Dict[str, object]:
             bench.train_step(be, 8)
     else:
         bench.eager("custom", 1, row="eager, BN folded", model=bench.folded())
+        bench.predictor()
     if device == "cpu" and args.cpu_train:
         bench.train_step(backends[0], 8)
     breakdown = []

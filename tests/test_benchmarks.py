@@ -30,3 +30,16 @@ def test_op_cases_build_and_run_at_radar_scale(name):
 def test_bench_model_and_count_ops_import():
     for name in ("benchmarks.bench_model", "benchmarks.count_ops", "benchmarks.bench_synth"):
         importlib.import_module(name)
+
+
+def test_bench_model_cpu_smoke_run(tmp_path):
+    """Every CPU row of the model benchmark runs (tiny config, few runs) and lands in its result file."""
+    import json
+
+    from benchmarks import bench_model
+    assert bench_model.main(["--device", "cpu", "--quick", "--runs", "2", "--reference-runs", "1",
+                             "--num-points", "64", "--image-size", "64", "96", "--out", str(tmp_path)]) == 0
+    (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
+    rows = json.loads(js.read_text())["rows"]
+    assert {r["row"] for r in rows} == {"eager", "eager, BN folded", "predictor pair (eager, BN folded, incl. copies)"}
+    assert all(r["status"] == "ok" and r["median_ms"] > 0 for r in rows), rows

@@ -12,7 +12,7 @@ export PYTHONUNBUFFERED=1
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 STAGES=build tools/gpu_check.sh > $OUT/build.out 2>&1; tail -2 $OUT/build.out
 SEL="cuda_kernel_paths or large_and_small or cuda_equals_cpu or graph or deterministic or inconsistent or out_of_range"
-( timeout ${TA:-60} python -m pytest -q -p no:cacheprovider -m cuda tests/test_model*.py tests/test_fold.py tests/test_demo.py \
+( timeout ${TA:-60} python -m pytest -q -p no:cacheprovider -m cuda tests/test_model*.py tests/test_fold.py tests/test_graphed.py tests/test_demo.py \
     tests/test_eval_checkpoint.py > $OUT/pytest.log 2>&1; echo "pytest model exit=$?" ) &
 tests_pid=$!
 SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume.py tests/test_deform_sample.py" SAN_SELECT="$SEL" T_SAN=${TA:-60} \

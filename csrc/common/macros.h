@@ -7,3 +7,10 @@
 #else
 #define FDR_HD inline
 #endif
+
+// Host-side cache prefetch hint (read: rw=0, write: rw=1); a no-op where the compiler has none.
+#if defined(__GNUC__) || defined(__clang__)
+#define FDR_PREFETCH(ptr, rw) __builtin_prefetch((ptr), (rw))
+#else
+#define FDR_PREFETCH(ptr, rw) ((void)0)
+#endif

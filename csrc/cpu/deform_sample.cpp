@@ -111,17 +111,37 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> deform_sample_backward_cpu(
     acc_t* gwp = gw.data_ptr<acc_t>();
     if (B * H > 0 && Q > 0) {
       at::parallel_for(0, B * H, 1, [&](int64_t p0, int64_t p1) {
+        std::vector<BilinearCorners<acc_t>> corners(L * P);
+        std::vector<char> inside(L * P);
         for (int64_t bh = p0; bh < p1; ++bh) {
           const int64_t b = bh / H, h = bh % H;
           for (int64_t q = 0; q < Q; ++q) {
             const int64_t row = (b * Q + q) * H + h;
             const acc_t* g = gp + row * D;
+            // The corners of one query's L*P samples are random rows of value and grad_value,
+            // almost always cache misses (the two tensors are 66 MB at radar scale): find them all
+            // and prefetch them first, so that the misses overlap instead of coming one by one.
             for (int64_t l = 0; l < L; ++l) {
               const int64_t Hl = shp[2 * l], Wl = shp[2 * l + 1], start = stp[l];
               for (int64_t p = 0; p < P; ++p) {
+                const int64_t i = (row * L + l) * P + p, j = l * P + p;
+                BilinearCorners<acc_t>& c = corners[j];
+                inside[j] = bilinear_corners(lp[2 * i], lp[2 * i + 1], Hl, Wl, start, S, c);
+                if (!inside[j]) continue;
+                for (int k = 0; k < 4; ++k) {
+                  if (!(c.mask >> k & 1)) continue;
+                  const int64_t off = ((b * S + c.idx[k]) * H + h) * D;
+                  FDR_PREFETCH(vp + off, 0);
+                  FDR_PREFETCH(gvp + off, 1);
+                }
+              }
+            }
+            for (int64_t l = 0; l < L; ++l) {
+              const int64_t Hl = shp[2 * l], Wl = shp[2 * l + 1];
+              for (int64_t p = 0; p < P; ++p) {
                 const int64_t i = (row * L + l) * P + p;
-                BilinearCorners<acc_t> c;
-                if (!bilinear_corners(lp[2 * i], lp[2 * i + 1], Hl, Wl, start, S, c)) continue;
+                if (!inside[l * P + p]) continue;
+                const BilinearCorners<acc_t>& c = corners[l * P + p];
                 const acc_t a = wp[i];
                 acc_t dot[4] = {acc_t(0), acc_t(0), acc_t(0), acc_t(0)};
                 for (int k = 0; k < 4; ++k) {

@@ -13,6 +13,9 @@ Points are brought to the network's N by a seeded random choice (without replace
 M >= N, all points plus duplicates otherwise), so a prediction is deterministic; the image is
 resized to ``cfg.image_size`` and K scaled with it. Everything runs under ``torch.inference_mode``
 in eval mode, on CPU or CUDA. Rotations are orthonormalised before they are returned or composed.
+On CUDA the forward is captured once in a CUDA graph and replayed for every pair
+(``GraphedForward``; ``cuda_graph=False`` turns it off): the inputs always have the same shapes, and
+the eager B=1 forward is bound by host-side kernel launches, not by the GPU.
 
 ``Predictor`` also implements the evaluator's predictor protocol (``fourdrvo.evaluate``): ``name``,
 ``reset()`` and ``predict(seq, k, init) -> PairPrediction`` for frames k, k+1 of a
@@ -24,6 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
+import warnings
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -32,6 +37,7 @@ from ..geometry import orthonormalize
 from .backend import OpBackend, get_backend
 from .checkpoint import load_checkpoint
 from .fold import fold_batchnorm, is_folded
+from .graphed import GraphedForward
 from .net import FourDRVONet
 
 
@@ -57,15 +63,25 @@ class Predictor:
     name = "4drvo-net"
 
     def __init__(self, model: FourDRVONet, device: Union[str, torch.device] = "cpu", seed: int = 0,
-                 fold_bn: bool = True) -> None:
+                 fold_bn: bool = True, cuda_graph: Optional[bool] = None) -> None:
         """``fold_bn``: run an inference copy with the BatchNorms folded into the layers before them
         (``fold_batchnorm``: the same outputs up to float32 rounding, ~70 fewer kernels per pair);
-        ``model`` is moved to ``device`` and put in eval mode, but its weights are not changed."""
+        ``model`` is moved to ``device`` and put in eval mode, but its weights are not changed.
+        ``cuda_graph``: replay the forward from a CUDA graph captured on the first pair (CUDA only).
+        ``None`` (default) uses a graph on CUDA and falls back to eager, with a warning, if capture
+        fails; ``True`` makes a capture failure an error (and is refused on CPU). With
+        ``fold_bn=False`` the graph runs the caller's ``model`` itself: do not put it back in train
+        mode or replace its parameter tensors while the predictor is in use."""
         self.device = torch.device(device)
+        if cuda_graph and self.device.type != "cuda":
+            raise ValueError(f"Predictor: cuda_graph=True needs a CUDA device, got {self.device}")
         model = model.to(self.device).eval()
         self.model = fold_batchnorm(model) if fold_bn and not is_folded(model) else model
         self.cfg = model.cfg
         self.seed = seed
+        self.cuda_graph = self.device.type == "cuda" if cuda_graph is None else bool(cuda_graph)
+        self._graph_required = bool(cuda_graph)
+        self._graphed: Optional[GraphedForward] = None
         self._cache: Dict[Tuple[str, int], Dict[str, torch.Tensor]] = {}
 
     # ---- preprocessing -------------------------------------------------------------------------
@@ -114,9 +130,23 @@ class Predictor:
         return batch
 
     # ---- inference --------------------------------------------------------------------------------
-    def _predict_prepared(self, a, b) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _forward(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        if self.cuda_graph and self._graphed is None:
+            try:
+                self._graphed = GraphedForward(self.model, batch)
+            except Exception as exc:  # capture is an optimisation: eager gives the same result
+                if self._graph_required:
+                    raise
+                warnings.warn(f"Predictor: CUDA-graph capture failed ({type(exc).__name__}: {exc}); "
+                              "running the eager forward", RuntimeWarning, stacklevel=3)
+                self.cuda_graph = False
+        if self._graphed is not None:
+            return self._graphed(batch)
         with torch.inference_mode():
-            out = self.model(self._batch(a, b))
+            return self.model(batch)
+
+    def _predict_prepared(self, a, b) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = self._forward(self._batch(a, b))
         T = out["T"][0].double().cpu().numpy()
         T[:3, :3] = orthonormalize(T[:3, :3])
         return T, out["confidence"][0].float().cpu().numpy(), out["confidence_xyz"][0].float().cpu().numpy()
@@ -171,15 +201,17 @@ class Predictor:
 
 
 def load_predictor(checkpoint_path: str, device: Union[str, torch.device] = "cpu",
-                   backend: Optional[Union[str, OpBackend]] = None, fold_bn: bool = True) -> Predictor:
-    """A ``Predictor`` for a checkpoint written by ``save_checkpoint``.
+                   backend: Optional[Union[str, OpBackend]] = None, fold_bn: bool = True,
+                   cuda_graph: Optional[bool] = None) -> Predictor:
+    """A ``Predictor`` for a checkpoint written by ``save_checkpoint`` (``fold_bn``, ``cuda_graph``:
+    see ``Predictor``).
 
     ``backend`` defaults to the custom ops, with the reference implementation for any op this build
     of ``fourdrvo_ops`` does not export.
     """
     ops = backend if backend is not None else get_backend("custom", fallback="reference")
     model, _ = load_checkpoint(checkpoint_path, device="cpu", backend=ops)
-    return Predictor(model, device, fold_bn=fold_bn)
+    return Predictor(model, device, fold_bn=fold_bn, cuda_graph=cuda_graph)
 
 
 __all__ = ["Predictor", "load_predictor"]
