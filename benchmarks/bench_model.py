@@ -40,6 +40,7 @@ from fourdrvo.model.backend import OpBackend  # noqa: E402
 
 LABELS = ["radar_pointnet", "image_pyramid", "fusion", "cost_volume", "confidence", "pose_head", "refinement"]
 COLUMNS = ["row", "backend", "batch", "median_ms", "p90_ms", "runs", "pairs_per_s", "status"]
+BREAKDOWN_COLUMNS = ["module", "backend", "calls_per_forward", "cpu_ms", "kernel_ms", "gpu_span_ms"]
 
 # View-of-Delft camera (fx = fy = 1495.47 at 1936x1216) and radar extrinsics, scaled to the input.
 VOD_K = [[1495.468642, 0.0, 961.272442], [0.0, 1495.468642, 624.89592], [0.0, 0.0, 1.0]]
@@ -201,18 +202,35 @@ class Bench:
                 if self.device.startswith("cuda"):
                     torch.cuda.synchronize()
                 prof.step()
-        out = []
-        for ev in prof.key_averages():
-            if ev.key in LABELS:
-                dev_t = getattr(ev, "device_time_total", None)
-                if dev_t is None:
-                    dev_t = getattr(ev, "cuda_time_total", 0.0)
-                out.append({"module": ev.key, "backend": backend, "calls_per_forward": ev.count // reps,
-                            "cpu_ms": ev.cpu_time_total / 1e3 / reps, "device_ms": dev_t / 1e3 / reps})
-        out.sort(key=lambda r: LABELS.index(r["module"]))
+        out = merge_breakdown([
+            {"module": ev.key, "backend": backend, "calls": ev.count, "cpu_us": ev.cpu_time_total,
+             "device_us": getattr(ev, "device_time_total", None) or getattr(ev, "cuda_time_total", 0.0)}
+            for ev in prof.key_averages() if ev.key in LABELS], reps)
         for r in out:
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
         return out
+
+
+def merge_breakdown(events: List[Dict[str, object]], reps: int) -> List[Dict[str, object]]:
+    """One row per (module, backend) from the profiler's averaged events for the labels.
+
+    On CUDA the profiler reports each ``record_function`` label twice: the host-side region (its
+    CPU time, and as device time the sum of the kernels launched inside it) and a GPU user
+    annotation (no CPU time; as device time the span on the GPU timeline from the region's first
+    kernel to its last, idle gaps included). Rows: ``cpu_ms`` host time, ``kernel_ms`` kernel time,
+    ``gpu_span_ms`` the annotation's span (0 on the CPU), each per forward."""
+    rows: Dict[tuple, Dict[str, object]] = {}
+    for ev in events:
+        key = (ev["module"], ev["backend"])
+        r = rows.setdefault(key, {"module": ev["module"], "backend": ev["backend"], "calls_per_forward": 0,
+                                  "cpu_ms": 0.0, "kernel_ms": 0.0, "gpu_span_ms": 0.0})
+        if ev["cpu_us"] > 0:  # the host-side region
+            r["calls_per_forward"] = int(ev["calls"]) // reps
+            r["cpu_ms"] += ev["cpu_us"] / 1e3 / reps
+            r["kernel_ms"] += ev["device_us"] / 1e3 / reps
+        else:  # the GPU user annotation of the same label
+            r["gpu_span_ms"] += ev["device_us"] / 1e3 / reps
+    return sorted(rows.values(), key=lambda r: (r["backend"], LABELS.index(r["module"])))
 
 
 def run_device(args, device: str) -> Dict[str, object]:
@@ -225,8 +243,6 @@ def run_device(args, device: str) -> Dict[str, object]:
     for be in backends:
         bench.eager(be, 1)
     if device.startswith("cuda"):
-        if not args.skip_compile:
-            bench.compiled(1)
         bench.cuda_graph(1)
         folded = bench.folded()
         bench.eager("custom", 1, row="eager, BN folded", model=folded)
@@ -237,6 +253,8 @@ def run_device(args, device: str) -> Dict[str, object]:
             bench.cuda_graph(64)
         for be in backends:
             bench.train_step(be, 8)
+        if not args.skip_compile:  # last: its compilation takes minutes, every other row is in by then
+            bench.compiled(1)
     else:
         bench.eager("custom", 1, row="eager, BN folded", model=bench.folded())
         bench.predictor()
@@ -278,9 +296,12 @@ def save(args, result: Dict[str, object]) -> str:
     if "eager_speedup_custom_vs_reference" in env:
         md += [f"Eager B=1, custom vs reference backend: {env['eager_speedup_custom_vs_reference']:.2f}x", ""]
     md += [markdown_table(result["rows"], COLUMNS), "", "## Per-module breakdown (eager B=1, profiler labels)", "",
-           "Times per forward inside each label. The profiler's per-op overhead inflates op-heavy modules "
-           "(most on the CPU), so read the breakdown for proportions, the table above for latency.", "",
-           markdown_table(result["breakdown"], ["module", "backend", "calls_per_forward", "cpu_ms", "device_ms"])]
+           "Times per forward inside each label: `cpu_ms` host time, `kernel_ms` the GPU kernels launched "
+           "inside it, `gpu_span_ms` its span on the GPU timeline (first to last kernel, idle gaps included; "
+           "CUDA only). The profiler's per-op overhead inflates op-heavy modules (most on the host), so read "
+           "the breakdown for proportions, the table above for latency. Where `cpu_ms` is far above "
+           "`kernel_ms` the module is bound by launching its kernels, not by running them.", "",
+           markdown_table(result["breakdown"], BREAKDOWN_COLUMNS)]
     write_atomic(base + ".md", "\n".join(md) + "\n")
     return base
 

@@ -1,26 +1,37 @@
 #!/usr/bin/env bash
-# The GPU work still open after session 3, as one device call sized for a small budget (~330 s of
-# command time after the start): build; the model / BN-fold / demo CUDA tests beside
-# compute-sanitizer memcheck and racecheck of the rewritten cost-volume and deform_sample kernels
-# (issue #3; four sanitizer processes, one per tool and file); then, on the quiet GPU, the model
-# benchmark (issue #5: eager, BN-folded eager, CUDA graphs, B=64, training step) and the op
-# benchmark of the rewritten ops. Everything lands in $OUT (logs.tgz, results.tgz).
-# Time limits per phase: TA (tests + sanitizers), TM (bench_model), TB (bench_ops), in seconds.
-#   bash tools/gpu_open_work.sh
+# The GPU work still open, as device calls sized for a small budget and for machines that may be
+# taken back mid-call (a call that is taken back returns nothing, so each part is short and
+# self-contained). PART picks what runs (default: both, in one call):
+#   PART=model  build; the model / BN-fold / CUDA-graph predictor / demo CUDA tests; then, on the
+#               quiet GPU, the model benchmark (issue #5: eager, BN-folded eager, CUDA graphs, the
+#               Predictor, B=64, training step);
+#   PART=ops    build (kept from a warm machine); compute-sanitizer memcheck and racecheck of the
+#               rewritten cost-volume and deform_sample kernels (issue #3; one sanitizer process
+#               per tool and file); then the op benchmark of the rewritten ops.
+# Everything lands in $OUT (logs.tgz, results.tgz). Time limits in seconds: TA (tests or
+# sanitizers), TM (bench_model), TB (bench_ops); BM_ARGS / BO_ARGS replace the benchmark options.
+#   PART=model bash tools/gpu_open_work.sh
 set -u
 export PYTHONUNBUFFERED=1
+PART=${PART:-model ops}
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 STAGES=build tools/gpu_check.sh > $OUT/build.out 2>&1; tail -2 $OUT/build.out
-SEL="cuda_kernel_paths or large_and_small or cuda_equals_cpu or graph or deterministic or inconsistent or out_of_range"
-( timeout ${TA:-60} python -m pytest -q -p no:cacheprovider -m cuda tests/test_model*.py tests/test_fold.py tests/test_graphed.py tests/test_demo.py \
-    tests/test_eval_checkpoint.py > $OUT/pytest.log 2>&1; echo "pytest model exit=$?" ) &
-tests_pid=$!
-SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume.py tests/test_deform_sample.py" SAN_SELECT="$SEL" T_SAN=${TA:-60} \
-  STAGES="memcheck racecheck" tools/gpu_check.sh
-wait $tests_pid
-stamp "tests + sanitizers done"; tail -1 $OUT/pytest.log; grep -E "^(FAILED|ERROR)" $OUT/pytest.log | head
-timeout ${TM:-60} python benchmarks/bench_model.py --device cuda --skip-compile --reference-runs 5 > $OUT/bench_model.log 2>&1; stamp "bench_model exit=$?"
-timeout ${TB:-40} python benchmarks/bench_ops.py --device cuda --quick --only cost_volume,softmax,deform > $OUT/bench_ops.log 2>&1; stamp "bench_ops exit=$?"
-grep -E '^\{"row"' $OUT/bench_model.log | cut -c1-220
+if [[ " $PART " == *" model "* ]]; then
+  timeout ${TA:-60} python -m pytest -q -rA -p no:cacheprovider -m cuda tests/test_model*.py tests/test_fold.py \
+    tests/test_graphed.py tests/test_demo.py tests/test_eval_checkpoint.py > $OUT/pytest-model.log 2>&1
+  stamp "model CUDA tests exit=$?"; tail -1 $OUT/pytest-model.log; grep -E "^(FAILED|ERROR)" $OUT/pytest-model.log | head
+  timeout ${TM:-60} python benchmarks/bench_model.py --device cuda ${BM_ARGS:---skip-compile --reference-runs 5} \
+    > $OUT/bench_model.log 2>&1; stamp "bench_model exit=$?"
+  grep -E '^\{"row"' $OUT/bench_model.log | cut -c1-220
+fi
+if [[ " $PART " == *" ops "* ]]; then
+  SEL="cuda_kernel_paths or large_and_small or cuda_equals_cpu or graph or deterministic or inconsistent or out_of_range"
+  SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume.py tests/test_deform_sample.py" SAN_SELECT="$SEL" T_SAN=${TA:-60} \
+    STAGES="memcheck racecheck" tools/gpu_check.sh
+  stamp "sanitizers done"
+  timeout ${TB:-40} python benchmarks/bench_ops.py --device cuda ${BO_ARGS:---quick --only cost_volume,softmax,deform} \
+    > $OUT/bench_ops.log 2>&1; stamp "bench_ops exit=$?"
+  grep -E "^\| " $OUT/bench_ops.log | cut -c1-200 | head -60
+fi
 tar czf $OUT/results.tgz benchmarks/results
-cd $OUT && tar czf logs.tgz *.log *.out && rm -f *.log *.out
+cd $OUT && tar czf logs.tgz *.log *.out 2>/dev/null && rm -f *.log *.out
