@@ -233,13 +233,7 @@ def merge_breakdown(events: List[Dict[str, object]], reps: int) -> List[Dict[str
     return sorted(rows.values(), key=lambda r: (r["backend"], LABELS.index(r["module"])))
 
 
-def run_device(args, device: str) -> Dict[str, object]:
-    if device == "cpu":
-        torch.set_num_threads(args.threads)
-    bench = Bench(args, device)
-    backends = args.backend.split(",")
-    n_params = sum(p.numel() for p in bench.model.parameters())
-    print(f"== {device}: 4DRVO-Net N={bench.cfg.num_points} image {bench.cfg.image_size} params {n_params}", flush=True)
+def timing_rows(bench: "Bench", args, device: str, backends: List[str]) -> None:
     for be in backends:
         bench.eager(be, 1)
     if device.startswith("cuda"):
@@ -258,8 +252,23 @@ def run_device(args, device: str) -> Dict[str, object]:
     else:
         bench.eager("custom", 1, row="eager, BN folded", model=bench.folded())
         bench.predictor()
-    if device == "cpu" and args.cpu_train:
-        bench.train_step(backends[0], 8)
+        if args.cpu_train:
+            bench.train_step(backends[0], 8)
+
+
+def run_device(args, device: str) -> Dict[str, object]:
+    if device == "cpu":
+        torch.set_num_threads(args.threads)
+    bench = Bench(args, device)
+    backends = args.backend.split(",")
+    n_params = sum(p.numel() for p in bench.model.parameters())
+    print(f"== {device}: 4DRVO-Net N={bench.cfg.num_points} image {bench.cfg.image_size} params {n_params}", flush=True)
+    if args.only_compile:  # eager beside torch.compile, nothing else (a short GPU call)
+        bench.eager("custom", 1)
+        bench.compiled(1)
+        backends = []  # and no breakdown
+    else:
+        timing_rows(bench, args, device, backends)
     breakdown = []
     for be in backends:
         breakdown += bench.breakdown(be)
@@ -279,7 +288,7 @@ def run_device(args, device: str) -> Dict[str, object]:
 def save(args, result: Dict[str, object]) -> str:
     env = result["env"]
     threads = f"-{env['threads']}t" if env["cuda"] is None or "CPU" in str(env["device"]) else ""
-    stem = f"model-{device_slug(env)}{threads}-{env['date'][:10]}"
+    stem = f"model-{device_slug(env)}{threads}-{env['date'][:10]}" + ("-compile" if args.only_compile else "")
     base = os.path.join(args.out, stem)
     write_atomic(base + ".json", json.dumps(result, indent=1))
     fb = env["custom_ops_falling_back_to_reference"]
@@ -321,6 +330,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compile-mode", default="default",
                     help="torch.compile mode (e.g. max-autotune-no-cudagraphs: slower to compile)")
     ap.add_argument("--skip-compile", action="store_true")
+    ap.add_argument("--only-compile", action="store_true",
+                    help="only the eager and torch.compile rows (file model-<device>-<date>-compile)")
     ap.add_argument("--graph-b64", action="store_true", help="also time CUDA-graph replay at B=64")
     ap.add_argument("--cpu-train", action="store_true", help="also time a B=8 training step on the CPU")
     ap.add_argument("--verbose", action="store_true")
