@@ -215,10 +215,13 @@ def cost_volume_linear(linear: nn.Linear, feat1: torch.Tensor, feat2: torch.Tens
     if linear.bias is None:
         raise ValueError("linear: expected a Linear with a bias")
     be = _resolve_backend(backend)
-    w = linear.weight
-    p1 = F.linear(feat1, w[:, :c1])
-    p2 = F.linear(feat2, w[:, c1:c1 + c2])
-    return be.cost_volume_preact(p1, p2, xyz1, xyz2, idx, w[:, c1 + c2:], linear.bias)
+    # One split, not three slices: its backward is a single cat into the weight's gradient, where
+    # three slices cost three zero-filled slice_backward buffers and two adds (8 kernels -> 1; the
+    # radar-scale layer is bound by launches).
+    w1, w2, wg = linear.weight.split([c1, c2, 10], dim=1)
+    p1 = F.linear(feat1, w1)
+    p2 = F.linear(feat2, w2)
+    return be.cost_volume_preact(p1, p2, xyz1, xyz2, idx, wg, linear.bias)
 
 
 def _resolve_backend(backend: Optional[ModuleType]) -> ModuleType:

@@ -43,3 +43,18 @@ def test_bench_model_cpu_smoke_run(tmp_path):
     rows = json.loads(js.read_text())["rows"]
     assert {r["row"] for r in rows} == {"eager", "eager, BN folded", "predictor pair (eager, BN folded, incl. copies)"}
     assert all(r["status"] == "ok" and r["median_ms"] > 0 for r in rows), rows
+
+
+def test_bench_model_breakdown_merges_host_region_and_gpu_annotation():
+    from benchmarks.bench_model import merge_breakdown
+    events = [  # what key_averages gives on CUDA for 4 profiled forwards: two events per label
+        {"module": "fusion", "backend": "custom", "calls": 4, "cpu_us": 8000.0, "device_us": 2000.0},
+        {"module": "fusion", "backend": "custom", "calls": 4, "cpu_us": 0.0, "device_us": 7600.0},
+        {"module": "radar_pointnet", "backend": "custom", "calls": 8, "cpu_us": 400.0, "device_us": 0.0},
+    ]
+    rows = merge_breakdown(events, reps=4)
+    assert [r["module"] for r in rows] == ["radar_pointnet", "fusion"]  # model order
+    fusion = rows[1]
+    assert fusion["calls_per_forward"] == 1
+    assert (fusion["cpu_ms"], fusion["kernel_ms"], fusion["gpu_span_ms"]) == (2.0, 0.5, 1.9)
+    assert rows[0]["calls_per_forward"] == 2 and rows[0]["gpu_span_ms"] == 0.0

@@ -167,6 +167,30 @@ def test_linear_concat_split_is_exact(device, pad):
         torch.testing.assert_close(a, b, msg=lambda m, name=name: f"grad {name}: {m}")
 
 
+def test_linear_weight_gradient_is_one_cat():
+    """cost_volume_linear splits the weight once: its gradient is assembled by one cat, with no
+    zero-filled slice_backward buffers and adds (the radar-scale layer is bound by launches)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Names(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.names = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.names.append(func.overloadpacket.__name__)
+            return func(*args, **(kwargs or {}))
+
+    lin = nn.Linear(5 + 6 + 10, 8)
+    f1, f2 = torch.randn(2, 7, 5, requires_grad=True), torch.randn(2, 9, 6, requires_grad=True)
+    x1, x2 = torch.randn(2, 7, 3), torch.randn(2, 9, 3)
+    idx = torch.randint(0, 9, (2, 7, 4))
+    with Names() as m:
+        out = fourdrvo_ops.cost_volume_linear(lin, f1, f2, x1, x2, idx)
+        torch.autograd.grad(out.sum(), [f1, f2, lin.weight, lin.bias])
+    assert "slice_backward" not in m.names and m.names.count("cat") == 1, m.names
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_preact_gradcheck_float64(device):
     a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, dtype=torch.float64, seed=7)

@@ -87,8 +87,11 @@ class CostVolume(nn.Module):
         n, m = xyz1.shape[1], xyz2.shape[1]
         _, idx_q = ops.knn(xyz1.contiguous(), xyz2.contiguous(), min(self.nsample_q, m))
         pre = self.first1(ops, f1, f2, xyz1, xyz2, idx_q)                  # [B, n, Kq, c0 + cs]
-        pi = self.mlp1(_bn_relu(self.bn1, pre[..., :self.c0]))             # [B, n, Kq, C]
-        s1 = self.score1(_bn_relu(self.bn_s1, pre[..., self.c0:] + self.score1_pi(pi)))
+        # split, not two slices: one cat in the backward instead of two zero-filled slice_backward
+        # buffers and an add
+        pre_h, pre_s = pre.split([self.c0, pre.shape[-1] - self.c0], -1)
+        pi = self.mlp1(_bn_relu(self.bn1, pre_h))                          # [B, n, Kq, C]
+        s1 = self.score1(_bn_relu(self.bn_s1, pre_s + self.score1_pi(pi)))
         e = ops.softmax_aggregate(s1.float().contiguous(), pi.float().contiguous(), idx_q)  # [B, n, C]
         _, idx = ops.knn(xyz1.contiguous(), xyz1.contiguous(), min(self.nsample, n))
         s2 = self.score2(_bn_relu(self.bn_s2, self.first2(ops, f1, e, xyz1, xyz1, idx)))
