@@ -7,7 +7,7 @@
 #               Predictor, B=64, training step);
 #   PART=ops    build (kept from a warm machine); compute-sanitizer memcheck and racecheck of the
 #               rewritten cost-volume and deform_sample kernels (issue #3; one sanitizer process
-#               per tool and file); then the op benchmark of the rewritten ops.
+#               per tool and file; SAN=0 skips them); then the op benchmark of the rewritten ops.
 #   PART=finish the two checks session 4 could not get a machine for: the demo's CUDA test (its GICP
 #               baseline needs small_gicp, absent on the device: carry it as a wheel, see below) and
 #               the torch.compile row of the model benchmark (bench_model --only-compile).
@@ -42,9 +42,11 @@ if [[ " $PART " == *" finish "* ]]; then
 fi
 if [[ " $PART " == *" ops "* ]]; then
   SEL="cuda_kernel_paths or large_and_small or cuda_equals_cpu or graph or deterministic or inconsistent or out_of_range"
-  SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume.py tests/test_deform_sample.py" SAN_SELECT="$SEL" T_SAN=${TA:-60} \
-    STAGES="memcheck racecheck" tools/gpu_check.sh
-  stamp "sanitizers done"
+  if [ "${SAN:-1}" = 1 ]; then  # SAN=0: the benchmark alone
+    SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume.py tests/test_deform_sample.py" SAN_SELECT="$SEL" T_SAN=${TA:-60} \
+      STAGES="memcheck racecheck" tools/gpu_check.sh
+    stamp "sanitizers done"
+  fi
   timeout ${TB:-40} python benchmarks/bench_ops.py --device cuda ${BO_ARGS:---quick --only cost_volume,softmax,deform} \
     > $OUT/bench_ops.log 2>&1; stamp "bench_ops exit=$?"
   grep -E "^\| " $OUT/bench_ops.log | cut -c1-200 | head -60

@@ -69,7 +69,8 @@ class GraphedForward:
 
     def __call__(self, batch: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         self.matches(batch)
-        with torch.inference_mode():
+        # the graph's device, whatever the caller's current device is (cuda:1 predictor, say)
+        with torch.cuda.device(self.device), torch.inference_mode():
             for k, v in batch.items():
                 self.static_in[k].copy_(v, non_blocking=True)
             self.graph.replay()
