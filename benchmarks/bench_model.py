@@ -263,15 +263,14 @@ def run_device(args, device: str) -> Dict[str, object]:
     backends = args.backend.split(",")
     n_params = sum(p.numel() for p in bench.model.parameters())
     print(f"== {device}: 4DRVO-Net N={bench.cfg.num_points} image {bench.cfg.image_size} params {n_params}", flush=True)
+    breakdown = []
     if args.only_compile:  # eager beside torch.compile, nothing else (a short GPU call)
         bench.eager("custom", 1)
         bench.compiled(1)
-        backends = []  # and no breakdown
     else:
         timing_rows(bench, args, device, backends)
-    breakdown = []
-    for be in backends:
-        breakdown += bench.breakdown(be)
+        for be in backends:
+            breakdown += bench.breakdown(be)
     env = environment(device)
     env["threads"] = torch.get_num_threads()
     if hasattr(os, "getloadavg"):

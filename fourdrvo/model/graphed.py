@@ -1,8 +1,8 @@
 """CUDA-graph replay of a whole ``FourDRVONet`` forward, for inference with fixed input shapes.
 
-The eager forward at B=1 is bound by launching ~850 small kernels from Python (about 20 ms on an
-H100), while the GPU work itself takes ~3 ms: capturing the forward once in a CUDA graph and
-replaying it removes the per-kernel host cost. This is possible because no op of the forward reads
+The eager forward at B=1 is bound by launching ~850 small kernels from Python (12 ms on an H100,
+9.4 ms BatchNorm-folded), while its kernels run for ~2.5 ms: capturing the forward once in a CUDA
+graph and replaying it (2.5 ms folded) removes the per-kernel host cost. This is possible because no op of the forward reads
 a value back to the host (no ``.item()``, no data-dependent shapes), and the predictor's inputs
 always have the same shapes (N points, ``cfg.image_size``).
 
@@ -51,7 +51,7 @@ class GraphedForward:
             self.graph.replay()
             with torch.inference_mode():
                 eager = model(self.static_in)
-            err = max((eager[k].float() - self.static_out[k].float()).abs().max().item() for k in ("T",))
+            err = (eager["T"].float() - self.static_out["T"].float()).abs().max().item()
         if not err <= check_tol:
             raise RuntimeError(f"GraphedForward: graph replay differs from the eager forward by {err:.3g} "
                                f"(> {check_tol}); the forward is not capturable as is")

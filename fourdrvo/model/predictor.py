@@ -24,10 +24,9 @@ each frame is preprocessed once per sequence (frame k+1 of one call is frame k o
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
-
-import warnings
 
 import numpy as np
 import torch
