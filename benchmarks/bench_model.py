@@ -294,7 +294,8 @@ def save(args, result: Dict[str, object]) -> str:
     md = [f"# 4DRVO-Net end to end on {env['device']}", "",
           f"torch {env['torch']}, CUDA {env['cuda']}, commit {env['commit']}, {env['date']}, "
           f"torch threads {env['threads']}, parameters {env['params']}"
-          + (f", host load average {env['load_average_1m']}" if "load_average_1m" in env else ""), "",
+          + (f", host load average {env['load_average_1m']}" if "load_average_1m" in env else "")
+          + f", host CPU {env['cpu']}", "",
           f"Input: B frame pairs, N={env['config']['num_points']} radar points, image "
           f"{env['config']['image_size'][1]}x{env['config']['image_size'][0]}; median / p90 in ms."
           + (" Quick mode (few runs)." if args.quick else ""), ""]

@@ -73,6 +73,18 @@ def count_kernel_launches(fn: Callable[[], object]) -> int:
                and not e.name.startswith(("Memcpy", "Memset", "cudaMemcpy")))
 
 
+def _cpu_model() -> str:
+    """``model name`` of /proc/cpuinfo with the core count, or "" where there is none."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
+    except OSError:
+        pass
+    return ""
+
+
 def environment(device: str) -> Dict[str, object]:
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -88,7 +100,9 @@ def environment(device: str) -> Dict[str, object]:
         "torch": torch.__version__,
         "cuda": torch.version.cuda,
         "commit": commit,
-        "cpu": platform.processor() or platform.machine(),
+        # the model name, not just the architecture: the eager GPU rows are bound by the host CPU
+        # (session 5: the same H100 model ran the eager forward in 12.0 ms and 17.9 ms on two hosts)
+        "cpu": _cpu_model() or platform.processor() or platform.machine(),
         "cpu_threads": torch.get_num_threads(),
     }
     if device.startswith("cuda"):

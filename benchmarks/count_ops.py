@@ -7,7 +7,9 @@ latency. It is counted on the CPU with a ``TorchDispatchMode``, which sees every
 "compute" ops (not views: about one kernel launch each on the GPU), "views" (``view``, ``slice``,
 ``transpose``, ...: no kernel, ~1 us of dispatch each) and "no-ops" (``.float()`` of a float32
 tensor, ``.contiguous()`` of a contiguous one: they return their input, and outside this counter
-they short-circuit in C++ for ~0.2 us, so they are listed but cost next to nothing).
+they short-circuit in C++ for ~0.2 us, so they are listed but cost next to nothing). An op whose
+kernel calls other ops in C++ (``fourdrvo::cost_volume_first_layer``: two matmuls and
+``cost_volume_preact``) counts once: its inner calls skip Python, which is what the count is for.
 
 Attribution: an op is charged to the innermost module (qualified name cut to ``--depth`` parts)
 whose forward is running; ops of ``FourDRVONet.forward`` itself are "(net)".

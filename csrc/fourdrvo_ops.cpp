@@ -64,6 +64,8 @@ TORCH_LIBRARY(fourdrvo, m) {
   m.def("_cost_volume_preact_backward(Tensor grad_out, Tensor feat1, Tensor feat2, Tensor xyz1, Tensor xyz2,"
         " Tensor idx, Tensor geo_weight, bool deterministic)"
         " -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def("cost_volume_first_layer(Tensor feat1, Tensor feat2, Tensor xyz1, Tensor xyz2, Tensor idx,"
+        " Tensor weight1, Tensor weight2, Tensor geo_weight, Tensor bias) -> Tensor");
   m.def("softmax_aggregate(Tensor scores, Tensor values, Tensor? idx=None) -> Tensor");
   m.def("_softmax_aggregate_backward(Tensor grad_out, Tensor scores, Tensor values, Tensor? idx)"
         " -> (Tensor, Tensor)");

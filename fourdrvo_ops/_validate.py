@@ -198,6 +198,32 @@ def cost_volume_args(feat1, feat2, xyz1, xyz2, idx, geo_weight, bias) -> None:
         raise ValueError(f"bias: expected shape {(C,)}, got {tuple(bias.shape)}")
 
 
+def cost_volume_first_layer_args(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias) -> None:
+    """The checks of ``cost_volume_first_layer``; the projections' shapes then go through
+    ``cost_volume_args``."""
+    tensor("feat1", feat1, dim=3, floating=True)
+    tensor("feat2", feat2, dim=3, floating=True)
+    tensor("weight1", weight1, dim=2, floating=True)
+    tensor("weight2", weight2, dim=2, floating=True)
+    tensor("geo_weight", geo_weight, dim=2, floating=True)
+    same_device(feat1=feat1, feat2=feat2, weight1=weight1, weight2=weight2)
+    same_dtype(feat1=feat1, feat2=feat2, weight1=weight1, weight2=weight2)
+    if feat2.shape[0] != feat1.shape[0]:
+        raise ValueError(f"feat2: expected batch size {feat1.shape[0]} (that of feat1), got {tuple(feat2.shape)}")
+    if weight1.shape[1] != feat1.shape[2]:
+        raise ValueError(f"weight1: expected shape [P, C1={feat1.shape[2]}], got {tuple(weight1.shape)}")
+    if weight2.shape[1] != feat2.shape[2]:
+        raise ValueError(f"weight2: expected shape [P, C2={feat2.shape[2]}], got {tuple(weight2.shape)}")
+    if weight2.shape[0] != weight1.shape[0]:
+        raise ValueError(f"weight2: expected P = {weight1.shape[0]} rows (those of weight1), got {tuple(weight2.shape)}")
+    if weight1.shape[0] > geo_weight.shape[0]:
+        raise ValueError(f"weight1: P = {weight1.shape[0]} projected channels exceed the C = {geo_weight.shape[0]} "
+                         f"output channels of geo_weight {tuple(geo_weight.shape)}")
+    C = geo_weight.shape[0]
+    cost_volume_args(feat1.new_empty((feat1.shape[0], feat1.shape[1], C)),
+                     feat2.new_empty((feat2.shape[0], feat2.shape[1], C)), xyz1, xyz2, idx, geo_weight, bias)
+
+
 def softmax_aggregate_args(scores, values, idx) -> None:
     tensor("scores", scores, dim=4, floating=True)
     tensor("values", values, dim=4, floating=True)

@@ -21,8 +21,8 @@ from torch import nn
 from . import _validate as V
 from ._loader import require_kernels
 
-__all__ = ["cost_volume_preact", "softmax_aggregate", "geometric_code", "cost_volume_linear",
-           "AttentiveCostVolume"]
+__all__ = ["cost_volume_preact", "cost_volume_first_layer", "softmax_aggregate", "geometric_code",
+           "cost_volume_linear", "AttentiveCostVolume"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -97,6 +97,47 @@ def _cv_backward(ctx, grad_out):
     g1, g2, gx1, gx2, gw, gb = grads
     return (g1 if need[0] else None, g2 if need[1] else None, gx1 if need[2] else None, gx2 if need[3] else None,
             None, gw if need[5] else None, gb if need[6] else None)
+
+
+# --------------------------------------------------------------------------------------------
+# cost_volume_first_layer
+
+def cost_volume_first_layer(feat1: torch.Tensor, feat2: torch.Tensor, xyz1: torch.Tensor, xyz2: torch.Tensor,
+                            idx: torch.Tensor, weight1: torch.Tensor, weight2: torch.Tensor, geo_weight: torch.Tensor,
+                            bias: torch.Tensor) -> torch.Tensor:
+    """The whole first layer of a cost MLP from raw per-point features, as one op.
+
+    ``out = cost_volume_preact(pad(feat1 @ weight1.T), pad(feat2 @ weight2.T), xyz1, xyz2, idx,
+    geo_weight, bias)``, where ``pad`` appends ``C - P`` zero channels. With ``P = C`` and
+    ``[weight1 | weight2 | geo_weight]`` the weight of a ``Linear(C1 + C2 + 10, C)`` this is
+    ``Linear(concat(feat1_i, feat2_k, geo(p_i, q_k)))`` (``cost_volume_linear`` passes it so);
+    ``P < C`` is a layer whose last ``C - P`` channels see only the geometric code (4DRVO-Net's
+    score MLP shares the fused call that way).
+
+    Args:
+        feat1: ``[B, N, C1]`` frame-1 features; feat2: ``[B, M, C2]`` frame-2 features.
+        xyz1: ``[B, N, 3]``, xyz2: ``[B, M, 3]``; idx: int64 ``[B, N, K]`` into frame 2 (-1 = padding).
+        weight1: ``[P, C1]``, weight2: ``[P, C2]`` (any strides: column slices of a Linear weight
+            are read in place); geo_weight: ``[C, 10]``; bias: ``[C]``; ``P <= C``.
+        All floating tensors share one dtype (float16/bfloat16/float32/float64) and device.
+
+    Returns:
+        ``[B, N, K, C]``, zero rows for padded neighbours. Differentiable with respect to every
+        floating input; the same values and gradients as ``fourdrvo_ops.reference.cost_volume_first_layer``
+        (the projections are the same matmuls; the CUDA backward's atomics as in ``cost_volume_preact``).
+
+    Why an op: forward and backward are one autograd node in C++ (``csrc/cost_volume_first_layer.cpp``)
+    instead of ~12 Python-visible ones; at radar scale the layer is bound by host time.
+    """
+    require_kernels(feat1, "cost_volume_first_layer")
+    return torch.ops.fourdrvo.cost_volume_first_layer.default(feat1, feat2, xyz1, xyz2, idx, weight1, weight2,
+                                                              geo_weight, bias)
+
+
+@torch.library.register_fake("fourdrvo::cost_volume_first_layer")
+def _cost_volume_first_layer_fake(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias):
+    V.cost_volume_first_layer_args(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias)
+    return feat1.new_empty((feat1.shape[0], feat1.shape[1], idx.shape[2], geo_weight.shape[0]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -219,9 +260,9 @@ def cost_volume_linear(linear: nn.Linear, feat1: torch.Tensor, feat2: torch.Tens
     # three slices cost three zero-filled slice_backward buffers and two adds (8 kernels -> 1; the
     # radar-scale layer is bound by launches).
     w1, w2, wg = linear.weight.split([c1, c2, 10], dim=1)
-    p1 = F.linear(feat1, w1)
-    p2 = F.linear(feat2, w2)
-    return be.cost_volume_preact(p1, p2, xyz1, xyz2, idx, wg, linear.bias)
+    if hasattr(be, "cost_volume_first_layer"):
+        return be.cost_volume_first_layer(feat1, feat2, xyz1, xyz2, idx, w1, w2, wg, linear.bias)
+    return be.cost_volume_preact(F.linear(feat1, w1), F.linear(feat2, w2), xyz1, xyz2, idx, wg, linear.bias)
 
 
 def _resolve_backend(backend: Optional[ModuleType]) -> ModuleType:

@@ -11,6 +11,9 @@
 #   PART=finish the two checks session 4 could not get a machine for: the demo's CUDA test (its GICP
 #               baseline needs small_gicp, absent on the device: carry it as a wheel, see below) and
 #               the torch.compile row of the model benchmark (bench_model --only-compile).
+#   PART=first_layer the cost_volume_first_layer op (session 5): its CUDA tests with the cost-volume
+#               and model ones, memcheck + racecheck of its tests, the cost-volume op benchmark
+#               (layer1 rows) and the model benchmark.
 # Wheels: a .whl/ folder in the repo root (ignored; `python3 -m pip download --no-deps
 # --only-binary=:all: --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64
 # -d .whl small_gicp`) is installed into /tmp/site first when present; pass carry=[".whl"].
@@ -39,6 +42,22 @@ if [[ " $PART " == *" finish "* ]]; then
   stamp "demo CUDA test exit=$?"; tail -1 $OUT/pytest-demo.log
   timeout ${TM:-200} python benchmarks/bench_model.py --device cuda --only-compile > $OUT/bench_compile.log 2>&1
   stamp "bench_model --only-compile exit=$?"; grep -E '^\{"row"' $OUT/bench_compile.log | cut -c1-220
+fi
+if [[ " $PART " == *" first_layer "* ]]; then
+  timeout ${TA:-90} python -m pytest -q -rA -p no:cacheprovider -m cuda tests/test_cost_volume_first_layer.py \
+    tests/test_cost_volume.py tests/test_model*.py tests/test_fold.py tests/test_graphed.py > $OUT/pytest-first-layer.log 2>&1
+  stamp "CUDA tests exit=$?"; tail -1 $OUT/pytest-first-layer.log; grep -E "^(FAILED|ERROR)" $OUT/pytest-first-layer.log | head
+  if [ "${SAN:-1}" = 1 ]; then
+    SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume_first_layer.py" SAN_SELECT="not compile" T_SAN=${TS:-90} \
+      STAGES="memcheck racecheck" tools/gpu_check.sh
+    stamp "sanitizers done"
+  fi
+  timeout ${TB:-60} python benchmarks/bench_ops.py --device cuda ${BO_ARGS:---quick --only cost_volume} \
+    > $OUT/bench_ops.log 2>&1; stamp "bench_ops exit=$?"
+  grep -E "^\| cost_volume layer1" $OUT/bench_ops.log | cut -c1-200
+  timeout ${TM:-170} python benchmarks/bench_model.py --device cuda ${BM_ARGS:---skip-compile --reference-runs 5} \
+    > $OUT/bench_model.log 2>&1; stamp "bench_model exit=$?"
+  grep -E '^\{"row"' $OUT/bench_model.log | cut -c1-160
 fi
 if [[ " $PART " == *" ops "* ]]; then
   SEL="cuda_kernel_paths or large_and_small or cuda_equals_cpu or graph or deterministic or inconsistent or out_of_range"

@@ -17,7 +17,7 @@ from typing import Optional, Tuple
 
 OP_NAMES: Tuple[str, ...] = (
     "furthest_point_sample", "knn", "gather", "weighted_gather_sum", "deform_sample",
-    "cost_volume_preact", "softmax_aggregate", "knn_interpolate", "sample_and_group",
+    "cost_volume_preact", "cost_volume_first_layer", "softmax_aggregate", "knn_interpolate", "sample_and_group",
 )
 BACKENDS = ("custom", "reference")
 
@@ -75,6 +75,9 @@ class OpBackend:
 
     def cost_volume_preact(self, feat1, feat2, xyz1, xyz2, idx, geo_weight, bias):
         return self._op("cost_volume_preact")(feat1, feat2, xyz1, xyz2, idx, geo_weight, bias)
+
+    def cost_volume_first_layer(self, feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias):
+        return self._op("cost_volume_first_layer")(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias)
 
     def softmax_aggregate(self, scores, values, idx=None):
         return self._op("softmax_aggregate")(scores, values, idx)

@@ -23,7 +23,6 @@ import math
 from typing import Optional, Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .backend import OpBackend
@@ -45,12 +44,11 @@ class _FusedFirstLayer(nn.Module):
 
     def forward(self, ops: OpBackend, a: torch.Tensor, b: torch.Tensor, xyz_a: torch.Tensor,
                 xyz_b: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        # float32 at the op boundary: the op wants one dtype and the geometric code needs float32.
-        pa, pb = self.proj_a(a).float(), self.proj_b(b).float()
-        if self.pad:
-            pa, pb = F.pad(pa, (0, self.pad)), F.pad(pb, (0, self.pad))
-        return ops.cost_volume_preact(pa.contiguous(), pb.contiguous(), xyz_a.float().contiguous(), xyz_b.float().contiguous(),
-                                      idx, self.geo_weight, self.bias)
+        # One op for projections, zero padding and the fused layer (one autograd node; the eager
+        # forward is bound by dispatch). float32 at the op boundary: the op wants one dtype and the
+        # geometric code needs float32, so under autocast the projections are float32 too.
+        return ops.cost_volume_first_layer(a.float(), b.float(), xyz_a.float(), xyz_b.float(), idx,
+                                           self.proj_a.weight, self.proj_b.weight, self.geo_weight, self.bias)
 
 
 def _bn_relu(bn: Optional[nn.BatchNorm1d], x: torch.Tensor) -> torch.Tensor:

@@ -23,8 +23,14 @@ def region(name: str):
 def full_precision(x: torch.Tensor):
     """Context that switches autocast off: poses, projections and warps are computed in float32
     even in a bf16/fp16 autocast region (a bf16 pixel coordinate or warped point is ~0.3% off,
-    i.e. a pixel at 640 px or decimetres at 50 m). Inputs must be cast with ``.float()``."""
-    return torch.autocast(device_type=x.device.type, enabled=False)
+    i.e. a pixel at 640 px or decimetres at 50 m). Inputs must be cast with ``.float()``.
+
+    Outside autocast it is a no-op context: constructing ``torch.autocast`` costs ~10 us of Python
+    per call, and the eager forward, bound by the host, enters this a dozen times."""
+    device_type = x.device.type
+    if device_type not in ("cuda", "cpu", "xpu", "mps", "hpu") or not torch.is_autocast_enabled(device_type):
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device_type, enabled=False)
 
 
 class LBR(nn.Module):
