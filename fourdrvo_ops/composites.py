@@ -34,10 +34,11 @@ def idw_weights(dist2: torch.Tensor, idx: torch.Tensor, eps: float = 1e-6) -> to
     coordinates; above it the gradient flows through ``d`` to both point sets.
     """
     acc = torch.float64 if dist2.dtype == torch.float64 else torch.float32
-    valid = idx >= 0
-    # Padding distances are +inf: swap them for 1 before the sqrt so no inf/NaN enters autograd.
-    d = torch.sqrt(torch.clamp(torch.where(valid, dist2, torch.ones_like(dist2)).to(acc), min=eps * eps))
-    w = torch.where(valid, 1.0 / d, torch.zeros_like(d))
+    # 1 / max(d, eps) = rsqrt(max(d^2, eps^2)). knn's padding distance +inf gives weight 0 and
+    # gradient -w^3 / 2 = 0 (no inf/NaN in autograd); masked_fill covers padding slots of other
+    # distance sources. 6 ops instead of 10: knn_interpolate runs at every refinement level of the
+    # dispatch-bound eager model.
+    w = torch.rsqrt(dist2.to(acc).clamp(min=eps * eps)).masked_fill(idx < 0, 0.0)
     return w / w.sum(-1, keepdim=True).clamp(min=1e-30)
 
 
