@@ -58,3 +58,14 @@ def test_bench_model_breakdown_merges_host_region_and_gpu_annotation():
     assert fusion["calls_per_forward"] == 1
     assert (fusion["cpu_ms"], fusion["kernel_ms"], fusion["gpu_span_ms"]) == (2.0, 0.5, 1.9)
     assert rows[0]["calls_per_forward"] == 2 and rows[0]["gpu_span_ms"] == 0.0
+
+
+def test_l2_gather_ceiling_cpu_smoke_run(tmp_path):
+    """The L2 gather ceiling probe runs (tiny scale) and writes both rows with a positive rate."""
+    import json
+
+    from benchmarks import l2_gather_ceiling
+    assert l2_gather_ceiling.main(["--device", "cpu", "--runs", "2", "--scale", "0.0005", "--out", str(tmp_path)]) == 0
+    (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
+    rows = json.loads(js.read_text())["rows"]
+    assert len(rows) == 2 and all(r["median_ms"] > 0 and r["effective_TB_per_s"] > 0 for r in rows), rows

@@ -13,7 +13,7 @@
 #               the torch.compile row of the model benchmark (bench_model --only-compile).
 #   PART=first_layer the cost_volume_first_layer op (session 5): its CUDA tests with the cost-volume
 #               and model ones, memcheck + racecheck of its tests, the cost-volume op benchmark
-#               (layer1 rows) and the model benchmark.
+#               (layer1 rows), the L2 gather ceiling probe and the model benchmark.
 # Wheels: a .whl/ folder in the repo root (ignored; `python3 -m pip download --no-deps
 # --only-binary=:all: --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64
 # -d .whl small_gicp`) is installed into /tmp/site first when present; pass carry=[".whl"].
@@ -55,6 +55,8 @@ if [[ " $PART " == *" first_layer "* ]]; then
   timeout ${TB:-60} python benchmarks/bench_ops.py --device cuda ${BO_ARGS:---quick --only cost_volume} \
     > $OUT/bench_ops.log 2>&1; stamp "bench_ops exit=$?"
   grep -E "^\| cost_volume layer1" $OUT/bench_ops.log | cut -c1-200
+  timeout 60 python benchmarks/l2_gather_ceiling.py --device cuda > $OUT/l2_gather.log 2>&1; stamp "l2 gather exit=$?"
+  grep -E "^\| " $OUT/l2_gather.log
   timeout ${TM:-170} python benchmarks/bench_model.py --device cuda ${BM_ARGS:---skip-compile --reference-runs 5} \
     > $OUT/bench_model.log 2>&1; stamp "bench_model exit=$?"
   grep -E '^\{"row"' $OUT/bench_model.log | cut -c1-160
