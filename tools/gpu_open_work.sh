@@ -49,7 +49,7 @@ if [[ " $PART " == *" first_layer "* ]]; then
   stamp "CUDA tests exit=$?"; tail -1 $OUT/pytest-first-layer.log; grep -E "^(FAILED|ERROR)" $OUT/pytest-first-layer.log | head
   if [ "${SAN:-1}" = 1 ]; then
     SAN_SPLIT=1 SAN_TESTS="tests/test_cost_volume_first_layer.py" SAN_SELECT="not compile" T_SAN=${TS:-90} \
-      STAGES="memcheck racecheck" tools/gpu_check.sh
+      STAGES="${SAN_TOOLS:-memcheck racecheck}" tools/gpu_check.sh
     stamp "sanitizers done"
   fi
   timeout ${TB:-60} python benchmarks/bench_ops.py --device cuda ${BO_ARGS:---quick --only cost_volume} \
