@@ -12,6 +12,8 @@
 #include <torch/autograd.h>
 #include <torch/library.h>
 
+#include "common/cost_volume_dispatch.h"
+
 #include <tuple>
 
 namespace fourdrvo {
@@ -19,27 +21,6 @@ namespace {
 
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
-
-at::Tensor cv_preact_op(const at::Tensor& f1, const at::Tensor& f2, const at::Tensor& x1, const at::Tensor& x2,
-                        const at::Tensor& idx, const at::Tensor& w, const at::Tensor& b) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("fourdrvo::cost_volume_preact", "")
-                       .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                         const at::Tensor&, const at::Tensor&, const at::Tensor&)>();
-  return op.call(f1, f2, x1, x2, idx, w, b);
-}
-
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> cv_preact_backward_op(
-    const at::Tensor& g, const at::Tensor& f1, const at::Tensor& f2, const at::Tensor& x1, const at::Tensor& x2,
-    const at::Tensor& idx, const at::Tensor& w, bool deterministic) {
-  static auto op =
-      c10::Dispatcher::singleton()
-          .findSchemaOrThrow("fourdrvo::_cost_volume_preact_backward", "")
-          .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>(
-              const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-              const at::Tensor&, const at::Tensor&, bool)>();
-  return op.call(g, f1, f2, x1, x2, idx, w, deterministic);
-}
 
 at::Tensor softmax_aggregate_op(const at::Tensor& s, const at::Tensor& v, const c10::optional<at::Tensor>& idx) {
   static auto op = c10::Dispatcher::singleton()

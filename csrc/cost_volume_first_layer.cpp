@@ -18,12 +18,12 @@
 // torch.compile sees the op through its fake kernel (fourdrvo_ops/cost_volume.py).
 #include <ATen/ATen.h>
 #include <ATen/Context.h>
-#include <ATen/core/dispatch/Dispatcher.h>
 #include <c10/core/impl/LocalDispatchKeySet.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
 
 #include "common/checks.h"
+#include "common/cost_volume_dispatch.h"
 
 namespace fourdrvo {
 namespace {
@@ -69,34 +69,13 @@ at::Tensor project(const at::Tensor& f, const at::Tensor& w, int64_t C) {
   return p.contiguous();
 }
 
-at::Tensor preact_op(const at::Tensor& p1, const at::Tensor& p2, const at::Tensor& x1, const at::Tensor& x2,
-                     const at::Tensor& idx, const at::Tensor& w, const at::Tensor& b) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("fourdrvo::cost_volume_preact", "")
-                       .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                         const at::Tensor&, const at::Tensor&, const at::Tensor&)>();
-  return op.call(p1, p2, x1, x2, idx, w, b);
-}
-
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> preact_backward_op(
-    const at::Tensor& g, const at::Tensor& p1, const at::Tensor& p2, const at::Tensor& x1, const at::Tensor& x2,
-    const at::Tensor& idx, const at::Tensor& w, bool deterministic) {
-  static auto op =
-      c10::Dispatcher::singleton()
-          .findSchemaOrThrow("fourdrvo::_cost_volume_preact_backward", "")
-          .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>(
-              const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-              const at::Tensor&, const at::Tensor&, bool)>();
-  return op.call(g, p1, p2, x1, x2, idx, w, deterministic);
-}
-
 // The device kernel (CPU and CUDA): below autograd, so the pieces record nothing.
 at::Tensor first_layer_kernel(const at::Tensor& f1, const at::Tensor& f2, const at::Tensor& x1, const at::Tensor& x2,
                               const at::Tensor& idx, const at::Tensor& w1, const at::Tensor& w2,
                               const at::Tensor& geo_weight, const at::Tensor& bias) {
   check_first_layer_args(f1, f2, w1, w2, geo_weight);
   const int64_t C = geo_weight.size(0);
-  return preact_op(project(f1, w1, C), project(f2, w2, C), x1, x2, idx, geo_weight, bias);
+  return cv_preact_op(project(f1, w1, C), project(f2, w2, C), x1, x2, idx, geo_weight, bias);
 }
 
 // grad of f @ w.T (w [P, Cin]) from g [B, n, P]: (g @ w, g_rows.T @ f_rows).
@@ -120,7 +99,7 @@ class FirstLayerFn : public torch::autograd::Function<FirstLayerFn> {
     // The projections are saved (B*n*C each, small next to the [B, N, K, C] output): the preact
     // backward takes them for their shapes and dtype.
     const at::Tensor p1 = project(f1, w1, C), p2 = project(f2, w2, C);
-    at::Tensor out = preact_op(p1, p2, x1, x2, idx, geo_weight, bias);
+    at::Tensor out = cv_preact_op(p1, p2, x1, x2, idx, geo_weight, bias);
     ctx->save_for_backward({f1, f2, x1, x2, idx, w1, w2, geo_weight, p1, p2});
     return out;
   }
@@ -131,7 +110,7 @@ class FirstLayerFn : public torch::autograd::Function<FirstLayerFn> {
     if (!any) return variable_list(9);
     const auto s = ctx->get_saved_variables();
     const at::Tensor &f1 = s[0], &f2 = s[1], &w1 = s[5], &w2 = s[6];
-    auto r = preact_backward_op(grads[0], s[8], s[9], s[2], s[3], s[4], s[7],
+    auto r = cv_preact_backward_op(grads[0], s[8], s[9], s[2], s[3], s[4], s[7],
                                 at::globalContext().deterministicAlgorithms());
     const int64_t P = w1.size(0);
     at::Tensor gp1 = std::get<0>(r), gp2 = std::get<1>(r);

@@ -235,3 +235,15 @@ def test_autocast_does_not_change_the_dtype(device):
     assert auto.dtype == ref.dtype == torch.float32
     torch.testing.assert_close(auto, plain)
     torch.testing.assert_close(ref, plain, **TOL[torch.float32])
+
+
+def test_torch_export_sees_the_op():
+    a = inputs(seed=15)
+
+    class M(torch.nn.Module):
+        def forward(self, *args):
+            return cvfl(*args)
+
+    ep = torch.export.export(M(), tuple(a[k] for k in KEYS))
+    assert "fourdrvo.cost_volume_first_layer" in str(ep.graph)
+    torch.testing.assert_close(ep.module()(*[a[k] for k in KEYS]), call(cvfl, a))
