@@ -10,8 +10,8 @@
    scores ``mlp2'([g_ik, f1_i, e_k])``, softmax over k, output ``sum_k e_k``.
 
 The first linear layer of every MLP whose input is such a concatenation is computed by
-``cost_volume_preact`` from per-point Linear projections of each side plus a projection of the
-geometric code, so the ``[B, n, K, C1 + C2 + 10]`` concatenation is never built. In step 1 the
+``cost_volume_first_layer`` (per-point Linear projections of each side plus ``cost_volume_preact``
+for the geometric code, one op), so the ``[B, n, K, C1 + C2 + 10]`` concatenation is never built. In step 1 the
 geometric term of the score MLP's first layer comes from the same fused call (its feature
 projections are zero-padded in those channels). Neighbour counts are clamped to the cloud sizes,
 so no slot is padding. ``EmbeddingSetConv`` is the set-conv that turns the level-3 cost volume
@@ -31,7 +31,7 @@ from .layers import mlp
 
 class _FusedFirstLayer(nn.Module):
     """Parameters of a first layer ``W [g, a_i, b_k] + bias`` split into ``W_a``, ``W_b`` (Linear,
-    no bias) and ``W_g [C, 10]`` + ``bias [C]`` for ``cost_volume_preact``."""
+    no bias) and ``W_g [C, 10]`` + ``bias [C]`` for ``cost_volume_first_layer``."""
 
     def __init__(self, c_a: int, c_b: int, c_out: int, c_geo_out: int) -> None:
         super().__init__()
