@@ -85,7 +85,8 @@ def _cpu_model() -> str:
     return ""
 
 
-def environment(device: str) -> Dict[str, object]:
+def _git_commit() -> str:
+    """Short HEAD of the repository, "+dirty" when tracked files differ from it."""
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=os.path.dirname(RESULTS_DIR)).stdout.strip() or "unknown"
@@ -95,6 +96,14 @@ def environment(device: str) -> Dict[str, object]:
             commit += "+dirty"
     except OSError:
         commit = "unknown"
+    return commit
+
+
+def environment(device: str) -> Dict[str, object]:
+    """Device, torch, CUDA, commit, host CPU and date of a benchmark run. ``FOURDRVO_COMMIT``
+    overrides the commit: the GPU machine's checkout carries the working tree but a ``.git`` from
+    the start of the session, so there HEAD names an older commit (pass the real one in)."""
+    commit = os.environ.get("FOURDRVO_COMMIT") or _git_commit()
     env = {
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "torch": torch.__version__,

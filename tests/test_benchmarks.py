@@ -69,3 +69,12 @@ def test_l2_gather_ceiling_cpu_smoke_run(tmp_path):
     (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
     rows = json.loads(js.read_text())["rows"]
     assert len(rows) == 2 and all(r["median_ms"] > 0 and r["effective_TB_per_s"] > 0 for r in rows), rows
+
+
+def test_environment_commit_override(monkeypatch):
+    """FOURDRVO_COMMIT names the commit where the checkout's .git is stale (the GPU machine's)."""
+    from benchmarks import common
+    monkeypatch.setenv("FOURDRVO_COMMIT", "abc1234")
+    assert common.environment("cpu")["commit"] == "abc1234"
+    monkeypatch.delenv("FOURDRVO_COMMIT")
+    assert common.environment("cpu")["commit"] != "abc1234"

@@ -17,6 +17,8 @@
 # Wheels: a .whl/ folder in the repo root (ignored; `python3 -m pip download --no-deps
 # --only-binary=:all: --python-version 3.12 --implementation cp --platform manylinux_2_28_x86_64
 # -d .whl small_gicp`) is installed into /tmp/site first when present; pass carry=[".whl"].
+# The device's .git is the copy made at the start of the session, so pass the commit being run:
+# FOURDRVO_COMMIT=$(git rev-parse --short HEAD), typed into the command (the result files name it).
 # Everything lands in $OUT (logs.tgz, results.tgz). Time limits in seconds: TA (tests or
 # sanitizers), TM (bench_model), TB (bench_ops); BM_ARGS / BO_ARGS replace the benchmark options.
 #   PART=model bash tools/gpu_open_work.sh
