@@ -85,7 +85,8 @@ at::Tensor grad_input(const at::Tensor& g, const at::Tensor& w) {
 }
 at::Tensor grad_weight(const at::Tensor& g, const at::Tensor& f) {
   c10::impl::ExcludeDispatchKeyGuard no_autocast(c10::autocast_dispatch_keyset);
-  return at::mm(g.reshape({-1, g.size(-1)}).t(), f.reshape({-1, f.size(-1)}));
+  // flatten, not reshape(-1, C): it also takes the empty P = 0 or B*n = 0 cases
+  return at::mm(g.flatten(0, -2).t(), f.flatten(0, -2));
 }
 
 class FirstLayerFn : public torch::autograd::Function<FirstLayerFn> {
