@@ -123,7 +123,7 @@ def gather(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     if idx.numel() and (bool((idx < -1).any()) or bool((idx >= N).any())):
         raise IndexError(f"idx: values must lie in [-1, {N}) (N = features.shape[1]), got min "
                          f"{int(idx.min())}, max {int(idx.max())}")
-    flat = idx.reshape(B, -1)
+    flat = idx.flatten(1) if idx.dim() > 1 else idx[:, None]  # not reshape(B, -1): B may be 0
     g = torch.gather(features, 1, flat.clamp(min=0)[..., None].expand(-1, -1, C))
     g = torch.where((flat >= 0)[..., None], g, torch.zeros_like(g))
     return g.reshape(*idx.shape, C)

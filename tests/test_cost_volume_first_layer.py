@@ -254,15 +254,14 @@ def test_torch_export_sees_the_op():
                          ids=["N0", "K0", "P0", "M1", "B0"])
 def test_empty_and_degenerate_sizes(device, kw):
     """Empty point sets, no neighbours, no projected channels (P = 0: geometry only), one frame-2
-    point: the right shapes and, where the reference handles the size, its values and gradients."""
+    point: the right shapes, and the reference's values and gradients."""
     a = inputs(device=device, dtype=torch.float64, **kw)
     w = torch.rand(a["idx"].shape + (8,), dtype=torch.float64, device=device)
     out, g = grads_of(cvfl, a, w)
     assert out.shape == a["idx"].shape + (8,)
     for k in FLOAT_KEYS:
         assert g[k].shape == a[k].shape, k
-    if kw.get("B") != 0:  # the reference's gather does not take an empty batch
-        ref, gr = grads_of(R.cost_volume_first_layer, a, w)
-        torch.testing.assert_close(out, ref)
-        for k in FLOAT_KEYS:
-            torch.testing.assert_close(g[k], gr[k], msg=lambda m, k=k: f"grad {k}: {m}")
+    ref, gr = grads_of(R.cost_volume_first_layer, a, w)
+    torch.testing.assert_close(out, ref)
+    for k in FLOAT_KEYS:
+        torch.testing.assert_close(g[k], gr[k], msg=lambda m, k=k: f"grad {k}: {m}")
