@@ -25,6 +25,8 @@
 #include "common/checks.h"
 #include "common/cost_volume_dispatch.h"
 
+#include <utility>
+
 namespace fourdrvo {
 namespace {
 
@@ -69,13 +71,21 @@ at::Tensor project(const at::Tensor& f, const at::Tensor& w, int64_t C) {
   return p.contiguous();
 }
 
+// Both projections, after the argument checks (the preact op checks the rest).
+std::pair<at::Tensor, at::Tensor> checked_projections(const at::Tensor& f1, const at::Tensor& f2,
+                                                      const at::Tensor& w1, const at::Tensor& w2,
+                                                      const at::Tensor& geo_weight) {
+  check_first_layer_args(f1, f2, w1, w2, geo_weight);
+  const int64_t C = geo_weight.size(0);
+  return {project(f1, w1, C), project(f2, w2, C)};
+}
+
 // The device kernel (CPU and CUDA): below autograd, so the pieces record nothing.
 at::Tensor first_layer_kernel(const at::Tensor& f1, const at::Tensor& f2, const at::Tensor& x1, const at::Tensor& x2,
                               const at::Tensor& idx, const at::Tensor& w1, const at::Tensor& w2,
                               const at::Tensor& geo_weight, const at::Tensor& bias) {
-  check_first_layer_args(f1, f2, w1, w2, geo_weight);
-  const int64_t C = geo_weight.size(0);
-  return cv_preact_op(project(f1, w1, C), project(f2, w2, C), x1, x2, idx, geo_weight, bias);
+  const auto [p1, p2] = checked_projections(f1, f2, w1, w2, geo_weight);
+  return cv_preact_op(p1, p2, x1, x2, idx, geo_weight, bias);
 }
 
 // grad of f @ w.T (w [P, Cin]) from g [B, n, P]: (g @ w, g_rows.T @ f_rows).
@@ -95,11 +105,9 @@ class FirstLayerFn : public torch::autograd::Function<FirstLayerFn> {
                             const at::Tensor& x2, const at::Tensor& idx, const at::Tensor& w1, const at::Tensor& w2,
                             const at::Tensor& geo_weight, const at::Tensor& bias) {
     at::AutoDispatchBelowADInplaceOrView guard;
-    check_first_layer_args(f1, f2, w1, w2, geo_weight);
-    const int64_t C = geo_weight.size(0);
     // The projections are saved (B*n*C each, small next to the [B, N, K, C] output): the preact
     // backward takes them for their shapes and dtype.
-    const at::Tensor p1 = project(f1, w1, C), p2 = project(f2, w2, C);
+    const auto [p1, p2] = checked_projections(f1, f2, w1, w2, geo_weight);
     at::Tensor out = cv_preact_op(p1, p2, x1, x2, idx, geo_weight, bias);
     ctx->save_for_backward({f1, f2, x1, x2, idx, w1, w2, geo_weight, p1, p2});
     return out;

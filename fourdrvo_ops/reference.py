@@ -16,14 +16,13 @@ Arithmetic rules mirrored from the kernels so that indices agree bit for bit:
 """
 from __future__ import annotations
 
-import contextlib
-
 from typing import Optional, Tuple
 
 import torch
 import torch.nn.functional as F
 
 from . import _validate as V
+from ._autocast import autocast_off
 
 __all__ = [
     "furthest_point_sample", "knn", "gather", "weighted_gather_sum", "deform_sample",
@@ -189,18 +188,11 @@ def cost_volume_first_layer(feat1: torch.Tensor, feat2: torch.Tensor, xyz1: torc
     V.cost_volume_first_layer_args(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias)
     pad = geo_weight.shape[0] - weight1.shape[0]
     # in the inputs' dtype, as the op: autocast would turn the matmuls into bfloat16 / float16
-    with _autocast_off(feat1):
+    with autocast_off(feat1):
         p1, p2 = feat1 @ weight1.t(), feat2 @ weight2.t()
         if pad:
             p1, p2 = torch.nn.functional.pad(p1, (0, pad)), torch.nn.functional.pad(p2, (0, pad))
         return cost_volume_preact(p1, p2, xyz1, xyz2, idx, geo_weight, bias)
-
-
-def _autocast_off(t: torch.Tensor):
-    kind = t.device.type
-    if kind in ("cpu", "cuda") and torch.is_autocast_enabled(kind):
-        return torch.autocast(device_type=kind, enabled=False)
-    return contextlib.nullcontext()
 
 
 def softmax_aggregate(scores: torch.Tensor, values: torch.Tensor, idx: Optional[torch.Tensor] = None) -> torch.Tensor:

@@ -11,8 +11,8 @@
 
 The first linear layer of every MLP whose input is such a concatenation is computed by
 ``cost_volume_first_layer`` (per-point Linear projections of each side plus ``cost_volume_preact``
-for the geometric code, one op), so the ``[B, n, K, C1 + C2 + 10]`` concatenation is never built. In step 1 the
-geometric term of the score MLP's first layer comes from the same fused call (its feature
+for the geometric code, one op), so the ``[B, n, K, C1 + C2 + 10]`` concatenation is never built.
+In step 1 the geometric term of the score MLP's first layer comes from the same fused call (its feature
 projections are zero-padded in those channels). Neighbour counts are clamped to the cloud sizes,
 so no slot is padding. ``EmbeddingSetConv`` is the set-conv that turns the level-3 cost volume
 into the level-4 embedding (PWCLO-Net's ``layer3_flow``, input features grouped).
@@ -37,7 +37,6 @@ class _FusedFirstLayer(nn.Module):
         super().__init__()
         self.proj_a = nn.Linear(c_a, c_out, bias=False)
         self.proj_b = nn.Linear(c_b, c_out, bias=False)
-        self.pad = c_geo_out - c_out
         bound = 1.0 / math.sqrt(10 + c_a + c_b)
         self.geo_weight = nn.Parameter(torch.empty(c_geo_out, 10).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(c_geo_out).uniform_(-bound, bound))

@@ -7,6 +7,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from fourdrvo_ops._autocast import autocast_off
+
 
 def region(name: str):
     """``torch.profiler.record_function(name)`` while a profiler runs, else a no-op context.
@@ -24,13 +26,9 @@ def full_precision(x: torch.Tensor):
     """Context that switches autocast off: poses, projections and warps are computed in float32
     even in a bf16/fp16 autocast region (a bf16 pixel coordinate or warped point is ~0.3% off,
     i.e. a pixel at 640 px or decimetres at 50 m). Inputs must be cast with ``.float()``.
-
-    Outside autocast it is a no-op context: constructing ``torch.autocast`` costs ~10 us of Python
-    per call, and the eager forward, bound by the host, enters this a dozen times."""
-    device_type = x.device.type
-    if device_type not in ("cuda", "cpu", "xpu", "mps", "hpu") or not torch.is_autocast_enabled(device_type):
-        return contextlib.nullcontext()
-    return torch.autocast(device_type=device_type, enabled=False)
+    Outside autocast it is a no-op context (the eager forward, bound by the host, enters this a
+    dozen times)."""
+    return autocast_off(x)
 
 
 class LBR(nn.Module):
