@@ -30,3 +30,22 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture
+def full_fp32():
+    """Full float32 for CUDA matmuls and convolutions (Hopper runs cuDNN convolutions in TF32 by
+    default, about 1e-3 relative per op), restored afterwards through torch's precision API.
+
+    Skips before touching anything where no CUDA device is visible, so skipped tests have no side
+    effects. (Monkeypatching the legacy ``allow_tf32`` attributes breaks under pytest >= 9.2, which
+    cannot undo attributes that ``torch.backends`` serves through ``__getattr__``.)"""
+    if not CUDA:
+        pytest.skip("needs a CUDA device")
+    matmul, conv = torch.backends.cuda.matmul, torch.backends.cudnn.conv
+    saved = (matmul.fp32_precision, conv.fp32_precision)
+    matmul.fp32_precision = conv.fp32_precision = "ieee"
+    try:
+        yield
+    finally:
+        matmul.fp32_precision, conv.fp32_precision = saved

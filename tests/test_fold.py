@@ -383,11 +383,8 @@ def test_compile_fullgraph_folded_matches_eager():
 # ------------------------------------------------------------------------------------------------
 @pytest.mark.cuda
 @pytest.mark.parametrize("name", ["default", "unified_mlp", "fusion_none"])
-def test_cuda_folded_matches_unfolded(name, monkeypatch):
-    skip_without_cuda()
-    # TF32 convolutions / matmuls (Hopper default for cuDNN) are ~1e-3 relative per op
-    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+def test_cuda_folded_matches_unfolded(name, full_fp32):
+    # full float32: TF32 would differ by ~1e-3 relative per op (image-stem gradients by a few percent)
     model = make_model(CONFIGS[name], backend=get_backend("custom", fallback="reference"), seed=9).cuda()
     b = batch_for(model.cfg, seed=12, device="cuda")
     saved = state_copy(model)

@@ -55,15 +55,9 @@ def test_capture_failure_falls_back_to_eager_with_a_warning(monkeypatch):
 # ------------------------------------------------------------------------------------------------
 # CUDA (run on the GPU machine; skipped where no GPU is visible)
 # ------------------------------------------------------------------------------------------------
-@pytest.fixture
-def no_tf32(monkeypatch):
-    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
-
-
 @pytest.mark.cuda
 @pytest.mark.parametrize("fold_bn", [True, False])
-def test_cuda_predictor_graph_equals_eager_pair_after_pair(fold_bn, no_tf32):
+def test_cuda_predictor_graph_equals_eager_pair_after_pair(fold_bn, full_fp32):
     skip_without_cuda()
     model = make_model(backend=get_backend("custom", fallback="reference"), seed=4)
     graphed = Predictor(model, "cuda", fold_bn=fold_bn)
@@ -82,7 +76,7 @@ def test_cuda_predictor_graph_equals_eager_pair_after_pair(fold_bn, no_tf32):
 
 
 @pytest.mark.cuda
-def test_cuda_graphed_outputs_are_not_overwritten_and_bad_batches_refused(no_tf32):
+def test_cuda_graphed_outputs_are_not_overwritten_and_bad_batches_refused(full_fp32):
     skip_without_cuda()
     model = make_model(backend=get_backend("custom", fallback="reference"), seed=5).cuda()
     b1, b2 = batch_for(model.cfg, B=1, seed=1, device="cuda"), batch_for(model.cfg, B=1, seed=2, device="cuda")
@@ -103,7 +97,7 @@ def test_cuda_graphed_outputs_are_not_overwritten_and_bad_batches_refused(no_tf3
 
 
 @pytest.mark.cuda
-def test_cuda_bundled_predictor_graph_equals_eager(no_tf32):
+def test_cuda_bundled_predictor_graph_equals_eager(full_fp32):
     skip_without_cuda()
     graphed, eager = load_predictor(WEIGHTS, "cuda"), load_predictor(WEIGHTS, "cuda", cuda_graph=False)
     frames = _frames(eager.cfg, 3, seed=13)

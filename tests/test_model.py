@@ -495,12 +495,8 @@ def test_compile_fullgraph_model_code_with_opaque_ops():
 # CUDA (run on the GPU machine; skipped where no GPU is visible)
 # ------------------------------------------------------------------------------------------------
 @pytest.mark.cuda
-def test_cuda_forward_backward_matches_cpu(monkeypatch):
-    skip_without_cuda()
-    # cuDNN convolutions and matmuls default to TF32 on Hopper (~1e-3 relative per op): compare in
-    # full float32, otherwise the image-stem gradients differ by a few percent (seen on an H100).
-    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
-    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+def test_cuda_forward_backward_matches_cpu(full_fp32):
+    # full float32: TF32 would differ by ~1e-3 relative per op (image-stem gradients by a few percent)
     cfg = small_config(dropout=0.0)
     torch.manual_seed(0)
     model = FourDRVONet(cfg, get_backend("custom", fallback="reference")).train()
