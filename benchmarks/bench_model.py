@@ -34,8 +34,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from common import device_slug, environment, markdown_table, time_fn, write_atomic  # noqa: E402
 
-from fourdrvo.model import FourDRVONet, ModelConfig, Predictor, fold_batchnorm, get_backend  # noqa: E402
-from fourdrvo.model.graphed import GraphedForward  # noqa: E402
+from fourdrvo.inference import Predictor  # noqa: E402
+from fourdrvo.inference.graphed import GraphedForward  # noqa: E402
+from fourdrvo.model import FourDRVONet, ModelConfig, fold_batchnorm, get_backend  # noqa: E402
 from fourdrvo.model.backend import OpBackend  # noqa: E402
 
 LABELS = ["radar_pointnet", "image_pyramid", "fusion", "cost_volume", "confidence", "pose_head", "refinement"]

@@ -9,6 +9,8 @@ One convention everywhere (the reason this module exists):
   radar frame (x forward, y left, z up), composed as ``R = Rz(rz) @ Ry(ry) @ Rx(rx)`` (the "ZYX"
   or "yaw-pitch-roll" convention). ``matrix_to_euler`` returns pitch in [-pi/2, pi/2].
 * Quaternions are ``(qx, qy, qz, qw)`` with ``qw >= 0`` (the TUM trajectory order).
+* A trajectory of ``n`` frames is ``P[n, 4, 4]`` of absolute poses ``T_0_k`` (frame ``k`` into the
+  frame of the first scan), float64; relative poses ``T_{k<-k+1}`` stack as ``rel[n-1, 4, 4]``.
 
 Every function accepts numpy arrays or torch tensors with any leading batch shape and returns the
 same kind; torch versions are differentiable (the model uses them in its pose head and loss).
@@ -258,3 +260,56 @@ def project_points(K: Array, T_cam_radar: Array, points: Array) -> Tuple[Array, 
     Kt = Km.transpose(-1, -2) if _is_torch(Km) else np.swapaxes(Km, -1, -2)
     uvw = (pc / z) @ Kt
     return uvw[..., :2], depth
+
+
+# ----------------------------------------------------------------------------------------------
+# validation
+# ----------------------------------------------------------------------------------------------
+def as_poses(poses, name: str = "poses", allow_empty: bool = False) -> np.ndarray:
+    """Validate and convert to ``float64[n, 4, 4]``.
+
+    Raises ``ValueError`` naming ``name`` when the shape is wrong, the array is empty (unless
+    ``allow_empty``), or any entry is NaN/Inf.
+    """
+    arr = np.asarray(poses, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+        raise ValueError(f"{name}: expected an array of shape [n, 4, 4], got {arr.shape}")
+    if arr.shape[0] == 0 and not allow_empty:
+        raise ValueError(f"{name}: empty trajectory (0 poses)")
+    bad = ~np.isfinite(arr).all(axis=(1, 2))
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(f"{name}: {idx.size} pose(s) contain NaN/Inf, first at index {int(idx[0])}")
+    return arr
+
+
+def orthonormalize_poses(poses: np.ndarray) -> np.ndarray:
+    """Copy of ``poses[..., 4, 4]`` with each rotation block projected onto SO(3) (SVD)."""
+    out = np.array(poses, dtype=np.float64, copy=True)
+    out[..., :3, :3] = orthonormalize(out[..., :3, :3])
+    out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# relative <-> absolute
+# ----------------------------------------------------------------------------------------------
+def relative_to_absolute(rel, start: Optional[np.ndarray] = None, name: str = "rel") -> np.ndarray:
+    """Accumulate ``rel[n-1, 4, 4]`` (``T_{k<-k+1}``) into ``P[n, 4, 4]`` with ``P_{k+1} = P_k @ rel_k``.
+
+    Every relative rotation is orthonormalised first: a network or a ``%f`` text file gives
+    slightly non-orthonormal matrices, and their products drift off SO(3). ``start`` is ``P_0``
+    (identity by default). ``rel`` may be empty (a one-frame trajectory).
+    """
+    rel = orthonormalize_poses(as_poses(rel, name, allow_empty=True))
+    P = np.empty((rel.shape[0] + 1, 4, 4))
+    P[0] = np.eye(4) if start is None else as_poses(np.asarray(start)[None], "start")[0]
+    for k in range(rel.shape[0]):
+        P[k + 1] = P[k] @ rel[k]
+    return P
+
+
+def absolute_to_relative(P, name: str = "poses") -> np.ndarray:
+    """``P[n, 4, 4]`` -> ``rel[n-1, 4, 4]`` with ``rel_k = inv(P_k) @ P_{k+1}`` (= ``T_{k<-k+1}``)."""
+    P = orthonormalize_poses(as_poses(P, name))
+    return invert_pose(P[:-1]) @ P[1:]

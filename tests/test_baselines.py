@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from fourdrvo import baselines as B
-from fourdrvo import metrics as M
+from fourdrvo.eval import metrics as M
 from fourdrvo.geometry import euler_to_matrix, invert_pose, make_pose, rotation_angle, transform_points
-from fourdrvo.trajectory import relative_to_absolute
+from fourdrvo.geometry import relative_to_absolute
 
 
 # ------------------------------------------------------------------------------------------------

@@ -10,7 +10,8 @@ from torch.utils.data import DataLoader
 
 from fourdrvo.data.pairs import NoPointsError, RadarPairDataset, collate_pairs
 from fourdrvo.data.synthetic import SynthConfig, generate_dataset
-from fourdrvo.data.vod import VOD_P2, VOD_T_CAM_RADAR, Calibration, VodReader, fov_mask
+from fourdrvo.data.preprocess import fov_mask
+from fourdrvo.data.vod import VOD_P2, VOD_T_CAM_RADAR, Calibration, VodReader
 from fourdrvo.geometry import euler_t_from_pose, euler_to_matrix, invert_pose, make_pose, pose_from_euler_t, \
     transform_points
 from fourdrvo.data.synthetic.writer import format_calib, format_pose

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from fourdrvo.data import vod
+from fourdrvo.data.preprocess import fov_mask
 from fourdrvo.data.synthetic import ClipSimulator, SynthConfig, generate_dataset
 from fourdrvo.data.synthetic.scene import CLUTTER, GHOST
 from fourdrvo.data.vod import VodReader
@@ -94,7 +95,7 @@ def _radar_stats(profile, seeds, n_frames=40):
         for k in range(n_frames):
             pts, kind = sim.radar(k)
             r = np.linalg.norm(pts[:, :3], axis=1)
-            per_frame["n_fov"].append(vod.fov_mask(pts, sim.calib, vod.VOD_IMAGE_SIZE).sum())
+            per_frame["n_fov"].append(fov_mask(pts, sim.calib, vod.VOD_IMAGE_SIZE).sum())
             per_frame["r50"].append(np.median(r)); per_frame["r95"].append(np.percentile(r, 95))
             dyn.append(np.abs(pts[:, 5]) > 0.5); vr.append(pts[:, 4]); rcs.append(pts[:, 3]); kinds.append(kind)
             assert np.all(pts[:, 6] == 0)

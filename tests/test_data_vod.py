@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from fourdrvo.data import vod
+from fourdrvo.data.preprocess import fov_mask
 from fourdrvo.data.vod import VodFormatError, VodReader
 from fourdrvo.geometry import euler_to_matrix, invert_pose, make_pose, transform_points
 
@@ -347,5 +348,5 @@ def test_fov_mask():
                     [10.0, 10.0, 0.0],    # 45 deg left, outside the 64 deg HFOV
                     [30.0, 0.0, 3.5],     # in the image but above the 3 m limit
                     [30.0, 0.0, -2.9]])
-    assert vod.fov_mask(pts, cal, vod.VOD_IMAGE_SIZE).tolist() == [True, False, False, False, True]
-    assert vod.fov_mask(pts, cal, vod.VOD_IMAGE_SIZE, z_max=None).tolist() == [True, False, False, True, True]
+    assert fov_mask(pts, cal, vod.VOD_IMAGE_SIZE).tolist() == [True, False, False, False, True]
+    assert fov_mask(pts, cal, vod.VOD_IMAGE_SIZE, z_max=None).tolist() == [True, False, False, True, True]

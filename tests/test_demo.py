@@ -8,7 +8,7 @@ import pytest
 from conftest import CUDA
 
 from fourdrvo.cli import main
-from fourdrvo.demo import BUNDLED
+from fourdrvo.cli.demo import BUNDLED
 from fourdrvo.model.checkpoint import read_checkpoint_meta
 
 

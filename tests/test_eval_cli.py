@@ -9,11 +9,14 @@ import re
 import numpy as np
 import pytest
 
-from fourdrvo import evaluate as E
-from fourdrvo import metrics as M
+from fourdrvo.data.sources import open_frame_source, write_npz_clip
+from fourdrvo.eval import metrics as M
+from fourdrvo.eval.pipeline import evaluate_source, make_run_dir
 from fourdrvo.cli import main
 from fourdrvo.geometry import euler_to_matrix, make_pose
-from fourdrvo.trajectory import read_kitti, read_tum, relative_to_absolute, write_kitti, write_tum
+from fourdrvo.geometry import relative_to_absolute
+from fourdrvo.io import read_kitti, read_tum, write_kitti, write_tum
+from fourdrvo.records import PairPrediction, SequenceData
 
 from test_baselines import make_clip  # the synthetic street of the baseline tests
 
@@ -112,22 +115,22 @@ class Oracle:
     def predict(self, seq, k, init):
         self.calls += 1
         pts = np.asarray(seq.frames[k])[:, :3]
-        return E.PairPrediction(seq.gt_rel[k], confidence=np.linspace(0, 1, len(pts)), points=pts)
+        return PairPrediction(seq.gt_rel[k], confidence=np.linspace(0, 1, len(pts)), points=pts)
 
 
 @pytest.fixture(scope="module")
 def clip_seq():
     frames, gt_rel = make_clip(n=25, seed=1)
-    return E.SequenceData("s1", frames, gt_rel)
+    return SequenceData("s1", frames, gt_rel)
 
 
 def test_evaluate_source_with_oracle_and_confidence_overlay(tmp_path, clip_seq):
     K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
     T_cam_radar = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])  # x fwd -> z cam
     images = [np.full((720, 1280, 3), 90, np.uint8)] * len(clip_seq.frames)
-    seq = E.SequenceData(clip_seq.name, clip_seq.frames, clip_seq.gt_rel, images=images, K=K, T_cam_radar=T_cam_radar)
+    seq = SequenceData(clip_seq.name, clip_seq.frames, clip_seq.gt_rel, images=images, K=K, T_cam_radar=T_cam_radar)
     oracle = Oracle()
-    run = E.evaluate_source([seq], [oracle], tmp_path / "out", lengths=[5.0, 10.0], confidence_frames=[0, 3],
+    run = evaluate_source([seq], [oracle], tmp_path / "out", lengths=[5.0, 10.0], confidence_frames=[0, 3],
                             progress=False)
     assert oracle.calls == len(seq.frames) - 1
     t = json.loads((run / "table.json").read_text())
@@ -142,8 +145,8 @@ def test_evaluate_source_with_oracle_and_confidence_overlay(tmp_path, clip_seq):
 
 
 def test_baselines_cli_on_npz_clip(tmp_path, clip_seq, capsys):
-    E.write_npz_clip(tmp_path / "clips" / f"{clip_seq.name}.npz", clip_seq)
-    back = list(E.open_frame_source(f"npz:{tmp_path / 'clips'}"))
+    write_npz_clip(tmp_path / "clips" / f"{clip_seq.name}.npz", clip_seq)
+    back = list(open_frame_source(f"npz:{tmp_path / 'clips'}"))
     assert len(back) == 1 and all(np.array_equal(a, b) for a, b in zip(back[0].frames, clip_seq.frames))
     rc = main(["baselines", "--data", f"npz:{tmp_path / 'clips'}", "--methods", "gicp,doppler,kiss-icp",
                "--lengths", "5,10", "--out", str(tmp_path / "res"), "--no-progress"])
@@ -173,38 +176,38 @@ def test_baselines_cli_on_npz_clip(tmp_path, clip_seq, capsys):
 
 def test_frame_source_and_sequence_errors(tmp_path, clip_seq):
     with pytest.raises(ValueError, match="data: unknown frame-source kind 'vodx'"):
-        E.open_frame_source("vodx:/nonexistent")
+        open_frame_source("vodx:/nonexistent")
     with pytest.raises(ValueError, match="no .npz clips"):
-        E.open_frame_source(str(tmp_path))
+        open_frame_source(str(tmp_path))
     with pytest.raises(ValueError, match=r"gt_rel: sequence 's1' has 23 relative poses for 25 frames"):
-        E.SequenceData("s1", clip_seq.frames, clip_seq.gt_rel[:-1]).validate()
+        SequenceData("s1", clip_seq.frames, clip_seq.gt_rel[:-1]).validate()
     with pytest.raises(ValueError, match=r"frames: sequence 'e' has 0 frame"):
-        E.SequenceData("e", [], np.zeros((0, 4, 4))).validate()
+        SequenceData("e", [], np.zeros((0, 4, 4))).validate()
     with pytest.raises(ValueError, match="source: no sequences"):
-        E.evaluate_source([], [Oracle()], tmp_path / "o", progress=False)
+        evaluate_source([], [Oracle()], tmp_path / "o", progress=False)
     with pytest.raises(ValueError, match="predictors: nothing"):
-        E.evaluate_source([clip_seq], [], tmp_path / "o")
+        evaluate_source([clip_seq], [], tmp_path / "o")
 
     class Broken(Oracle):
         name = "broken"
 
         def predict(self, seq, k, init):
-            return E.PairPrediction(np.full((4, 4), np.nan))
+            return PairPrediction(np.full((4, 4), np.nan))
 
     with pytest.raises(ValueError, match="predictor 'broken' gave a non-finite"):
-        E.evaluate_source([clip_seq], [Broken()], tmp_path / "o", progress=False)
+        evaluate_source([clip_seq], [Broken()], tmp_path / "o", progress=False)
 
 
 def test_run_dirs_are_unique_and_latest_moves(tmp_path):
-    a = E.make_run_dir(tmp_path)
-    b = E.make_run_dir(tmp_path)
+    a = make_run_dir(tmp_path)
+    b = make_run_dir(tmp_path)
     assert a != b and a.is_dir() and b.is_dir()
     assert (tmp_path / "latest").resolve() == b.resolve()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
 def test_confidence_overlay_checks_its_inputs(tmp_path):
-    from fourdrvo import viz
+    from fourdrvo.eval import plots as viz
 
     img = np.zeros((40, 60, 3), np.uint8)
     with pytest.raises(ValueError, match="confidence: expected 3 values"):
@@ -218,7 +221,7 @@ def test_confidence_overlay_checks_its_inputs(tmp_path):
 
 def test_method_styles_stay_distinct_past_ten_methods():
     # matplotlib's default cycle repeats after 10 colours: an 11-method table drew two methods alike
-    from fourdrvo.viz import method_styles
+    from fourdrvo.eval.plots import method_styles
     for n in (3, 11, 25):
         styles = method_styles([f"m{i}" for i in range(n)])
         keys = {(tuple(s["color"]), s["linestyle"]) for s in styles.values()}

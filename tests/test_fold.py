@@ -11,8 +11,8 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from fourdrvo.model import (FourDRVONet, Predictor, fold_batchnorm, get_backend, is_folded, load_checkpoint,
-                            load_predictor, save_checkpoint)
+from fourdrvo.inference import Predictor, load_predictor
+from fourdrvo.model import FourDRVONet, fold_batchnorm, get_backend, is_folded, load_checkpoint, save_checkpoint
 from fourdrvo.model.radar_pointnet import RadarSetAbstraction
 from helpers import skip_without_cuda
 from test_model import camera, small_config, synthetic_batch

@@ -3,9 +3,8 @@ import numpy as np
 import pytest
 
 from fourdrvo import geometry as G
-from fourdrvo.data.frame_source import open_vod_source
 from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset
-from fourdrvo.evaluate import open_frame_source
+from fourdrvo.data.sources import open_frame_source, open_vod_source
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""CUDA-graph replay in the ``Predictor`` (``fourdrvo.model.graphed.GraphedForward``): on CUDA the
+"""CUDA-graph replay in the ``Predictor`` (``fourdrvo.inference.graphed.GraphedForward``): on CUDA the
 predictor replays a captured forward whose results equal the eager forward pair after pair (new
 inputs are copied in each time, outputs are not overwritten by the next pair), refuses batches the
 graph was not captured for, and falls back to eager with a warning when capture fails. On the CPU
@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from fourdrvo.model import Predictor, get_backend, load_predictor
+from fourdrvo.inference import Predictor, load_predictor
+from fourdrvo.model import get_backend
 from fourdrvo.model import predictor as predictor_mod
-from fourdrvo.model.graphed import GraphedForward
+from fourdrvo.inference.graphed import GraphedForward
 from helpers import skip_without_cuda
 from test_fold import WEIGHTS, _frames, batch_for, make_model
 

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from fourdrvo import metrics as M
+from fourdrvo.eval import metrics as M
 from fourdrvo.geometry import euler_to_matrix, make_pose, rotation_angle
-from fourdrvo.trajectory import relative_to_absolute
+from fourdrvo.geometry import relative_to_absolute
 
 
 def rel_motion(dx: float, yaw_deg: float = 0.0, dy: float = 0.0) -> np.ndarray:

@@ -542,7 +542,7 @@ def test_cuda_graph_capture_of_whole_forward_matches_eager():
 
 
 def test_bf16_autocast_forward_backward():
-    """Training under bf16 autocast (train.py on CUDA): op inputs keep one dtype, poses stay float32."""
+    """Training under bf16 autocast (fourdrvo.train.loop on CUDA): op inputs keep one dtype, poses stay float32."""
     cfg = small_config(dropout=0.0)
     model = FourDRVONet(cfg, "reference").train()
     b = synthetic_batch(2, 64, seed=8)
@@ -561,7 +561,7 @@ def test_bf16_autocast_forward_backward():
 
 
 def test_predictor_evaluator_protocol(tmp_path):
-    """name / reset() / predict(seq, k, init) as fourdrvo.evaluate calls them."""
+    """name / reset() / predict(seq, k, init) as fourdrvo.eval.pipeline calls them."""
     from types import SimpleNamespace
     cfg = small_config()
     wpath, _ = save_checkpoint(FourDRVONet(cfg, "reference").eval(), str(tmp_path / "m.safetensors"))

@@ -8,7 +8,9 @@ import pytest
 import torch
 
 from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset
-from fourdrvo.train import TrainConfig, apply_overrides, find_checkpoint, train
+from fourdrvo.train.config import TrainConfig, apply_overrides
+from fourdrvo.train.loop import train
+from fourdrvo.train.state import find_checkpoint
 
 # A small radar-only model keeps these CPU tests fast; the loop is the same for every config.
 SMALL = {"fusion": "none", "num_points": 64, "point_channels": [16, 16, 24, 32], "branch_channels": 8,
@@ -65,12 +67,12 @@ def test_checkpoint_files_and_best(data_dir, tmp_path):
 def test_interrupted_checkpoint_write_keeps_previous(data_dir, tmp_path, monkeypatch):
     run = tmp_path / "crash"
     train(_cfg(data_dir, run, epochs=1))
-    import fourdrvo.train as T
+    import fourdrvo.train.state as T
 
-    def boom(path, obj):
+    def boom(path, write):
         raise KeyboardInterrupt("simulated crash while writing the state file")
 
-    monkeypatch.setattr(T, "_atomic_torch_save", boom)
+    monkeypatch.setattr(T, "atomic_write", boom)
     with pytest.raises(KeyboardInterrupt):
         train(_cfg(data_dir, run, epochs=2), resume=str(run))
     monkeypatch.undo()
@@ -104,7 +106,8 @@ DDP_SCRIPT = r"""
 import json, os, sys, torch
 import torch.distributed as dist
 sys.path.insert(0, {root!r})
-from fourdrvo.train import TrainConfig, train
+from fourdrvo.train.config import TrainConfig
+from fourdrvo.train.loop import train
 cfg = TrainConfig.from_dict(json.loads({cfg!r}))
 res = train(cfg)
 state = {{k: v.clone() for k, v in res["model"].state_dict().items()}}
@@ -150,16 +153,17 @@ def _single_process_equivalent(data_dir, out, cfgd):
 
     from fourdrvo.data.pairs import collate_pairs
     from fourdrvo.model.net import build_model
-    from fourdrvo.train import _model_config, build_datasets
+    from fourdrvo.train.config import model_config
+    from fourdrvo.train.loop import build_datasets
 
     cfg = TrainConfig.from_dict(dict(cfgd, out=str(out)))
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    mcfg = _model_config(cfg)
+    mcfg = model_config(cfg)
     ds, _ = build_datasets(cfg, mcfg)
     model = build_model(mcfg, cfg.backend)
     init = {k: v.clone() for k, v in model.state_dict().items()}
-    from fourdrvo.train import make_optimizer
+    from fourdrvo.train.loop import make_optimizer
 
     opt = make_optimizer(cfg, model)
     epoch = 1

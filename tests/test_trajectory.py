@@ -6,14 +6,15 @@ import os
 import numpy as np
 import pytest
 
-from fourdrvo import trajectory as TR
+from fourdrvo import io as TR
+from fourdrvo.geometry import absolute_to_relative, relative_to_absolute
 from fourdrvo.geometry import euler_to_matrix, make_pose
 
 
 def random_trajectory(n=50, seed=0):
     rng = np.random.default_rng(seed)
     rel = make_pose(euler_to_matrix(rng.normal(0, 0.05, (n - 1, 3))), rng.normal(0, 1.0, (n - 1, 3)) / 3)
-    return TR.relative_to_absolute(rel)
+    return relative_to_absolute(rel)
 
 
 def test_kitti_round_trip_is_bit_exact(tmp_path):
@@ -53,21 +54,21 @@ def test_read_trajectory_sniffs_format(tmp_path):
 
 def test_relative_absolute_round_trip():
     P = random_trajectory(30, seed=5)
-    rel = TR.absolute_to_relative(P)
+    rel = absolute_to_relative(P)
     assert rel.shape == (29, 4, 4)
-    assert np.allclose(TR.relative_to_absolute(rel), P, atol=1e-12)
+    assert np.allclose(relative_to_absolute(rel), P, atol=1e-12)
     # P_{k+1} = P_k @ T_{k<-k+1}: a single forward step of 1 m after a 90 deg left turn goes to +y
     turn = make_pose(euler_to_matrix(np.array([0, 0, np.pi / 2])), np.zeros(3))
     fwd = make_pose(np.eye(3), np.array([1.0, 0, 0]))
-    Q = TR.relative_to_absolute(np.stack([turn, fwd]))
+    Q = relative_to_absolute(np.stack([turn, fwd]))
     assert Q[2, :3, 3] == pytest.approx([0, 1, 0], abs=1e-12)
     # one frame: empty relative list
-    assert TR.relative_to_absolute(np.zeros((0, 4, 4))).shape == (1, 4, 4)
+    assert relative_to_absolute(np.zeros((0, 4, 4))).shape == (1, 4, 4)
 
 
 def test_accumulation_orthonormalises_relative_rotations():
     rel = np.stack([make_pose(euler_to_matrix(np.array([0, 0, 0.01])) * 1.001, np.array([0.5, 0, 0]))] * 500)
-    P = TR.relative_to_absolute(rel)
+    P = relative_to_absolute(rel)
     R = P[-1, :3, :3]
     assert np.abs(R.T @ R - np.eye(3)).max() < 1e-12
 
@@ -107,4 +108,4 @@ def test_bad_arrays():
     with pytest.raises(ValueError, match="timestamps"):
         TR.format_tum(random_trajectory(5), timestamps=np.zeros(4))
     with pytest.raises(ValueError, match="rel:"):
-        TR.relative_to_absolute(np.zeros((3, 3, 3)))
+        relative_to_absolute(np.zeros((3, 3, 3)))

@@ -21,7 +21,7 @@ fi
 preds=()
 for entry in $RUNS; do
   if [[ $entry == *=* ]]; then name=${entry%%=*}; run=${entry#*=}; else run=$entry; name=$(basename "$run"); fi
-  ckpt=$($PY -c "import sys; from fourdrvo.train import find_checkpoint; print(find_checkpoint(sys.argv[1]))" \
+  ckpt=$($PY -c "import sys; from fourdrvo.train.state import find_checkpoint; print(find_checkpoint(sys.argv[1]))" \
     "$run/checkpoints/best.json")
   stem=$(basename "$ckpt")
   $PY -m fourdrvo eval --data "vod:$HELD" --sequences "$SEQS" --checkpoint "$ckpt.safetensors" \

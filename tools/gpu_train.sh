@@ -64,7 +64,7 @@ for v in $VARIANTS; do
   [ -f "$ck/best.json" ] && list+=("$ck/best.json")
   for ptr in last best; do
     [ -f "$ck/$ptr.json" ] || continue
-    stem=$(basename "$(python -c "import sys; from fourdrvo.train import find_checkpoint; print(find_checkpoint(sys.argv[1]))" "$ck/$ptr.json")")
+    stem=$(basename "$(python -c "import sys; from fourdrvo.train.state import find_checkpoint; print(find_checkpoint(sys.argv[1]))" "$ck/$ptr.json")")
     list+=("$ck/$stem.safetensors" "$ck/$stem.json")
     if [ $ptr = last ] && [[ " $KEEP_STATE " == *" $name "* ]]; then list+=("$ck/$stem.state.pt"); fi
   done

@@ -18,7 +18,7 @@ p = torch.randn(2, 100, 3)
 assert fourdrvo_ops.furthest_point_sample(p, 5).shape == (2, 5)
 assert fourdrvo_ops.knn(p, p, 4)[1].shape == (2, 100, 4)
 # the bundled model travels inside the wheel (fourdrvo demo needs it)
-from fourdrvo.demo import BUNDLED
+from fourdrvo.cli.demo import BUNDLED
 assert BUNDLED.is_file() and BUNDLED.with_suffix(".json").is_file() and "site-packages" in str(BUNDLED), BUNDLED
 print("wheel OK:", fourdrvo_ops.__file__, info)
 PY

@@ -1,36 +1,14 @@
 """Frame-pair dataset (consecutive frames k, k+1 of a clip) for training and evaluation.
 
-Per sample (a dict; :func:`collate_pairs` stacks the tensors and passes the rest as lists):
+Each sample is a :class:`fourdrvo.records.PairBatch` (the keys, shapes and meanings are documented
+there, in one place); :func:`collate_pairs` stacks the tensors and passes the rest as lists.
 
-=================  =====================  ========================================================
-key                dtype / shape          meaning
-=================  =====================  ========================================================
-``pc1``, ``pc2``   float32 [N, 5]         (x, y, z, v_r, RCS) of frame k / k+1, radar frame
-                                          (x fwd, y left, z up); v_r = VoD column 4 (never the
-                                          ego-compensated column 5)
-``img1``, ``img2`` float32 [3, H, W]      RGB in [0, 1], resized to ``image_size`` (only with
-                                          ``image=True``); uint8 [3, H, W] in 0..255 with
-                                          ``image_uint8=True`` (4x less to copy to the GPU,
-                                          where ``images_to_float`` converts them)
-``K``              float32 [3, 3]         intrinsics of the resized image
-``T_cam_radar``    float32 [4, 4]         radar -> camera for ``pc1`` (project with ``K``)
-``T_cam_radar2``   float32 [4, 4]         radar -> camera for ``pc2``: equals ``T_cam_radar``
-                                          unless training augmentation moved ``pc2``, in which
-                                          case it is ``T_cam_radar @ inv(T_aug)``, so ``pc2``
-                                          still projects onto ``img2`` where it should
-``T_gt``           float32 [4, 4]         ``T_{k<-k+1}``: maps ``pc2`` points into frame k
-``euler_gt``       float32 [3]            (rx, ry, rz) of ``T_gt``, R = Rz Ry Rx (fourdrvo.geometry)
-``t_gt``           float32 [3]            translation of ``T_gt``
-``n1``, ``n2``     int64 []               points after the FOV / |z| filter, before sampling
-``sequence``       str                    clip name; ``frame1``, ``frame2``: int frame ids;
-                                          ``index``: int sample index
-=================  =====================  ========================================================
-
-Filtering is CMFlow's: keep points projecting inside the image (P2, T_cam_radar, original image
-size) and ``|z| <= z_max`` (3 m). Sampling to N: random without replacement when more points
-are left, all points plus random duplicates when fewer. In evaluation mode the choice is seeded by
-``(seed, index)`` (same sample every epoch, in every worker); in training mode it is drawn from
-torch's RNG, which DataLoader seeds differently per worker and epoch.
+Filtering, sampling and the image resize are :mod:`fourdrvo.data.preprocess` (the same functions
+the predictor uses): keep points projecting inside the image (P2, T_cam_radar, original image
+size) and ``|z| <= z_max`` (3 m); sample N (random without replacement when more points are
+left, all points plus random duplicates when fewer); resize with ``cv2.INTER_AREA``. In
+evaluation mode the choice is seeded by ``(seed, index)`` (same sample every epoch, in every
+worker); in training mode it is drawn from torch's RNG, which DataLoader seeds differently per worker and epoch.
 
 Training augmentation (``augment``): a small random rigid transform ``T_aug`` (yaw within
 +-``aug_rot_deg[2]``, roll/pitch within +-``aug_rot_deg[0/1]``, translation within
@@ -40,20 +18,17 @@ radial speeds).
 """
 from __future__ import annotations
 
-import math
 import os
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from fourdrvo.data.vod import VOD_IMAGE_SIZE, VodReader, fov_mask, frame_stem
+from fourdrvo.data.preprocess import image_tensor, radar_features, sample_points, scale_intrinsics
+from fourdrvo.data.vod import VOD_IMAGE_SIZE, VodReader, frame_stem
 from fourdrvo.geometry import euler_t_from_pose, euler_to_matrix, invert_pose, make_pose, transform_points
-
-FEATURE_COLUMNS = (0, 1, 2, 4, 3)      # VoD columns -> (x, y, z, v_r, RCS)
-FEATURE_NAMES = ("x", "y", "z", "v_r", "rcs")
+from fourdrvo.records import PairBatch
 
 
 class NoPointsError(ValueError):
@@ -134,30 +109,19 @@ class RadarPairDataset(Dataset):
 
     def _points(self, seq: str, frame_id: int, calib, size) -> np.ndarray:
         raw = self.reader.radar(frame_id)
-        keep = fov_mask(raw, calib, size, self.z_max)
-        if not keep.any():
+        pts = radar_features(raw, calib, size, self.z_max)
+        if not len(pts):
             raise NoPointsError(f"{self.reader.radar_path(frame_id)}: no radar point of frame {frame_stem(frame_id)} "
                                 f"({seq}, {len(raw)} points in the file) is inside the camera field of view"
                                 + (f" with |z| <= {self.z_max} m" if self.z_max is not None else ""))
-        return raw[keep][:, FEATURE_COLUMNS].astype(np.float32)
-
-    def _sample(self, pts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        n, N = len(pts), self.num_points
-        if n >= N:
-            idx = rng.choice(n, N, replace=False)
-        else:
-            idx = np.concatenate([rng.permutation(n), rng.integers(0, n, N - n)])
-        return pts[idx]
+        return pts
 
     def _image(self, frame_id: int, orig: Tuple[int, int]) -> torch.Tensor:
         img = self.reader.image(frame_id)
         if (img.shape[1], img.shape[0]) != tuple(orig):
             raise ValueError(f"{self.reader.image_path(frame_id)}: image is {img.shape[1]}x{img.shape[0]}, "
                              f"but other frames of its clip are {orig[0]}x{orig[1]}")
-        if (img.shape[1], img.shape[0]) != self.image_size:
-            img = cv2.resize(img, self.image_size, interpolation=cv2.INTER_AREA)
-        chw = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
-        return chw if self.image_uint8 else chw.float().div_(255.0)
+        return image_tensor(img, self.image_size, uint8=self.image_uint8)
 
     def random_augmentation(self, rng: np.random.Generator) -> np.ndarray:
         """float64 ``[4, 4]`` random small rigid transform (the training augmentation)."""
@@ -165,7 +129,7 @@ class RadarPairDataset(Dataset):
         t = rng.uniform(-1.0, 1.0, 3) * self.aug_trans
         return make_pose(euler_to_matrix(eul), t)
 
-    def __getitem__(self, index: int) -> Dict[str, object]:
+    def __getitem__(self, index: int) -> PairBatch:
         if index < 0:
             index += len(self)
         seq, k, f1, f2 = self._pairs[index]
@@ -178,7 +142,7 @@ class RadarPairDataset(Dataset):
         p1 = self._points(seq, f1, c1, size)
         p2 = self._points(seq, f2, c2, size)
         n1, n2 = len(p1), len(p2)
-        pc1, pc2 = self._sample(p1, rng), self._sample(p2, rng)
+        pc1, pc2 = sample_points(p1, self.num_points, rng), sample_points(p2, self.num_points, rng)
         T_gt = self._rel[seq][k].copy()
         T_cr1 = c1.T_img_radar
         T_cr2 = c2.T_img_radar
@@ -190,14 +154,10 @@ class RadarPairDataset(Dataset):
             T_gt = T_gt @ T_inv
             T_cr2 = T_cr2 @ T_inv
         euler, t = euler_t_from_pose(T_gt)
-        W, H = self.image_size
-        K = c1.K
-        K[0] *= W / size[0]
-        K[1] *= H / size[1]
-        out: Dict[str, object] = {
+        out: PairBatch = {
             "pc1": torch.from_numpy(np.ascontiguousarray(pc1)),
             "pc2": torch.from_numpy(np.ascontiguousarray(pc2)),
-            "K": torch.from_numpy(K.astype(np.float32)),
+            "K": scale_intrinsics(c1.K, size, self.image_size),
             "T_cam_radar": torch.from_numpy(T_cr1.astype(np.float32)),
             "T_cam_radar2": torch.from_numpy(T_cr2.astype(np.float32)),
             "T_gt": torch.from_numpy(T_gt.astype(np.float32)),
@@ -216,7 +176,7 @@ class RadarPairDataset(Dataset):
         return out
 
 
-def images_to_float(batch: Dict[str, object]) -> Dict[str, object]:
+def images_to_float(batch: PairBatch) -> PairBatch:
     """Turn uint8 ``img1`` / ``img2`` (``image_uint8=True``) into float32 in [0, 1], on their device."""
     for key in ("img1", "img2"):
         img = batch.get(key)
@@ -225,11 +185,11 @@ def images_to_float(batch: Dict[str, object]) -> Dict[str, object]:
     return batch
 
 
-def collate_pairs(batch: Sequence[Dict[str, object]]) -> Dict[str, object]:
+def collate_pairs(batch: Sequence[PairBatch]) -> PairBatch:
     """Stack the tensor fields of samples into ``[B, ...]`` tensors; other fields become lists."""
     if not batch:
         raise ValueError("empty batch")
-    out: Dict[str, object] = {}
+    out: PairBatch = {}
     for key in batch[0]:
         vals = [b[key] for b in batch]
         out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else vals

@@ -310,30 +310,6 @@ def read_image(path: str) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def fov_mask(points: np.ndarray, calib: Calibration, image_size: Tuple[int, int],
-             z_max: Optional[float] = 3.0) -> np.ndarray:
-    """bool ``[N]``: radar points that project inside the image (``0 < u < W``, ``0 < v < H``,
-    depth > 0, with ``uv = P2 T_cam_radar p``) and, unless ``z_max`` is None, ``|z| <= z_max``
-    (radar frame). This is CMFlow's filter (plus the depth check of the VoD devkit).
-
-    Args:
-        points: ``[N, >=3]`` radar-frame points.
-        image_size: ``(width, height)`` of the image P2 refers to.
-    """
-    xyz = np.asarray(points, dtype=np.float64)[:, :3]
-    h = np.concatenate([xyz, np.ones((len(xyz), 1))], axis=1)
-    uvw = (calib.P2 @ (calib.T_cam_radar @ h.T)).T
-    depth = uvw[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = uvw[:, 0] / depth
-        v = uvw[:, 1] / depth
-    W, H = image_size
-    keep = (depth > 0) & (u > 0) & (u < W) & (v > 0) & (v < H)
-    if z_max is not None:
-        keep &= np.abs(xyz[:, 2]) <= z_max
-    return keep
-
-
 # --------------------------------------------------------------------------------------------
 # Clips
 

@@ -1,4 +1,5 @@
-"""4DRVO-Net (4D radar + camera odometry) on the fourdrvo_ops op library.
+"""4DRVO-Net (4D radar + camera odometry) on the fourdrvo_ops op library: the network only (it
+imports nothing of fourdrvo but ``geometry`` and ``io``; inference is ``fourdrvo.inference``).
 
 Public API:
     ModelConfig, paper_config                 -- config.py (all hyper-parameters and ablations)
@@ -6,7 +7,6 @@ Public API:
     OpBackend, get_backend                    -- backend.py
     OdometryLoss                              -- loss.py (eq. 10-12)
     save_checkpoint, load_checkpoint          -- checkpoint.py (safetensors + JSON config sidecar)
-    Predictor, load_predictor                 -- predictor.py (inference on consecutive frames)
     fold_batchnorm                            -- fold.py (inference copy with BatchNorms folded)
 Modules named as in the paper: RadarPointNetPP, ImagePyramid, ARCFM, CostVolume,
 PointConfidence, PoseHead, PoseWarpRefinement.
@@ -22,13 +22,12 @@ from .image_pyramid import ImagePyramid
 from .loss import OdometryLoss
 from .net import FourDRVONet, build_model
 from .pose_head import PoseHead
-from .predictor import Predictor, load_predictor
 from .radar_pointnet import RadarPointNetPP
 from .refinement import PoseWarpRefinement, compose_residual, warp_points
 
 __all__ = [
     "ModelConfig", "paper_config", "FourDRVONet", "build_model", "OpBackend", "get_backend", "OdometryLoss",
-    "save_checkpoint", "load_checkpoint", "CheckpointMismatchError", "Predictor", "load_predictor",
+    "save_checkpoint", "load_checkpoint", "CheckpointMismatchError",
     "RadarPointNetPP", "ImagePyramid", "ARCFM", "ConcatFusion", "TransformerFusion", "CostVolume",
     "EmbeddingSetConv", "PointConfidence", "velocity_features", "PoseHead", "PoseWarpRefinement",
     "compose_residual", "warp_points", "fold_batchnorm", "is_folded",

@@ -2,9 +2,8 @@
 
 ``save_checkpoint(model, "run/best.safetensors", extra={"epoch": 3})`` writes
 ``run/best.safetensors`` (weights; the config JSON is also in its metadata) and ``run/best.json``
-(``{"format", "version", "config", "extra", "weights_sha256", "torch"}``). Each file is written to a
-temporary file in the same folder and moved into place with ``os.replace``, so a crash never
-leaves a half-written file; the sidecar records the SHA-256 of the weights, so a weights file and
+(``{"format", "version", "config", "extra", "weights_sha256", "torch"}``). Each file is written
+atomically (``fourdrvo.io.atomic_write``), so a crash never leaves a half-written file; the sidecar records the SHA-256 of the weights, so a weights file and
 a sidecar from different saves are detected at load time.
 
 ``load_checkpoint`` rebuilds the model from the sidecar's config, or checks a given model against
@@ -16,12 +15,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from typing import Any, Dict, Optional, Tuple, Union
 
 import torch
 from safetensors.torch import load_file, save_file
 
+from ..io import atomic_write, atomic_write_json
 from .backend import OpBackend
 from .config import ModelConfig
 from .fold import is_folded
@@ -48,37 +47,20 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
-def _tmp_in(folder: str, suffix: str) -> str:
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=suffix)
-    os.close(fd)
-    return tmp
-
-
 def save_checkpoint(model: torch.nn.Module, path: str, extra: Optional[Dict[str, Any]] = None) -> Tuple[str, str]:
     """Write weights and config of ``model`` (a ``FourDRVONet``); returns (weights_path, sidecar_path)."""
     if is_folded(model):
         raise ValueError("save_checkpoint: this model has its BatchNorms folded (an inference copy with "
                          "another state_dict layout); save the original, unfolded model")
     weights_path, meta_path = _paths(path)
-    folder = os.path.dirname(os.path.abspath(weights_path))
-    os.makedirs(folder, exist_ok=True)
     cfg_json = json.dumps(model.cfg.to_dict(), sort_keys=True)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    tmp_w, tmp_m = _tmp_in(folder, ".safetensors"), _tmp_in(folder, ".json")
-    try:
-        save_file(state, tmp_w, metadata={"format": FORMAT, "config": cfg_json})
-        meta = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(), "extra": extra or {},
-                "weights_sha256": _sha256(tmp_w), "torch": torch.__version__}
-        with open(tmp_m, "w") as f:
-            json.dump(meta, f, indent=2, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_w, weights_path)
-        os.replace(tmp_m, meta_path)
-    finally:
-        for tmp in (tmp_w, tmp_m):
-            if os.path.exists(tmp):
-                os.remove(tmp)
+    # Weights first, then the sidecar with their hash: a crash between the two leaves a pair whose
+    # hashes disagree, which load_checkpoint refuses.
+    atomic_write(weights_path, lambda tmp: save_file(state, tmp, metadata={"format": FORMAT, "config": cfg_json}))
+    meta = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(), "extra": extra or {},
+            "weights_sha256": _sha256(weights_path), "torch": torch.__version__}
+    atomic_write_json(meta_path, meta, indent=2, sort_keys=True)
     return weights_path, meta_path
 
 

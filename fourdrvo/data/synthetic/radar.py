@@ -26,7 +26,8 @@ import numpy as np
 
 from fourdrvo.data.synthetic.scene import (CAR, CLUTTER, CYCLIST, FACADE, FENCE, GHOST, GROUND, PARKED_CAR,
                                            PEDESTRIAN, POLE, RCS_MAX, RCS_MIN, RCS_MODEL, Scene)
-from fourdrvo.data.vod import Calibration, fov_mask
+from fourdrvo.data.preprocess import fov_mask
+from fourdrvo.data.vod import Calibration
 
 
 @dataclass(frozen=True)
@@ -102,7 +103,7 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     Args:
         T_world_radar: float64 ``[4, 4]`` true radar pose; ``v_radar_world`` ``[3]`` its velocity.
         n_target: detections wanted inside the camera FOV / |z| <= 3 m filter (incl. clutter/ghosts).
-        calib, image_size: used for that filter (fourdrvo.data.vod.fov_mask).
+        calib, image_size: used for that filter (fourdrvo.data.preprocess.fov_mask).
     Returns:
         ``points`` float32 ``[N, 7]`` (x, y, z, RCS, v_r, v_r_compensated, time) and ``kind`` int
         ``[N]`` (scene kinds; CLUTTER / GHOST for the false returns).

@@ -1,184 +1,38 @@
-"""``fourdrvo train``: supervised training of 4DRVO-Net on View-of-Delft-format data.
-
-Paper defaults (section IV-D): Adam, lr 1e-3 decayed x0.1 every 10 epochs, 40 epochs, batch 8,
-N = 256. One :class:`TrainConfig` holds every setting; a YAML/JSON file and ``--set key=value``
-overrides (``--set model.fusion=none``) change it.
+"""The training loop of ``fourdrvo train``: supervised training of 4DRVO-Net on View-of-Delft-format
+data. Settings: :class:`fourdrvo.train.config.TrainConfig`; checkpoints and resume state:
+:mod:`fourdrvo.train.state`; DDP: :mod:`fourdrvo.train.distributed`.
 
 Run directory ``<out>/``:
     config.json                 the resolved TrainConfig
     log.csv, log.jsonl          one row per epoch (train loss terms, lr, validation metrics, time)
-    checkpoints/epoch_NNN.{safetensors,json}   weights + config (fourdrvo.model.checkpoint)
-    checkpoints/epoch_NNN.state.pt             optimizer, scheduler, RNG and loop state
-                                               (plain tensors/containers: loaded with weights_only=True)
-    checkpoints/last.json, best.json           pointers to the latest / best-on-validation epoch,
-                                               replaced atomically after all files of an epoch exist,
-                                               so an interrupted write never damages a previous checkpoint
+    checkpoints/                one set of files per epoch and the last / best pointers
+                                (fourdrvo.train.state)
 
 Resuming (``--resume RUN_DIR`` or a checkpoint path) restores weights, optimizer, scheduler, the
 epoch counter and every RNG, and the data order is a pure function of (seed, epoch), so the loss
 curve continues exactly as an uninterrupted run would (tested).
 
-Multi-GPU / multi-node: start with ``torchrun --nproc_per_node=G -m fourdrvo train ...``; the loop
-uses DistributedDataParallel (NCCL on GPUs, gloo on CPU) and a DistributedSampler; ``batch_size``
-is the global batch (each rank takes batch_size / world_size). BatchNorm statistics are per rank
-(standard DDP); ``sync_bn=True`` converts them to SyncBatchNorm on CUDA.
+Multi-GPU / multi-node: see :mod:`fourdrvo.train.distributed`.
 """
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import math
 import os
 import random
 import time
-from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
-STATE_FORMAT = "fourdrvo-train-state-v1"
-
-
-@dataclass
-class TrainConfig:
-    data: str = ""                      # VoD root (real or synthetic)
-    out: str = "runs/train"
-    train_split: str = "train"
-    val_split: str = "val"
-    epochs: int = 40
-    batch_size: int = 8                 # global batch
-    optimizer: str = "adam"             # adam (the paper) | sgd (momentum 0.9)
-    lr: float = 1e-3
-    lr_step: int = 10                   # epochs between decays
-    lr_gamma: float = 0.1
-    weight_decay: float = 0.0
-    grad_clip: float = 0.0              # 0 = off
-    workers: int = 2
-    seed: int = 0
-    device: str = "auto"                # auto | cpu | cuda
-    backend: str = "custom"             # op backend: custom | reference
-    bf16: bool = False                  # autocast to bfloat16 on CUDA
-    sync_bn: bool = False
-    augment: bool = True
-    max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
-    max_val_pairs: int = 0              # 0 = all validation pairs
-    time_limit_min: float = 0.0         # 0 = none; else stop at the last epoch boundary that fits
-    init: str = ""                      # start from these weights (.safetensors; fresh optimizer / schedule)
-    val_every: int = 1
-    progress: bool = True
-    model: Dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
-
-    def to_dict(self) -> Dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"train config: unknown field(s) {unknown}; known: {sorted(names)}")
-        return cls(**d)
-
-
-# ---------------------------------------------------------------------------------------------
-# Config files and overrides
-
-
-def load_config_file(path: str) -> Dict[str, Any]:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"config: {path} does not exist")
-    with open(path) as f:
-        text = f.read()
-    if path.endswith((".yaml", ".yml")):
-        import yaml
-
-        d = yaml.safe_load(text) or {}
-    else:
-        d = json.loads(text)
-    if not isinstance(d, dict):
-        raise ValueError(f"config: {path} must hold a mapping, got {type(d).__name__}")
-    return d
-
-
-def _parse_value(text: str) -> Any:
-    """``2`` -> int, ``5e-4`` -> float, ``true`` -> bool, ``[1, 2]`` -> list, else the string."""
-    import yaml
-
-    try:
-        return json.loads(text)
-    except ValueError:
-        pass
-    try:
-        return float(text)  # YAML 1.1 reads "5e-4" as a string
-    except ValueError:
-        return yaml.safe_load(text)
-
-
-def apply_overrides(d: Dict[str, Any], overrides: Sequence[str]) -> Dict[str, Any]:
-    """``["epochs=2", "model.fusion=none"]`` applied to a nested dict (a copy)."""
-    out = json.loads(json.dumps(d))
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set: expected key=value, got {item!r}")
-        node = out
-        parts = key.split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ValueError(f"--set {item!r}: {p!r} is not a section")
-        node[parts[-1]] = _parse_value(value)
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Distributed helpers
-
-
-@dataclass
-class DistInfo:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device_type: str) -> DistInfo:
-    if "RANK" not in os.environ or int(os.environ.get("WORLD_SIZE", "1")) <= 1:
-        return DistInfo()
-    backend = "nccl" if device_type == "cuda" else "gloo"
-    if not dist.is_initialized():
-        dist.init_process_group(backend=backend)
-    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def resolve_device(cfg: TrainConfig, info: DistInfo) -> torch.device:
-    if cfg.device == "auto":
-        kind = "cuda" if torch.cuda.is_available() else "cpu"
-    else:
-        kind = cfg.device
-    if kind == "cuda":
-        if not torch.cuda.is_available():
-            raise RuntimeError("device: cuda requested but no CUDA device is visible")
-        torch.cuda.set_device(info.local_rank)
-        return torch.device("cuda", info.local_rank)
-    return torch.device("cpu")
-
-
-# ---------------------------------------------------------------------------------------------
-# Data
-
-
-def _model_config(cfg: TrainConfig):
-    from fourdrvo.model.config import ModelConfig
-
-    return ModelConfig.from_dict({**ModelConfig().to_dict(), **cfg.model})
+from fourdrvo.records import PairBatch
+from fourdrvo.train.config import TrainConfig, model_config
+from fourdrvo.train.distributed import DistInfo, init_distributed, resolve_device
+from fourdrvo.train.state import (find_checkpoint, load_training_state, save_training_checkpoint, set_rng_state,
+                                  write_json)
 
 
 def build_datasets(cfg: TrainConfig, mcfg):
@@ -223,7 +77,7 @@ def epoch_loader(ds, cfg: TrainConfig, info: DistInfo, epoch: int, device: torch
                       pin_memory=device.type == "cuda", persistent_workers=False)
 
 
-def to_device(batch: Dict[str, Any], device: torch.device) -> Dict[str, Any]:
+def to_device(batch: PairBatch, device: torch.device) -> PairBatch:
     """Copy the tensors of a batch to ``device``; uint8 images become float32 in [0, 1] there."""
     from fourdrvo.data.pairs import images_to_float
 
@@ -231,100 +85,14 @@ def to_device(batch: Dict[str, Any], device: torch.device) -> Dict[str, Any]:
                             for k, v in batch.items()})
 
 
-# ---------------------------------------------------------------------------------------------
-# Checkpoint state (optimizer, scheduler, RNG) next to the model checkpoint
-
-
-def _rng_state() -> Dict[str, Any]:
-    py = random.getstate()
-    npst = np.random.get_state()
-    st = {
-        "torch": torch.get_rng_state(),
-        "numpy_keys": torch.from_numpy(np.asarray(npst[1], dtype=np.int64)),
-        "numpy_pos": int(npst[2]),
-        "numpy_gauss": [int(npst[3]), float(npst[4])],
-        "python": [py[0], list(py[1]), py[2]],
-    }
-    if torch.cuda.is_available():
-        st["cuda"] = torch.cuda.get_rng_state_all()
-    return st
-
-
-def _set_rng_state(st: Dict[str, Any]) -> None:
-    torch.set_rng_state(st["torch"])
-    np.random.set_state(("MT19937", st["numpy_keys"].numpy().astype(np.uint32), st["numpy_pos"],
-                         st["numpy_gauss"][0], st["numpy_gauss"][1]))
-    v, internal, gauss = st["python"]
-    random.setstate((v, tuple(internal), gauss))
-    if "cuda" in st and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(st["cuda"])
-
-
-def _atomic_json(path: str, obj: Any) -> None:
-    from fourdrvo.trajectory import atomic_write_text
-
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True))
-
-
-def _atomic_torch_save(path: str, obj: Any) -> None:
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-", suffix=".pt")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def save_training_checkpoint(run_dir: str, model, optimizer, scheduler, epoch: int, metrics: Dict[str, Any],
-                             cfg: TrainConfig, best: Optional[Dict[str, Any]]) -> str:
-    from fourdrvo.model.checkpoint import save_checkpoint
-
-    ck = os.path.join(run_dir, "checkpoints")
-    os.makedirs(ck, exist_ok=True)
-    stem = os.path.join(ck, f"epoch_{epoch:03d}")
-    save_checkpoint(model, stem + ".safetensors", extra={"epoch": epoch, "metrics": metrics,
-                                                          "train_config": cfg.to_dict()})
-    _atomic_torch_save(stem + ".state.pt", {
-        "format": STATE_FORMAT, "epoch": epoch, "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(), "rng": _rng_state(), "best": best or {}})
-    # The pointer moves only after every file of this epoch is complete.
-    _atomic_json(os.path.join(ck, "last.json"), {"epoch": epoch, "checkpoint": os.path.basename(stem)})
-    return stem
-
-
-def find_checkpoint(path: str) -> str:
-    """A run directory, its checkpoints/ folder, ``last.json`` / ``best.json`` or a checkpoint stem/file
-    -> the checkpoint stem (without extension)."""
-    if os.path.isdir(path):
-        ck = path if os.path.basename(path.rstrip("/")) == "checkpoints" else os.path.join(path, "checkpoints")
-        path = os.path.join(ck, "last.json")
-    if path.endswith(".json") and os.path.basename(path) in ("last.json", "best.json"):
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"resume: {path} not found (no completed epoch in that run?)")
-        with open(path) as f:
-            return os.path.join(os.path.dirname(path), json.load(f)["checkpoint"])
-    for suffix in (".safetensors", ".state.pt", ".json"):
-        if path.endswith(suffix):
-            return path[: -len(suffix)]
-    return path
-
-
-# ---------------------------------------------------------------------------------------------
-# Validation
-
-
 @torch.inference_mode()
 def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> Dict[str, Any]:
     """Per-frame errors and the paper's t_rel / r_rel over the validation clips (model.eval())."""
     from torch.utils.data import DataLoader
 
-    from fourdrvo import metrics as M
     from fourdrvo.data.pairs import collate_pairs
-    from fourdrvo.trajectory import relative_to_absolute
+    from fourdrvo.eval import metrics as M
+    from fourdrvo.geometry import relative_to_absolute
 
     n = len(ds) if not cfg.max_val_pairs else min(len(ds), cfg.max_val_pairs)
     subset = torch.utils.data.Subset(ds, list(range(n)))
@@ -367,10 +135,6 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
     res["val_score"] = (res["val_t_rel"] + res["val_r_rel"] if t_rel
                         else res["val_rte"] + 0.1 * res["val_rae"])
     return res
-
-
-# ---------------------------------------------------------------------------------------------
-# The loop
 
 
 class _Log:
@@ -438,7 +202,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    mcfg = _model_config(cfg)
+    mcfg = model_config(cfg)
     train_ds, val_ds = build_datasets(cfg, mcfg)
     model = build_model(mcfg, cfg.backend).to(device)
     start_epoch, best = 0, {}
@@ -454,11 +218,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     if resume:
         stem = find_checkpoint(resume)
         load_checkpoint(stem + ".safetensors", model=model, device=device)
-        if not os.path.isfile(stem + ".state.pt"):
-            raise FileNotFoundError(f"resume: {stem}.state.pt (optimizer/scheduler state) is missing")
-        state = torch.load(stem + ".state.pt", map_location="cpu", weights_only=True)
-        if state.get("format") != STATE_FORMAT:
-            raise ValueError(f"resume: {stem}.state.pt is not a {STATE_FORMAT} file")
+        state = load_training_state(stem)
         start_epoch = int(state["epoch"])
         best = dict(state.get("best") or {})
     if cfg.sync_bn and device.type == "cuda" and info.world > 1:
@@ -468,7 +228,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-        _set_rng_state(state["rng"])
+        set_rng_state(state["rng"])
     net = model
     if info.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
@@ -476,7 +236,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     run_dir = cfg.out
     if info.main:
         os.makedirs(run_dir, exist_ok=True)
-        _atomic_json(os.path.join(run_dir, "config.json"), cfg.to_dict())
+        write_json(os.path.join(run_dir, "config.json"), cfg.to_dict())
         if resume:
             _truncate_log(run_dir, start_epoch)
     log = _Log(run_dir, start_fresh=not resume) if info.main else None
@@ -535,7 +295,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
                 best = {"epoch": epoch, "val_score": score}
             stem = save_training_checkpoint(run_dir, model, optimizer, scheduler, epoch, row, cfg, best)
             if is_best:
-                _atomic_json(os.path.join(run_dir, "checkpoints", "best.json"),
+                write_json(os.path.join(run_dir, "checkpoints", "best.json"),
                              {"epoch": epoch, "checkpoint": os.path.basename(stem), "val_score": score})
             log.write(row)
             history.append(row)
@@ -551,61 +311,3 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
                           f"{cfg.time_limit_min:g} min spent); continue with --resume {run_dir}", flush=True)
                 break
     return {"history": history, "run_dir": run_dir, "model": model}
-
-
-# ---------------------------------------------------------------------------------------------
-# CLI
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--config", help="YAML or JSON file with TrainConfig fields (model: {...} for ModelConfig)")
-    parser.add_argument("--data", help="dataset root (View-of-Delft layout)")
-    parser.add_argument("--out", help="run directory (default runs/train)")
-    parser.add_argument("--epochs", type=int)
-    parser.add_argument("--batch-size", type=int, dest="batch_size")
-    parser.add_argument("--lr", type=float)
-    parser.add_argument("--device", choices=["auto", "cpu", "cuda"])
-    parser.add_argument("--backend", choices=["custom", "reference"])
-    parser.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast (CUDA)")
-    parser.add_argument("--workers", type=int)
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override any field, e.g. --set model.fusion=none --set max_steps_per_epoch=10")
-    parser.add_argument("--resume", help="run directory or checkpoint to continue from (exactly)")
-    parser.add_argument("--init", help="fine-tune from a checkpoint's weights (e.g. the bundled model), "
-                                       "with a fresh optimizer and schedule")
-    parser.add_argument("--no-progress", action="store_true")
-
-
-def config_from_args(args) -> TrainConfig:
-    d = TrainConfig().to_dict()
-    if args.config:
-        file_d = load_config_file(args.config)
-        model_over = file_d.pop("model", {}) or {}
-        d.update(file_d)
-        d["model"] = {**d["model"], **model_over}
-    if args.resume and not args.config:
-        run_cfg = os.path.join(os.path.dirname(os.path.dirname(find_checkpoint(args.resume))), "config.json")
-        if os.path.isfile(run_cfg):
-            d.update(load_config_file(run_cfg))
-    for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed", "init"):
-        v = getattr(args, name, None)
-        if v is not None:
-            d[name] = v
-    if args.no_progress:
-        d["progress"] = False
-    d = apply_overrides(d, args.set)
-    return TrainConfig.from_dict(d)
-
-
-def run(args) -> int:
-    cfg = config_from_args(args)
-    res = train(cfg, resume=args.resume)
-    if res["history"]:
-        last = res["history"][-1]
-        print(f"trained to epoch {last['epoch']}: " + ", ".join(
-            f"{k}={v:.4g}" for k, v in last.items() if isinstance(v, float)))
-    print(f"run directory: {res['run_dir']} (checkpoints/last.json, best.json, log.csv)")
-    if dist.is_initialized():
-        dist.destroy_process_group()
-    return 0

@@ -10,32 +10,29 @@ from __future__ import annotations
 import sys
 
 from fourdrvo.baselines import BASELINES
-from fourdrvo.evaluate_cli import _sequences, add_common_arguments, parse_lengths
+from fourdrvo.cli.eval import add_common_arguments, parse_lengths, sequences_arg
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--data", required=True, help="frame source KIND:PATH, e.g. npz:clips/ (or a directory of .npz clips)")
     parser.add_argument("--methods", default=",".join(BASELINES),
                         help=f"comma-separated subset of {','.join(BASELINES)} (also: doppler-ackermann)")
-    add_common_arguments(parser, "results/baselines")
+    add_common_arguments(parser, "runs/baselines")
 
 
 def run(args) -> int:
-    from fourdrvo import evaluate as E
     from fourdrvo.baselines import make_baseline
+    from fourdrvo.data.sources import open_frame_source
+    from fourdrvo.eval.pipeline import BaselinePredictor, evaluate_source
 
-    try:
-        lengths = parse_lengths(args.lengths)
-        names = [m for m in args.methods.split(",") if m]
-        if not names:
-            raise ValueError("--methods: empty")
-        predictors = [E.BaselinePredictor(make_baseline(m)) for m in names]
-        run_dir = E.evaluate_source(E.open_frame_source(args.data, _sequences(args)), predictors, args.out,
-                                    lengths, args.step, not args.no_plots, (), not args.no_progress,
-                                    reference={"command": " ".join(sys.argv), "data": args.data})
-    except (ValueError, OSError) as exc:
-        print(f"fourdrvo baselines: error: {exc}", file=sys.stderr)
-        return 2
+    lengths = parse_lengths(args.lengths)
+    names = [m for m in args.methods.split(",") if m]
+    if not names:
+        raise ValueError("--methods: empty")
+    predictors = [BaselinePredictor(make_baseline(m)) for m in names]
+    run_dir = evaluate_source(open_frame_source(args.data, sequences_arg(args)), predictors, args.out,
+                              lengths, args.step, not args.no_plots, (), not args.no_progress,
+                              reference={"command": " ".join(sys.argv), "data": args.data})
     print((run_dir / "table.md").read_text())
     print(f"results: {run_dir}")
     return 0

@@ -1,29 +1,28 @@
-"""Trajectory conversion and file I/O (KITTI and TUM formats), pure numpy.
+"""File output and trajectory files: the one atomic-write helper, KITTI and TUM readers/writers.
 
-Conventions (see :mod:`fourdrvo.geometry`):
-
-* A trajectory of ``n`` frames is an array ``P[n, 4, 4]`` of absolute poses ``T_0_k`` (frame ``k``
-  into the frame of the first scan), float64; ``P[0]`` is usually the identity.
-* Relative odometry poses are ``T_{k<-k+1}`` stacked as ``rel[n-1, 4, 4]``; accumulation is
-  ``P_{k+1} = P_k @ T_{k<-k+1}``.
+* :func:`atomic_write` is the only place that writes a file in place of another: the content goes
+  to a temporary file in the target directory, is fsync'ed, and ``os.replace`` moves it over the
+  target, so a crash leaves either the old file or the complete new one, never a truncated file.
+  Every writer of the package (trajectories, tables, plots, npz clips, checkpoints, training
+  state, JSON pointers) goes through it.
 * KITTI files: one pose per line, the top 3x4 block row-major (12 numbers), no timestamps.
 * TUM files: ``timestamp tx ty tz qx qy qz qw`` per line (seconds; quaternion in the TUM order),
   ``#`` lines are comments.
 
 Writers print every float with ``%.17g`` (round-trips float64 exactly) and timestamps with
-``%.9f``; they write to a temporary file in the target directory and ``os.replace`` it, so a crash
-never leaves a truncated trajectory behind.
+``%.9f``. Pose conventions are those of :mod:`fourdrvo.geometry`. Pure numpy.
 """
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Optional, Tuple, Union
+from typing import Any, Callable, List, Tuple, Union
 
 import numpy as np
 
-from fourdrvo.geometry import invert_pose, matrix_to_quaternion, orthonormalize, quaternion_to_matrix
+from fourdrvo.geometry import as_poses, matrix_to_quaternion, orthonormalize, quaternion_to_matrix
 
 PathLike = Union[str, os.PathLike]
 
@@ -31,83 +30,72 @@ DEFAULT_DT = 0.1  # s; VoD consecutive frames are treated as 10 Hz (notes sectio
 
 
 # ----------------------------------------------------------------------------------------------
-# validation
+# atomic writes
 # ----------------------------------------------------------------------------------------------
-def as_poses(poses, name: str = "poses", allow_empty: bool = False) -> np.ndarray:
-    """Validate and convert to ``float64[n, 4, 4]``.
-
-    Raises ``ValueError`` naming ``name`` when the shape is wrong, the array is empty (unless
-    ``allow_empty``), or any entry is NaN/Inf.
-    """
-    arr = np.asarray(poses, dtype=np.float64)
-    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
-        raise ValueError(f"{name}: expected an array of shape [n, 4, 4], got {arr.shape}")
-    if arr.shape[0] == 0 and not allow_empty:
-        raise ValueError(f"{name}: empty trajectory (0 poses)")
-    bad = ~np.isfinite(arr).all(axis=(1, 2))
-    if bad.any():
-        idx = np.flatnonzero(bad)
-        raise ValueError(f"{name}: {idx.size} pose(s) contain NaN/Inf, first at index {int(idx[0])}")
-    return arr
-
-
-def orthonormalize_poses(poses: np.ndarray) -> np.ndarray:
-    """Copy of ``poses[..., 4, 4]`` with each rotation block projected onto SO(3) (SVD)."""
-    out = np.array(poses, dtype=np.float64, copy=True)
-    out[..., :3, :3] = orthonormalize(out[..., :3, :3])
-    out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# relative <-> absolute
-# ----------------------------------------------------------------------------------------------
-def relative_to_absolute(rel, start: Optional[np.ndarray] = None, name: str = "rel") -> np.ndarray:
-    """Accumulate ``rel[n-1, 4, 4]`` (``T_{k<-k+1}``) into ``P[n, 4, 4]`` with ``P_{k+1} = P_k @ rel_k``.
-
-    Every relative rotation is orthonormalised first: a network or a ``%f`` text file gives
-    slightly non-orthonormal matrices, and their products drift off SO(3). ``start`` is ``P_0``
-    (identity by default). ``rel`` may be empty (a one-frame trajectory).
-    """
-    rel = orthonormalize_poses(as_poses(rel, name, allow_empty=True))
-    P = np.empty((rel.shape[0] + 1, 4, 4))
-    P[0] = np.eye(4) if start is None else as_poses(np.asarray(start)[None], "start")[0]
-    for k in range(rel.shape[0]):
-        P[k + 1] = P[k] @ rel[k]
-    return P
-
-
-def absolute_to_relative(P, name: str = "poses") -> np.ndarray:
-    """``P[n, 4, 4]`` -> ``rel[n-1, 4, 4]`` with ``rel_k = inv(P_k) @ P_{k+1}`` (= ``T_{k<-k+1}``)."""
-    P = orthonormalize_poses(as_poses(P, name))
-    return invert_pose(P[:-1]) @ P[1:]
-
-
-# ----------------------------------------------------------------------------------------------
-# atomic text output
-# ----------------------------------------------------------------------------------------------
-def atomic_write_text(path: PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temp file in the same directory + ``os.replace``)."""
+def atomic_write(path: PathLike, write: Callable[[str], Any]) -> Path:
+    """Create or replace ``path`` atomically: ``write(tmp)`` fills a temporary file in the same
+    directory (its name ends with ``path``'s suffix, for writers that append or check one, such as
+    ``np.savez``), which is fsync'ed and moved over ``path`` with ``os.replace``. The temporary file
+    is removed when ``write`` raises. Returns ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix or ".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
+        write(tmp)
+        with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
     return path
+
+
+def atomic_write_text(path: PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    def write(tmp: str) -> None:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+    return atomic_write(path, write)
+
+
+def atomic_write_json(path: PathLike, obj: Any, **dump_kwargs: Any) -> Path:
+    """``json.dumps(obj, **dump_kwargs)`` written to ``path`` atomically (``indent=2`` by default)."""
+    dump_kwargs.setdefault("indent", 2)
+    return atomic_write_text(path, json.dumps(obj, **dump_kwargs))
 
 
 def _fmt(x: float) -> str:
     # %.17g round-trips any float64; "-0" is normalised so files diff cleanly.
     s = "%.17g" % x
     return "0" if s == "-0" else s
+
+
+def _read_rows(path: Path, n_fields: int, what: str, comments: bool) -> np.ndarray:
+    """The numeric rows of a pose file, ``float64[rows, n_fields]``; blank lines (and, with
+    ``comments``, ``#`` lines) skipped; ValueError naming file and line for a wrong field count,
+    a non-number or an empty file. ``comments`` also accepts commas between fields (TUM tools)."""
+    rows: List[List[float]] = []
+    with open(path, "r", encoding="utf-8") as f:
+        for lineno, line in enumerate(f, 1):
+            s = line.strip()
+            if comments:
+                if s.startswith("#"):
+                    continue
+                s = s.replace(",", " ")
+            fields = s.split()
+            if not fields:
+                continue
+            if len(fields) != n_fields:
+                raise ValueError(f"{path}:{lineno}: expected {what}, got {len(fields)}")
+            try:
+                rows.append([float(v) for v in fields])
+            except ValueError as exc:
+                raise ValueError(f"{path}:{lineno}: not a number ({exc})") from None
+    if not rows:
+        raise ValueError(f"{path}: empty trajectory file")
+    return np.asarray(rows)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -132,22 +120,9 @@ def read_kitti(path: PathLike) -> np.ndarray:
     NaN/Inf values or an empty file.
     """
     path = Path(path)
-    rows = []
-    with open(path, "r", encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            fields = line.split()
-            if not fields:
-                continue
-            if len(fields) != 12:
-                raise ValueError(f"{path}:{lineno}: expected 12 numbers (KITTI 3x4 pose), got {len(fields)}")
-            try:
-                rows.append([float(v) for v in fields])
-            except ValueError as exc:
-                raise ValueError(f"{path}:{lineno}: not a number ({exc})") from None
-    if not rows:
-        raise ValueError(f"{path}: empty trajectory file")
+    rows = _read_rows(path, 12, "12 numbers (KITTI 3x4 pose)", comments=False)
     P = np.tile(np.eye(4), (len(rows), 1, 1))
-    P[:, :3, :4] = np.asarray(rows).reshape(-1, 3, 4)
+    P[:, :3, :4] = rows.reshape(-1, 3, 4)
     return as_poses(P, str(path))
 
 
@@ -189,27 +164,11 @@ def read_tum(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
     Lines starting with ``#`` and blank lines are skipped; other lines need exactly 8 fields.
     """
     path = Path(path)
-    rows = []
-    with open(path, "r", encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            fields = s.replace(",", " ").split()
-            if len(fields) != 8:
-                raise ValueError(f"{path}:{lineno}: expected 8 fields (TUM: t tx ty tz qx qy qz qw), "
-                                 f"got {len(fields)}")
-            try:
-                rows.append([float(v) for v in fields])
-            except ValueError as exc:
-                raise ValueError(f"{path}:{lineno}: not a number ({exc})") from None
-    if not rows:
-        raise ValueError(f"{path}: empty trajectory file")
-    arr = np.asarray(rows)
+    arr = _read_rows(path, 8, "8 fields (TUM: t tx ty tz qx qy qz qw)", comments=True)
     if not np.isfinite(arr).all():
         bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
         raise ValueError(f"{path}: NaN/Inf in pose {bad}")
-    P = np.tile(np.eye(4), (len(rows), 1, 1))
+    P = np.tile(np.eye(4), (len(arr), 1, 1))
     P[:, :3, :3] = quaternion_to_matrix(arr[:, 4:8])
     P[:, :3, 3] = arr[:, 1:4]
     return arr[:, 0].copy(), P

@@ -9,15 +9,17 @@ A *frame* is a mapping with
     ``image``: ``[H, W, 3]`` uint8 / float in [0, 1], or ``[3, H, W]`` float in [0, 1] (not needed
         by a radar-only checkpoint);
     ``K``: ``[3, 3]`` (or ``[3, 4]`` P) intrinsics of *that* image; ``T_cam_radar``: ``[4, 4]``.
-Points are brought to the network's N by a seeded random choice (without replacement when
-M >= N, all points plus duplicates otherwise), so a prediction is deterministic; the image is
-resized to ``cfg.image_size`` and K scaled with it. Everything runs under ``torch.inference_mode``
+Points are brought to the network's N and the image to ``cfg.image_size`` (K scaled with it) by
+the functions the training dataset uses (``fourdrvo.data.preprocess``: ``sample_points``,
+``image_tensor`` with ``cv2.INTER_AREA``, ``scale_intrinsics``), so the network sees the kind of
+input it was trained on; the point choice is drawn from a Generator seeded with ``seed`` for every
+frame, so a prediction is deterministic. Everything runs under ``torch.inference_mode``
 in eval mode, on CPU or CUDA. Rotations are orthonormalised before they are returned or composed.
 On CUDA the forward is captured once in a CUDA graph and replayed for every pair
 (``GraphedForward``; ``cuda_graph=False`` turns it off): the inputs always have the same shapes, and
 the eager B=1 forward is bound by host-side kernel launches, not by the GPU.
 
-``Predictor`` also implements the evaluator's predictor protocol (``fourdrvo.evaluate``): ``name``,
+``Predictor`` also implements the evaluator's predictor protocol (``fourdrvo.records.PairPredictor``): ``name``,
 ``reset()`` and ``predict(seq, k, init) -> PairPrediction`` for frames k, k+1 of a
 ``SequenceData`` (``init``, the evaluator's initial guess, is not used: the network needs none);
 each frame is preprocessed once per sequence (frame k+1 of one call is frame k of the next).
@@ -25,35 +27,21 @@ each frame is preprocessed once per sequence (frame k+1 of one call is frame k o
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from ..geometry import orthonormalize
-from .backend import OpBackend, get_backend
-from .checkpoint import load_checkpoint
-from .fold import fold_batchnorm, is_folded
-from .graphed import GraphedForward
-from .net import FourDRVONet
+from fourdrvo.data.preprocess import NUM_FEATURES, image_tensor, sample_points, scale_intrinsics
+from fourdrvo.geometry import orthonormalize
+from fourdrvo.inference.graphed import GraphedForward
+from fourdrvo.model.backend import OpBackend, get_backend
+from fourdrvo.model.checkpoint import load_checkpoint
+from fourdrvo.model.fold import fold_batchnorm, is_folded
+from fourdrvo.model.net import FourDRVONet
+from fourdrvo.records import PairPrediction, SequenceData
 
-
-@dataclass
-class _PairPrediction:
-    """Same fields as ``fourdrvo.evaluate.PairPrediction`` (used where that module is absent)."""
-    T: np.ndarray
-    confidence: Optional[np.ndarray] = None
-    points: Optional[np.ndarray] = None
-
-
-def _pair_prediction_type():
-    try:
-        from fourdrvo.evaluate import PairPrediction
-        return PairPrediction
-    except ImportError:
-        return _PairPrediction
+Seed = Union[int, Sequence[int]]
 
 
 class Predictor:
@@ -61,7 +49,7 @@ class Predictor:
 
     name = "4drvo-net"
 
-    def __init__(self, model: FourDRVONet, device: Union[str, torch.device] = "cpu", seed: int = 0,
+    def __init__(self, model: FourDRVONet, device: Union[str, torch.device] = "cpu", seed: Seed = 0,
                  fold_bn: bool = True, cuda_graph: Optional[bool] = None) -> None:
         """``fold_bn``: run an inference copy with the BatchNorms folded into the layers before them
         (``fold_batchnorm``: the same outputs up to float32 rounding, ~70 fewer kernels per pair);
@@ -70,7 +58,9 @@ class Predictor:
         ``None`` (default) uses a graph on CUDA and falls back to eager, with a warning, if capture
         fails; ``True`` makes a capture failure an error (and is refused on CPU). With
         ``fold_bn=False`` the graph runs the caller's ``model`` itself: do not put it back in train
-        mode or replace its parameter tensors while the predictor is in use."""
+        mode or replace its parameter tensors while the predictor is in use. ``seed``: the seed
+        (an int or a sequence of ints, as ``np.random.default_rng`` takes) of every frame's point
+        choice."""
         self.device = torch.device(device)
         if cuda_graph and self.device.type != "cuda":
             raise ValueError(f"Predictor: cuda_graph=True needs a CUDA device, got {self.device}")
@@ -86,32 +76,18 @@ class Predictor:
     # ---- preprocessing -------------------------------------------------------------------------
     def _points(self, pts: Any) -> torch.Tensor:
         pts = np.asarray(pts, dtype=np.float32)
-        if pts.ndim != 2 or pts.shape[1] < 5 or pts.shape[0] < 1:
+        if pts.ndim != 2 or pts.shape[1] < NUM_FEATURES or pts.shape[0] < 1:
             raise ValueError(f"frame['points']: expected [M >= 1, >= 5] (x, y, z, v_r, RCS), got {pts.shape}")
-        N, M = self.cfg.num_points, pts.shape[0]
         rng = np.random.default_rng(self.seed)
-        if M >= N:
-            idx = np.sort(rng.choice(M, N, replace=False))
-        else:
-            idx = np.concatenate([np.arange(M), rng.choice(M, N - M, replace=True)])
-        return torch.from_numpy(pts[idx, :5].copy())
+        return torch.from_numpy(np.ascontiguousarray(sample_points(pts[:, :NUM_FEATURES], self.cfg.num_points, rng)))
 
     def _image(self, img: Any, K: Any) -> Tuple[torch.Tensor, torch.Tensor]:
-        t = torch.as_tensor(np.asarray(img))
-        if t.ndim != 3:
-            raise ValueError(f"frame['image']: expected [H, W, 3] or [3, H, W], got {tuple(t.shape)}")
-        if t.shape[-1] == 3 and t.shape[0] != 3:
-            t = t.permute(2, 0, 1)
-        t = t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
-        H0, W0 = t.shape[-2:]
+        a = img if isinstance(img, torch.Tensor) else np.asarray(img)
+        if a.ndim != 3:
+            raise ValueError(f"frame['image']: expected [H, W, 3] or [3, H, W], got {tuple(a.shape)}")
+        hw = a.shape[:2] if a.shape[-1] == 3 and a.shape[0] != 3 else a.shape[1:]
         H, W = self.cfg.image_size
-        if (H0, W0) != (H, W):
-            t = F.interpolate(t[None], size=(H, W), mode="bilinear", align_corners=False, antialias=True)[0]
-        Km = torch.as_tensor(np.asarray(K, dtype=np.float64))[:3, :3].clone()
-        # Continuous pixel coordinates scale exactly with the image (align_corners=False).
-        Km[0] *= W / W0
-        Km[1] *= H / H0
-        return t.clamp(0, 1), Km.float()
+        return image_tensor(a, (W, H)), scale_intrinsics(K, (hw[1], hw[0]), (W, H))
 
     def prepare_frame(self, frame: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
         out = {"pc": self._points(frame["points"])}
@@ -161,7 +137,7 @@ class Predictor:
         """Forget the preprocessed frames of the previous sequence."""
         self._cache.clear()
 
-    def _seq_frame(self, seq: Any, k: int) -> Dict[str, torch.Tensor]:
+    def _seq_frame(self, seq: SequenceData, k: int) -> Dict[str, torch.Tensor]:
         key = (str(seq.name), k)
         if key not in self._cache:
             frame: Dict[str, Any] = {"points": seq.frames[k]}
@@ -176,12 +152,12 @@ class Predictor:
             self._cache[key] = self.prepare_frame(frame)
         return self._cache[key]
 
-    def predict(self, seq: Any, k: int, init: Optional[np.ndarray] = None):
+    def predict(self, seq: SequenceData, k: int, init: Optional[np.ndarray] = None) -> PairPrediction:
         """``PairPrediction(T = T_{k<-k+1}, confidence [n], points [n, 3])`` for frames k, k+1 of
-        ``seq`` (a ``fourdrvo.evaluate.SequenceData``); ``points`` are the frame-k radar points of
+        ``seq``; ``points`` are the frame-k radar points of
         the finest level the confidences belong to. ``init`` is ignored."""
         T, conf, pts = self._predict_prepared(self._seq_frame(seq, k), self._seq_frame(seq, k + 1))
-        return _pair_prediction_type()(T=T, confidence=conf, points=pts)
+        return PairPrediction(T=T, confidence=conf, points=pts)
 
     def run_sequence(self, frames: Sequence[Mapping[str, Any]]) -> np.ndarray:
         """Absolute trajectory ``[F, 4, 4]`` in the frame of the first radar scan: ``P_0 = I``,

@@ -1,13 +1,12 @@
 """Evaluation plots (matplotlib, Agg backend): paper Fig. 6, Fig. 7 and Fig. 11.
 
-Every function draws one figure, saves it as PNG atomically (temp file in the target directory,
-then ``os.replace``) and returns the path. Nothing is shown on screen.
+Every function draws one figure, saves it as PNG atomically (``fourdrvo.io.atomic_write``) and
+returns the path. Nothing is shown on screen.
 """
 from __future__ import annotations
 
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Dict, Mapping, Optional, Sequence, Union
 
@@ -18,28 +17,19 @@ import matplotlib
 matplotlib.use("Agg")  # headless: evaluation runs on servers and in CI
 import matplotlib.pyplot as plt  # noqa: E402
 
-from fourdrvo.metrics import RelativeErrors  # noqa: E402
-from fourdrvo.trajectory import as_poses  # noqa: E402
+from fourdrvo.eval.metrics import RelativeErrors  # noqa: E402
+from fourdrvo.geometry import as_poses  # noqa: E402
+from fourdrvo.io import atomic_write  # noqa: E402
 
 PathLike = Union[str, os.PathLike]
 
 
 def save_figure(fig, path: PathLike, dpi: int = 120) -> Path:
     """Save ``fig`` to ``path`` (PNG) atomically and close it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png"))
     finally:
         plt.close(fig)
-    return path
 
 
 def method_styles(names) -> Dict[str, Dict[str, object]]:
@@ -85,7 +75,7 @@ def plot_errors_vs_length(results: Mapping[str, RelativeErrors], path: PathLike,
 
     Args:
         results: method name -> :class:`RelativeErrors` whose ``per_length`` holds the segment
-            means (use :func:`fourdrvo.metrics.pooled_relative_errors` to pool a test set).
+            means (use :func:`fourdrvo.eval.metrics.pooled_relative_errors` to pool a test set).
     """
     fig, (at, ar) = plt.subplots(1, 2, figsize=(10, 4))
     styles = method_styles(results)

@@ -1,6 +1,6 @@
 """Result tables shaped like the paper's Table I (rows = methods, columns = sequences + Mean).
 
-``build_table`` turns per-(method, sequence) :class:`fourdrvo.metrics.SequenceMetrics` into one
+``build_table`` turns per-(method, sequence) :class:`fourdrvo.eval.metrics.SequenceMetrics` into one
 JSON-ready dict; ``format_markdown`` renders it; ``write_table`` writes ``<stem>.md`` and
 ``<stem>.json`` atomically. Units: ``t_rel`` fraction (m/m), ``r_rel`` deg/m (20..160 m);
 KITTI columns in % and deg/100 m (the devkit's own print units); RTE m/frame, RAE deg/frame.
@@ -12,8 +12,8 @@ import math
 from pathlib import Path
 from typing import Dict, List, Mapping, Optional, Sequence
 
-from fourdrvo.metrics import SequenceMetrics, mean_over_sequences
-from fourdrvo.trajectory import atomic_write_text
+from fourdrvo.eval.metrics import SequenceMetrics, mean_over_sequences
+from fourdrvo.io import atomic_write_text
 
 UNITS = {
     "t_rel": "m/m (fraction; x100 = %), mean over 20..160 m segments",

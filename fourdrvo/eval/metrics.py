@@ -29,8 +29,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from fourdrvo.geometry import invert_pose, rotation_angle
-from fourdrvo.trajectory import as_poses, orthonormalize_poses
+from fourdrvo.geometry import as_poses, invert_pose, orthonormalize_poses, rotation_angle
 
 PAPER_LENGTHS: Tuple[float, ...] = (20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0, 160.0)
 KITTI_LENGTHS: Tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)

@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-BUNDLED = Path(__file__).resolve().parent / "assets" / "weights" / "4drvo-net-synthetic.safetensors"
+BUNDLED = Path(__file__).resolve().parents[1] / "assets" / "weights" / "4drvo-net-synthetic.safetensors"
 DEFAULT_BASELINES = "gicp,kiss-icp"
 # Seed 1 made the training clips and seed 1000 the held-out evaluation clips of the bundled model.
 DEMO_SEED = 7
@@ -30,7 +30,7 @@ DEMO_SEED = 7
 
 def add_arguments(parser) -> None:
     parser.add_argument("--data", default="data/demo-clip", help="cache folder of the generated clip (default data/demo-clip)")
-    parser.add_argument("--out", default="results/demo", help="results root (default results/demo)")
+    parser.add_argument("--out", default="runs/demo", help="results root (default runs/demo)")
     parser.add_argument("--checkpoint", default=str(BUNDLED), help="model checkpoint (default: the bundled model)")
     parser.add_argument("--baselines", default=DEFAULT_BASELINES,
                         help=f"comma-separated classical methods to compare (default {DEFAULT_BASELINES}; '' for none)")
@@ -83,19 +83,20 @@ def ensure_clip(root: str, frames: int, seed: int, progress: bool) -> str:
 
 
 def run(args) -> int:
-    from fourdrvo import evaluate as E
     from fourdrvo.baselines import make_baseline
-    from fourdrvo.model.predictor import load_predictor
+    from fourdrvo.data.sources import open_frame_source
+    from fourdrvo.eval.pipeline import BaselinePredictor, evaluate_source
+    from fourdrvo.inference import load_predictor
 
     if not os.path.isfile(args.checkpoint):
         raise FileNotFoundError(f"--checkpoint: {args.checkpoint} does not exist")
     device = resolve_device(args.device)
     names = [m for m in args.baselines.split(",") if m]
-    baselines = [E.BaselinePredictor(make_baseline(m)) for m in names]  # unknown names fail before any work
+    baselines = [BaselinePredictor(make_baseline(m)) for m in names]  # unknown names fail before any work
     t0 = time.perf_counter()
     root = ensure_clip(args.data, args.frames, args.seed, not args.no_progress)
     model = load_predictor(args.checkpoint, device)
-    run_dir = E.evaluate_source(E.open_frame_source(f"vod:{root}"), [model] + baselines, args.out,
+    run_dir = evaluate_source(open_frame_source(f"vod:{root}"), [model] + baselines, args.out,
                                 plots=not args.no_plots, confidence_frames=(0, args.frames // 2),
                                 progress=not args.no_progress,
                                 reference={"command": " ".join(sys.argv), "checkpoint": args.checkpoint,

@@ -1,13 +1,11 @@
-"""The evaluation pipeline behind ``fourdrvo eval`` and ``fourdrvo baselines``.
+"""The evaluation pipeline behind ``fourdrvo eval``, ``fourdrvo baselines`` and ``fourdrvo demo``.
 
 Plug-in points (how data readers and the model connect):
 
-* **Frame source** = any iterable of :class:`SequenceData` (one per sequence: name, radar frames,
-  ground-truth relative poses, optional images and calibration). Readers are registered by kind in
-  :data:`FRAME_SOURCES` as ``"module:callable"``; the callable is called as
-  ``factory(path: str, sequences: Optional[List[str]]) -> Iterable[SequenceData]`` and
-  ``open_frame_source("kind:path")`` resolves it. Built in: ``npz`` (:class:`NpzClipSource`).
-* **Predictor** = an object with ``name``, ``reset()`` and
+* **Frame source** = any iterable of :class:`fourdrvo.records.SequenceData` (one per sequence:
+  name, radar frames, ground-truth relative poses, optional images and calibration); the registry
+  and the built-in readers are :mod:`fourdrvo.data.sources`.
+* **Predictor** = a :class:`fourdrvo.records.PairPredictor`: ``name``, ``reset()`` and
   ``predict(seq, k, init) -> PairPrediction`` giving ``T_{k<-k+1}`` for frames k, k+1 (plus,
   optionally, per-point confidences for the Fig.-11 overlay). :class:`BaselinePredictor` adapts the
   classical baselines; a checkpoint is turned into a predictor by a loader
@@ -20,104 +18,27 @@ Outputs of one run go to ``<out>/<YYYYmmdd-HHMMSS>/`` (a ``latest`` symlink poin
 """
 from __future__ import annotations
 
-import importlib
 import os
 import re
-import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Protocol, Sequence, Union
+from typing import Callable, Dict, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from fourdrvo import metrics as M
-from fourdrvo.baselines import Baseline, check_points, runtime_summary, split_frame
-from fourdrvo.trajectory import (as_poses, read_trajectory, relative_to_absolute, write_kitti, write_tum)
+from fourdrvo.baselines import Baseline, runtime_summary, split_frame
+from fourdrvo.data.sources import resolve_callable
+from fourdrvo.eval import metrics as M
+from fourdrvo.geometry import relative_to_absolute
+from fourdrvo.io import DEFAULT_DT, read_trajectory, write_kitti, write_tum
+from fourdrvo.records import FrameSource, PairPrediction, PairPredictor, SequenceData
 
 PathLike = Union[str, os.PathLike]
 
 
 # ----------------------------------------------------------------------------------------------
-# the frame-source protocol
+# predictors
 # ----------------------------------------------------------------------------------------------
-@dataclass
-class SequenceData:
-    """One sequence as the evaluator sees it.
-
-    Attributes:
-        name: sequence name used in tables and file names (e.g. ``"03"`` or ``"delft_4"``).
-        frames: ``n`` radar scans, each ``float[N_k, >=5] = (x, y, z, v_r, RCS)`` in the radar frame
-            (m, m/s; x forward, y left, z up). Only xyz (and v_r for Doppler) are used here.
-        gt_rel: ``float64[n-1, 4, 4]`` ground-truth ``T_{k<-k+1}``.
-        images: optional ``n`` images ``[H, W, 3]`` uint8 (for the model and the Fig.-11 overlay).
-        dt: frame interval (s) when ``timestamps`` is absent; VoD is treated as 10 Hz.
-        timestamps: optional ``float64[n]`` seconds (written to the TUM files).
-        K: optional ``[3, 3]`` or ``[3, 4]`` camera matrix; T_cam_radar: optional ``[4, 4]``.
-        meta: free-form (e.g. ``{"clip": "delft_4"}``), copied into the results JSON.
-    """
-    name: str
-    frames: Sequence[np.ndarray]
-    gt_rel: np.ndarray
-    images: Optional[Sequence[np.ndarray]] = None
-    dt: float = 0.1
-    timestamps: Optional[np.ndarray] = None
-    K: Optional[np.ndarray] = None
-    T_cam_radar: Optional[np.ndarray] = None
-    meta: dict = field(default_factory=dict)
-
-    def validate(self) -> "SequenceData":
-        """Check shapes and values; ValueError naming the field (and the sequence) otherwise."""
-        tag = f"sequence {self.name!r}"
-        if not re.fullmatch(r"[A-Za-z0-9_.\-]+", str(self.name)):
-            raise ValueError(f"name: {self.name!r} must be a plain file-name-safe string")
-        n = len(self.frames)
-        if n < 2:
-            raise ValueError(f"frames: {tag} has {n} frame(s); need at least 2")
-        for i, f in enumerate(self.frames):
-            check_points(f, f"frames[{i}] of {tag}")
-        self.gt_rel = as_poses(self.gt_rel, f"gt_rel of {tag}")
-        if len(self.gt_rel) != n - 1:
-            raise ValueError(f"gt_rel: {tag} has {len(self.gt_rel)} relative poses for {n} frames (need {n - 1})")
-        if self.images is not None and len(self.images) != n:
-            raise ValueError(f"images: {tag} has {len(self.images)} images for {n} frames")
-        if self.timestamps is not None:
-            ts = np.asarray(self.timestamps, np.float64)
-            if ts.shape != (n,) or not np.isfinite(ts).all():
-                raise ValueError(f"timestamps: {tag} needs {n} finite timestamps, got shape {ts.shape}")
-            self.timestamps = ts
-        if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt: {tag} needs a positive frame interval, got {self.dt!r}")
-        return self
-
-    def intervals(self) -> np.ndarray:
-        """``float64[n-1]`` frame intervals (s)."""
-        if self.timestamps is not None:
-            return np.diff(np.asarray(self.timestamps, np.float64))
-        return np.full(len(self.frames) - 1, float(self.dt))
-
-
-FrameSource = Iterable[SequenceData]
-
-
-@dataclass
-class PairPrediction:
-    """A predictor's output for frames (k, k+1): ``T[4, 4]`` = ``T_{k<-k+1}``; optionally
-    ``confidence[M]`` in [0, 1] for ``points[M, 3]`` (radar frame k xyz) for the Fig.-11 overlay."""
-    T: np.ndarray
-    confidence: Optional[np.ndarray] = None
-    points: Optional[np.ndarray] = None
-
-
-class PairPredictor(Protocol):
-    """What ``fourdrvo eval`` runs over a sequence (the model or a baseline)."""
-    name: str
-
-    def reset(self) -> None: ...
-
-    def predict(self, seq: SequenceData, k: int, init: np.ndarray) -> PairPrediction: ...
-
-
 class BaselinePredictor:
     """Adapts a :class:`fourdrvo.baselines.Baseline` to :class:`PairPredictor`."""
 
@@ -137,96 +58,11 @@ class BaselinePredictor:
         return self.baseline.settings()
 
 
-# ----------------------------------------------------------------------------------------------
-# built-in frame source: one .npz per sequence
-# ----------------------------------------------------------------------------------------------
-def write_npz_clip(path: PathLike, seq: SequenceData) -> Path:
-    """Store ``seq`` (without images) as ``<path>``: arrays ``points`` [sum N_k, C] (frames stacked),
-    ``counts`` [n], ``gt_rel`` [n-1, 4, 4], ``dt`` [], optional ``timestamps`` [n]. Atomic."""
-    seq.validate()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    C = min(np.asarray(f).shape[1] for f in seq.frames)
-    arrays = {"points": np.concatenate([np.asarray(f, np.float64)[:, :C] for f in seq.frames]),
-              "counts": np.array([len(f) for f in seq.frames], np.int64),
-              "gt_rel": seq.gt_rel, "dt": np.float64(seq.dt)}
-    if seq.timestamps is not None:
-        arrays["timestamps"] = np.asarray(seq.timestamps, np.float64)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-class NpzClipSource:
-    """Frame source over ``<dir>/<sequence>.npz`` files written by :func:`write_npz_clip`."""
-
-    def __init__(self, path: PathLike, sequences: Optional[Sequence[str]] = None):
-        self.root = Path(path)
-        if not self.root.is_dir():
-            raise ValueError(f"path: {self.root} is not a directory of <sequence>.npz clips")
-        files = sorted(self.root.glob("*.npz"))
-        if sequences:
-            want = list(sequences)
-            have = {f.stem: f for f in files}
-            missing = [s for s in want if s not in have]
-            if missing:
-                raise ValueError(f"sequences: {missing} not found in {self.root} (have {sorted(have)})")
-            files = [have[s] for s in want]
-        if not files:
-            raise ValueError(f"path: no .npz clips in {self.root}")
-        self.files = files
-
-    def __len__(self) -> int:
-        return len(self.files)
-
-    def __iter__(self) -> Iterator[SequenceData]:
-        for f in self.files:
-            with np.load(f, allow_pickle=False) as z:
-                counts = z["counts"]
-                splits = np.cumsum(counts)[:-1]
-                frames = np.split(z["points"], splits)
-                yield SequenceData(f.stem, frames, z["gt_rel"], dt=float(z["dt"]),
-                                   timestamps=z["timestamps"] if "timestamps" in z else None).validate()
-
-
-FRAME_SOURCES: Dict[str, str] = {
-    "npz": "fourdrvo.evaluate:NpzClipSource",
-    "vod": "fourdrvo.data.frame_source:open_vod_source",  # real View-of-Delft or a synthetic set
-}
-
-
-def _resolve(spec: str, what: str) -> Callable:
-    mod, _, attr = spec.partition(":")
-    if not attr:
-        raise ValueError(f"{what}: expected 'module:callable', got {spec!r}")
-    try:
-        return getattr(importlib.import_module(mod), attr)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f"{what}: cannot load {spec!r}: {exc}") from exc
-
-
-def open_frame_source(spec: str, sequences: Optional[Sequence[str]] = None) -> FrameSource:
-    """``"kind:path"`` (kind in :data:`FRAME_SOURCES`) or a bare directory of ``.npz`` clips."""
-    kind, sep, path = spec.partition(":")
-    if not sep or kind not in FRAME_SOURCES:
-        if sep and not os.path.exists(spec):
-            raise ValueError(f"data: unknown frame-source kind {kind!r}; registered: {sorted(FRAME_SOURCES)}")
-        kind, path = "npz", spec
-    return _resolve(FRAME_SOURCES[kind], "data")(path, list(sequences) if sequences else None)
-
-
 def load_checkpoint_predictor(checkpoint: PathLike, loader: str, device: str = "cpu") -> PairPredictor:
     """Build the model predictor with ``loader(checkpoint, device)`` (``loader`` = ``"module:callable"``)."""
     if not Path(checkpoint).is_file():
         raise ValueError(f"checkpoint: {checkpoint} is not a file")
-    pred = _resolve(loader, "loader")(str(checkpoint), device)
+    pred = resolve_callable(loader, "loader")(str(checkpoint), device)
     for attr in ("name", "reset", "predict"):
         if not hasattr(pred, attr):
             raise ValueError(f"loader: {loader!r} returned {type(pred).__name__} without {attr!r}")
@@ -260,7 +96,7 @@ def make_run_dir(out_root: PathLike) -> Path:
 # evaluation core
 # ----------------------------------------------------------------------------------------------
 def write_trajectories(run_dir: Path, method: str, seq: str, P: np.ndarray,
-                       timestamps: Optional[np.ndarray] = None, dt: float = 0.1) -> None:
+                       timestamps: Optional[np.ndarray] = None, dt: float = DEFAULT_DT) -> None:
     d = run_dir / "trajectories" / method
     write_kitti(d / f"{seq}.kitti.txt", P)
     write_tum(d / f"{seq}.tum.txt", P, timestamps=timestamps, dt=dt)
@@ -294,18 +130,18 @@ def report_trajectories(run_dir: Path, gt: Mapping[str, np.ndarray], preds: Mapp
     ref = dict(reference or {})
     ref.update({"lengths_m": list(map(float, lengths)), "step_frames": int(step)})
     ref["zero_motion"] = {s: M.zero_motion_floor(gt[s], lengths, step).as_dict() for s in seqs}
-    from fourdrvo.report import build_table, write_table
+    from fourdrvo.eval.report import build_table, write_table
 
     table = build_table(results, seqs, runtime=runtime, settings=settings, reference=ref)
     write_table(table, run_dir)
     if plots:
-        from fourdrvo import viz
+        from fourdrvo.eval import plots as figures
 
         for s in seqs:
-            viz.plot_trajectories_xy(gt[s], {m: preds[m][s] for m in preds}, run_dir / "plots" / f"trajectory_{_safe(s)}.png",
+            figures.plot_trajectories_xy(gt[s], {m: preds[m][s] for m in preds}, run_dir / "plots" / f"trajectory_{_safe(s)}.png",
                                      title=f"sequence {s}")
         pooled = {m: M.pooled_relative_errors([(gt[s], preds[m][s]) for s in seqs], lengths, step) for m in preds}
-        viz.plot_errors_vs_length(pooled, run_dir / "plots" / "errors_vs_length.png",
+        figures.plot_errors_vs_length(pooled, run_dir / "plots" / "errors_vs_length.png",
                                   title="average error over all segments of all sequences")
     return table
 
@@ -349,12 +185,12 @@ def _confidence_plotter(run_dir: Path, method: str, seq: SequenceData, frames: S
         if k not in wanted or out.confidence is None or seq.images is None or seq.K is None \
                 or seq.T_cam_radar is None:
             return
-        from fourdrvo import viz
+        from fourdrvo.eval import plots as figures
         from fourdrvo.geometry import project_points
 
         pts = np.asarray(out.points if out.points is not None else np.asarray(seq.frames[k])[:, :3], np.float64)
         uv, depth = project_points(np.asarray(seq.K, np.float64), np.asarray(seq.T_cam_radar, np.float64), pts[:, :3])
-        viz.plot_confidence_overlay(seq.images[k], uv, out.confidence, run_dir / "plots" /
+        figures.plot_confidence_overlay(seq.images[k], uv, out.confidence, run_dir / "plots" /
                                     f"confidence_{_safe(method)}_{_safe(seq.name)}_{k:06d}.png", depth=depth,
                                     title=f"{method}: point confidence, {seq.name} frame {k}")
     return cb

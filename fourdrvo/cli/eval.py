@@ -14,9 +14,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from fourdrvo import metrics as M
+from fourdrvo.eval import metrics as M
 
-DEFAULT_LOADER = "fourdrvo.model.predictor:load_predictor"
+DEFAULT_LOADER = "fourdrvo.inference.predictor:load_predictor"
 
 
 def parse_lengths(text: str):
@@ -64,40 +64,37 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--confidence-frames", default="0",
                         help="comma-separated frame indices for the point-confidence overlay (model mode)")
-    add_common_arguments(parser, "results/eval")
+    add_common_arguments(parser, "runs/eval")
 
 
-def _sequences(args):
+def sequences_arg(args):
     return [s for s in args.sequences.split(",") if s] if args.sequences else None
 
 
 def run(args) -> int:
-    from fourdrvo import evaluate as E
+    from fourdrvo.data.sources import open_frame_source
+    from fourdrvo.eval.pipeline import evaluate_prediction_dirs, evaluate_source, load_checkpoint_predictor
 
-    try:
-        lengths = parse_lengths(args.lengths)
-        if args.pred:
-            if not args.gt:
-                raise ValueError("--gt: required with --pred")
-            if args.checkpoint:
-                raise ValueError("--checkpoint: use either --pred (files) or --checkpoint (model), not both")
-            run_dir = E.evaluate_prediction_dirs(args.gt, parse_pred(args.pred), args.out, args.format,
-                                                 _sequences(args), lengths, args.step, not args.no_plots,
-                                                 reference={"command": " ".join(sys.argv)})
-        elif args.checkpoint:
-            if not args.data:
-                raise ValueError("--data: required with --checkpoint")
-            predictor = E.load_checkpoint_predictor(args.checkpoint, args.loader, args.device)
-            frames = [int(x) for x in args.confidence_frames.split(",") if x.strip()]
-            run_dir = E.evaluate_source(E.open_frame_source(args.data, _sequences(args)), [predictor], args.out,
-                                        lengths, args.step, not args.no_plots, frames, not args.no_progress,
-                                        reference={"command": " ".join(sys.argv), "checkpoint": str(args.checkpoint),
-                                                   "data": args.data})
-        else:
-            raise ValueError("nothing to evaluate: give --gt DIR --pred DIR, or --data SPEC --checkpoint CKPT")
-    except (ValueError, OSError) as exc:
-        print(f"fourdrvo eval: error: {exc}", file=sys.stderr)
-        return 2
+    lengths = parse_lengths(args.lengths)
+    if args.pred:
+        if not args.gt:
+            raise ValueError("--gt: required with --pred")
+        if args.checkpoint:
+            raise ValueError("--checkpoint: use either --pred (files) or --checkpoint (model), not both")
+        run_dir = evaluate_prediction_dirs(args.gt, parse_pred(args.pred), args.out, args.format,
+                                           sequences_arg(args), lengths, args.step, not args.no_plots,
+                                           reference={"command": " ".join(sys.argv)})
+    elif args.checkpoint:
+        if not args.data:
+            raise ValueError("--data: required with --checkpoint")
+        predictor = load_checkpoint_predictor(args.checkpoint, args.loader, args.device)
+        frames = [int(x) for x in args.confidence_frames.split(",") if x.strip()]
+        run_dir = evaluate_source(open_frame_source(args.data, sequences_arg(args)), [predictor], args.out,
+                                  lengths, args.step, not args.no_plots, frames, not args.no_progress,
+                                  reference={"command": " ".join(sys.argv), "checkpoint": str(args.checkpoint),
+                                             "data": args.data})
+    else:
+        raise ValueError("nothing to evaluate: give --gt DIR --pred DIR, or --data SPEC --checkpoint CKPT")
     print((run_dir / "table.md").read_text())
     print(f"results: {run_dir}")
     return 0

@@ -1,0 +1,71 @@
+"""``fourdrvo train``: supervised training of 4DRVO-Net (``fourdrvo.train``): a config file, the
+options below and ``--set key=value`` overrides build the :class:`~fourdrvo.train.config.TrainConfig`.
+
+Resuming (``--resume RUN_DIR`` or a checkpoint path) restores weights, optimizer, scheduler, the
+epoch counter and every RNG, and the data order is a pure function of (seed, epoch), so the loss
+curve continues exactly as an uninterrupted run would (tested). Multi-GPU: ``torchrun
+--nproc_per_node=G -m fourdrvo train ...`` (``fourdrvo.train.distributed``).
+"""
+from __future__ import annotations
+
+import os
+
+import torch
+
+from fourdrvo.train.config import TrainConfig, apply_overrides, load_config_file
+from fourdrvo.train.loop import train
+from fourdrvo.train.state import find_checkpoint
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--config", help="YAML or JSON file with TrainConfig fields (model: {...} for ModelConfig)")
+    parser.add_argument("--data", help="dataset root (View-of-Delft layout)")
+    parser.add_argument("--out", help="run directory (default runs/train)")
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--batch-size", type=int, dest="batch_size")
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"])
+    parser.add_argument("--backend", choices=["custom", "reference"])
+    parser.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast (CUDA)")
+    parser.add_argument("--workers", type=int)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any field, e.g. --set model.fusion=none --set max_steps_per_epoch=10")
+    parser.add_argument("--resume", help="run directory or checkpoint to continue from (exactly)")
+    parser.add_argument("--init", help="fine-tune from a checkpoint's weights (e.g. the bundled model), "
+                                       "with a fresh optimizer and schedule")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def config_from_args(args) -> TrainConfig:
+    d = TrainConfig().to_dict()
+    if args.config:
+        file_d = load_config_file(args.config)
+        model_over = file_d.pop("model", {}) or {}
+        d.update(file_d)
+        d["model"] = {**d["model"], **model_over}
+    if args.resume and not args.config:
+        run_cfg = os.path.join(os.path.dirname(os.path.dirname(find_checkpoint(args.resume))), "config.json")
+        if os.path.isfile(run_cfg):
+            d.update(load_config_file(run_cfg))
+    for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed", "init"):
+        v = getattr(args, name, None)
+        if v is not None:
+            d[name] = v
+    if args.no_progress:
+        d["progress"] = False
+    d = apply_overrides(d, args.set)
+    return TrainConfig.from_dict(d)
+
+
+def run(args) -> int:
+    cfg = config_from_args(args)
+    res = train(cfg, resume=args.resume)
+    if res["history"]:
+        last = res["history"][-1]
+        print(f"trained to epoch {last['epoch']}: " + ", ".join(
+            f"{k}={v:.4g}" for k, v in last.items() if isinstance(v, float)))
+    print(f"run directory: {res['run_dir']} (checkpoints/last.json, best.json, log.csv)")
+    if torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+    return 0
