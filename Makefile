@@ -5,7 +5,7 @@ PYTHON ?= python
 TORCH_VERSION ?= 2.13.0
 PYTEST_ARGS ?= -q
 
-.PHONY: setup build test test-cuda cuda-check bench demo wheel clean
+.PHONY: setup build test lint test-cuda cuda-check bench demo wheel clean
 
 # torch first (the CPU wheel on a CPU machine; an existing CUDA torch is kept), then the requirements,
 # then the package built against that torch (no build isolation: torch is not a build requirement).
@@ -19,6 +19,10 @@ build:
 
 test: setup
 	$(PYTHON) -m pytest $(PYTEST_ARGS)
+
+# The layer contracts of .importlinter (which package may import which).
+lint:
+	lint-imports
 
 # On a GPU machine: CUDA tests only, plus the sanitizers over the CUDA op tests.
 test-cuda: build
