@@ -9,7 +9,7 @@ import torch
 
 from fourdrvo.inference import Predictor, load_predictor
 from fourdrvo.model import get_backend
-from fourdrvo.model import predictor as predictor_mod
+from fourdrvo.inference import predictor as predictor_mod
 from fourdrvo.inference.graphed import GraphedForward
 from helpers import skip_without_cuda
 from test_fold import WEIGHTS, _frames, batch_for, make_model

@@ -251,6 +251,6 @@ class TestBadInput:
 @pytest.mark.skipif(sys.platform == "darwin", reason="macOS builds without OpenMP")
 def test_cpu_kernels_are_built_with_openmp():
     # at::parallel_for is an inline `#pragma omp parallel`: a build without -fopenmp silently runs
-    # every CPU kernel on one thread (it did until session 3; the CPU ops were 2-3x slower).
+    # every CPU kernel on one thread (it did before the extension was built with -fopenmp; the CPU ops were 2-3x slower).
     import fourdrvo_ops
     assert fourdrvo_ops.build_info()["openmp"], fourdrvo_ops.build_info()

@@ -11,8 +11,9 @@ import torch
 import fourdrvo_ops
 from fourdrvo.geometry import (euler_to_matrix, invert_pose, matrix_to_euler, matrix_to_euler_traceable,
                                pose_from_euler_t, transform_points)
+from fourdrvo.inference import load_predictor
 from fourdrvo.model import (CheckpointMismatchError, FourDRVONet, ModelConfig, get_backend, load_checkpoint,
-                            load_predictor, save_checkpoint)
+                            save_checkpoint)
 from fourdrvo.model.backend import OP_NAMES
 from fourdrvo.model.confidence import velocity_features
 from fourdrvo.model.fusion import project_to_level
