@@ -2,7 +2,7 @@
 # The result table of the trained models: each run's best-on-validation checkpoint and the classical
 # baselines on the same held-out synthetic clips (a seed the training data never used), combined
 # into one table with plots.
-#   tools/eval_synthetic.sh                       # every run under runs/synthetic -> results/synthetic/table
+#   tools/eval_synthetic.sh                       # every run under runs/synthetic -> runs/synthetic-eval/table
 #   RUNS="4drvo-net=runs/cpu-ft/4drvo-net 4drvo-net-gpu-only=runs/synthetic/4drvo-net runs/synthetic/radar-only" \
 #     tools/eval_synthetic.sh                     # RUNS entries: DIR (named after it) or NAME=DIR
 # BASELINES=DIR with an earlier run's baseline output (DIR/latest/trajectories) skips re-running them
@@ -11,7 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${RUNS:-$(ls -d runs/synthetic/*/ | tr '\n' ' ')}
 HELD=${HELD:-data/heldout}
-OUT=${OUT:-results/synthetic}
+OUT=${OUT:-runs/synthetic-eval}
 SEQS=${SEQS:-synth_000,synth_001,synth_002}
 PY=${PYTHON:-python}
 if [ ! -f "$HELD/clips/split.json" ]; then
