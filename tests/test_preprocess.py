@@ -78,13 +78,16 @@ def test_image_layouts_and_dtypes_agree(clip):
         image_tensor(np.zeros((4, 5, 6), np.uint8), (W, H))
 
 
-def test_sampling_keeps_every_point_when_there_are_fewer_than_n():
+def test_sampling_keeps_the_scan_order_and_every_point_when_there_are_fewer_than_n():
     pts = np.arange(10, dtype=np.float32).reshape(5, 2)
     out = sample_points(pts, 12, np.random.default_rng(0))
     assert out.shape == (12, 2)
-    assert {tuple(r) for r in out[:5].tolist()} == {tuple(r) for r in pts.tolist()}
-    few = sample_points(np.arange(30, dtype=np.float32).reshape(15, 2), 6, np.random.default_rng(0))
-    assert len({tuple(r) for r in few.tolist()}) == 6
+    np.testing.assert_array_equal(out[:5], pts)      # every point, in scan order, then duplicates
+    assert {tuple(r) for r in out[5:].tolist()} <= {tuple(r) for r in pts.tolist()}
+    many = np.arange(30, dtype=np.float32).reshape(15, 2)
+    few = sample_points(many, 6, np.random.default_rng(0))
+    rows = [int(r[0]) // 2 for r in few]
+    assert len(set(rows)) == 6 and rows == sorted(rows)   # distinct points, in scan order
     with pytest.raises(ValueError, match="points: no point"):
         sample_points(np.zeros((0, 5), np.float32), 4, np.random.default_rng(0))
 

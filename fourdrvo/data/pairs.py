@@ -5,8 +5,8 @@ there, in one place); :func:`collate_pairs` stacks the tensors and passes the re
 
 Filtering, sampling and the image resize are :mod:`fourdrvo.data.preprocess` (the same functions
 the predictor uses): keep points projecting inside the image (P2, T_cam_radar, original image
-size) and ``|z| <= z_max`` (3 m); sample N (random without replacement when more points are
-left, all points plus random duplicates when fewer); resize with ``cv2.INTER_AREA``. In
+size) and ``|z| <= z_max`` (3 m); sample N in scan order (random without replacement when more
+points are left, all points plus random duplicates when fewer); resize with ``cv2.INTER_AREA``. In
 evaluation mode the choice is seeded by ``(seed, index)`` (same sample every epoch, in every
 worker); in training mode it is drawn from torch's RNG, which DataLoader seeds differently per worker and epoch.
 

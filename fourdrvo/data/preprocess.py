@@ -8,8 +8,9 @@ exactly the kind of input it was trained on:
 * :func:`fov_mask` / :func:`radar_features`: CMFlow's field-of-view filter (points projecting
   inside the original image, depth > 0, ``|z| <= z_max``) and the VoD columns in the network's
   order ``(x, y, z, v_r, RCS)``;
-* :func:`sample_points`: N points from M (random without replacement when ``M >= N``, all points
-  in random order plus random duplicates when fewer), drawn from a given numpy Generator;
+* :func:`sample_points`: N points from M, in the order of the scan (a random choice without
+  replacement when ``M >= N``, all points followed by random duplicates when fewer), drawn from a
+  given numpy Generator;
 * :func:`image_tensor`: the image resized to the network's size with ``cv2.INTER_AREA`` (the
   bundled weights were trained on it) as a ``[3, H, W]`` tensor, and :func:`scale_intrinsics`, K
   scaled with it (continuous pixel coordinates scale exactly with the image).
@@ -62,15 +63,20 @@ def radar_features(raw: np.ndarray, calib: Calibration, image_size: Tuple[int, i
 
 
 def sample_points(pts: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
-    """``num_points`` rows of ``pts[M >= 1, C]``: a random choice without replacement when
-    ``M >= num_points``, else all rows in random order followed by random duplicates."""
+    """``num_points`` rows of ``pts[M >= 1, C]`` in the order of the scan: a random choice without
+    replacement when ``M >= num_points``, else all rows followed by random duplicates.
+
+    This is the choice the predictor always made; the dataset used to shuffle the points. Keeping
+    the scan order kept the bundled model's accuracy on the demo clip, which the shuffled order
+    lowered (the network's farthest-point sampling depends on the point order).
+    """
     n = len(pts)
     if n < 1:
         raise ValueError("points: no point to sample from (M = 0)")
     if n >= num_points:
-        idx = rng.choice(n, num_points, replace=False)
+        idx = np.sort(rng.choice(n, num_points, replace=False))
     else:
-        idx = np.concatenate([rng.permutation(n), rng.integers(0, n, num_points - n)])
+        idx = np.concatenate([np.arange(n), rng.choice(n, num_points - n, replace=True)])
     return pts[idx]
 
 
