@@ -1,5 +1,5 @@
 # The recipe of the bundled model (fourdrvo/weights/): 4DRVO-Net trained on synthetic VoD-format
-# clips on one GPU inside a fixed time budget (tools/gpu_train.sh runs it with --set
+# clips on one GPU inside a fixed time budget (the train stage of tools/gpu_check.sh runs it with --set
 # time_limit_min=...). The paper's defaults (Adam, lr 1e-3 decayed x0.1, N = 256, 640x400 images,
 # augmentation) except for what a short run needs: short epochs (max_steps_per_epoch) so that the
 # learning-rate steps and the checkpoints come often, and batch 16, which costs about the same time
