@@ -4,7 +4,10 @@ Rows (each with median and p90 over >= 100 timed runs after warm-up; CUDA events
   * eager B=1, per op backend ("custom" = fourdrvo_ops, "reference" = pure PyTorch), same run;
   * GPU: torch.compile B=1 (fullgraph), CUDA-graph replay of the whole forward B=1 (also BN folded,
     and through ``Predictor`` with its host copies), B=64
-    throughput (frame pairs/s), training step at batch 8 (forward + loss + backward + Adam);
+    throughput (frame pairs/s), training step at batch 8 (forward + loss + backward + fused Adam, as
+    ``fourdrvo train`` builds it), the training step replayed from a CUDA graph
+    (``fourdrvo.train.captured_step``) over a batch-size sweep (``--train-sweep``, default 8,16,32,64;
+    frame pairs/s of training), optionally the step under ``torch.compile`` (``--train-compile``);
   * CPU: eager B=1 with the reported number of torch threads (2 by default), optional training step;
   * a per-module breakdown from the model's profiler labels (radar_pointnet, image_pyramid,
     fusion, cost_volume, confidence, pose_head, refinement).
@@ -13,6 +16,7 @@ export yet; the fallback list is written into the results, so a number is never 
 
     python benchmarks/bench_model.py --device cpu --quick
     python benchmarks/bench_model.py --device cuda --runs 200
+    python benchmarks/bench_model.py --device cuda --only-train      # the training-step rows only
 Results: JSON + Markdown under --out (default benchmarks/results/), named model-<device>-<date>,
 with device, torch, CUDA, commit.
 """
@@ -38,6 +42,7 @@ from fourdrvo.inference import Predictor  # noqa: E402
 from fourdrvo.inference.graphed import GraphedForward  # noqa: E402
 from fourdrvo.model import FourDRVONet, ModelConfig, fold_batchnorm, get_backend  # noqa: E402
 from fourdrvo.model.backend import OpBackend  # noqa: E402
+from fourdrvo.train.captured_step import CapturedTrainStep  # noqa: E402
 
 LABELS = ["radar_pointnet", "image_pyramid", "fusion", "cost_volume", "confidence", "pose_head", "refinement"]
 COLUMNS = ["row", "backend", "batch", "median_ms", "p90_ms", "runs", "pairs_per_s", "status"]
@@ -81,6 +86,11 @@ def make_backend(name: str) -> OpBackend:
     return get_backend("custom", fallback="reference") if name == "custom" else get_backend(name)
 
 
+def train_optimizer(model: FourDRVONet, device: str) -> torch.optim.Optimizer:
+    """Adam as ``fourdrvo train`` builds it (``make_optimizer``): fused on CUDA."""
+    return torch.optim.Adam(model.parameters(), lr=1e-4, fused=device.startswith("cuda") or None)
+
+
 def _status(exc: BaseException) -> str:
     line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
     return f"failed: {type(exc).__name__}: {line[:160]}"
@@ -115,6 +125,15 @@ class Bench:
         self.rows.append(rec)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rec.items()}), flush=True)
         return rec
+
+    def failed_row(self, row: str, backend: str, batch: int, exc: BaseException) -> None:
+        self.rows.append({"row": row, "backend": backend, "batch": batch, "status": _status(exc)})
+        print(json.dumps(self.rows[-1]), flush=True)
+        if self.args.verbose:
+            traceback.print_exc()
+        if self.device.startswith("cuda"):
+            torch.cuda.synchronize()
+            torch.cuda.empty_cache()
 
     def budget(self, slow: bool = False) -> float:
         if self.args.quick:
@@ -174,9 +193,10 @@ class Bench:
                    lambda: pred._predict_prepared(a, c), self.budget(), pairs=1)
 
     def train_step(self, backend: str, B: int = 8) -> None:
+        """The eager training step (forward, loss, backward, fused Adam) on a batch on the device."""
         torch.manual_seed(0)
         model = FourDRVONet(self.cfg, make_backend(backend)).to(self.device).train()
-        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+        opt = train_optimizer(model, self.device)
         batch = make_batch(B, self.cfg, self.device, seed=1)
 
         def fn():
@@ -186,6 +206,56 @@ class Bench:
             loss.backward()
             opt.step()
         self.timed("train step (fwd+bwd+Adam)", backend, B, fn, self.budget(slow=True), warmup=2, pairs=B)
+
+    def graph_train_step(self, B: int, row: str = "train step (CUDA graph)") -> None:
+        """The training loop's step replayed from a CUDA graph (``CapturedTrainStep``, fused Adam):
+        per batch the copies into the graph's static inputs (from a batch already on the device),
+        the learning-rate check, the replay and the copy of the loss terms. ``pairs_per_s`` is the
+        training throughput at this batch size."""
+        torch.manual_seed(0)
+        model = FourDRVONet(self.cfg, make_backend("custom")).to(self.device).train()
+        opt = train_optimizer(model, self.device)
+        batch = make_batch(B, self.cfg, self.device, seed=1)
+        try:
+            step = CapturedTrainStep(model, model, opt, prepare=lambda b: b, required=True)
+            step(batch)  # warm-up, capture and the first replay
+        except Exception as exc:  # the row says why (an out-of-memory batch size, say); the others run
+            self.failed_row(row, "custom", B, exc)
+            return
+        self.timed(row, "custom", B, lambda: step(batch), self.budget(slow=True), warmup=3, pairs=B)
+        del step
+        if self.device.startswith("cuda"):
+            torch.cuda.empty_cache()  # the next batch size captures its own graph pool
+
+    def compiled_train_step(self, B: int = 8) -> None:
+        """Forward + loss under ``torch.compile`` (``--train-compile-mode``; reduce-overhead replays
+        forward and backward from CUDA graphs), backward and fused Adam called as in the eager step."""
+        mode = self.args.train_compile_mode
+        row = f"train step (torch.compile {mode})"
+        torch.manual_seed(0)
+        model = FourDRVONet(self.cfg, make_backend("custom")).to(self.device).train()
+        opt = train_optimizer(model, self.device)
+        batch = make_batch(B, self.cfg, self.device, seed=1)
+        torch._dynamo.reset()
+        loss_of = torch.compile(lambda b: model.loss(model(b), b)["loss"], mode=mode)
+
+        def fn():
+            torch.compiler.cudagraph_mark_step_begin()  # the previous step's outputs are dead
+            loss = loss_of(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        self.timed(row, "custom", B, fn, self.budget(slow=True), warmup=3, pairs=B)
+
+    def train_rows(self, backends: List[str]) -> None:
+        """Eager training step at B=8 per backend, the CUDA-graph step over the batch-size sweep and,
+        with ``--train-compile``, the compiled step at B=8."""
+        for be in backends:
+            self.train_step(be, 8)
+        for B in self.args.train_sweep:
+            self.graph_train_step(B)
+        if self.args.train_compile:
+            self.compiled_train_step(8)
 
     def breakdown(self, backend: str = "custom") -> List[Dict[str, object]]:
         from torch.profiler import ProfilerActivity, profile, schedule
@@ -246,8 +316,7 @@ def timing_rows(bench: "Bench", args, device: str, backends: List[str]) -> None:
         bench.eager("custom", 64, row="throughput")
         if args.graph_b64:
             bench.cuda_graph(64)
-        for be in backends:
-            bench.train_step(be, 8)
+        bench.train_rows(backends)
         if not args.skip_compile:  # last: its compilation takes minutes, every other row is in by then
             bench.compiled(1)
     else:
@@ -268,6 +337,8 @@ def run_device(args, device: str) -> Dict[str, object]:
     if args.only_compile:  # eager beside torch.compile, nothing else (a short GPU call)
         bench.eager("custom", 1)
         bench.compiled(1)
+    elif args.only_train:  # the training-step rows, nothing else (a short GPU call)
+        bench.train_rows(backends)
     else:
         timing_rows(bench, args, device, backends)
         for be in backends:
@@ -282,13 +353,28 @@ def run_device(args, device: str) -> Dict[str, object]:
     med = {(r["row"], r["backend"]): r.get("median_ms") for r in bench.rows if r.get("status") == "ok"}
     if ("eager", "custom") in med and ("eager", "reference") in med:
         env["eager_speedup_custom_vs_reference"] = med[("eager", "reference")] / med[("eager", "custom")]
+    env.update(graph_training_summary(bench.rows))
     return {"env": env, "rows": bench.rows, "breakdown": breakdown}
+
+
+def graph_training_summary(rows: List[Dict[str, object]]) -> Dict[str, object]:
+    """The CUDA-graph training step's B=8 latency and its best throughput over the sweep."""
+    ok = [r for r in rows if r["row"] == "train step (CUDA graph)" and r.get("status") == "ok"]
+    out: Dict[str, object] = {}
+    b8 = [r for r in ok if r["batch"] == 8]
+    if b8:
+        out["train_graph_b8_median_ms"] = b8[0]["median_ms"]
+    if ok:
+        best = max(ok, key=lambda r: r["pairs_per_s"])
+        out["train_graph_best"] = {"batch": best["batch"], "pairs_per_s": best["pairs_per_s"]}
+    return out
 
 
 def save(args, result: Dict[str, object]) -> str:
     env = result["env"]
     threads = f"-{env['threads']}t" if env["cuda"] is None or "CPU" in str(env["device"]) else ""
-    stem = f"model-{device_slug(env)}{threads}-{env['date'][:10]}" + ("-compile" if args.only_compile else "")
+    stem = (f"model-{device_slug(env)}{threads}-{env['date'][:10]}" + ("-compile" if args.only_compile else "")
+            + ("-train" if args.only_train else ""))
     base = os.path.join(args.out, stem)
     write_atomic(base + ".json", json.dumps(result, indent=1))
     fb = env["custom_ops_falling_back_to_reference"]
@@ -305,6 +391,12 @@ def save(args, result: Dict[str, object]) -> str:
                f"{', '.join(fb)}.** Its numbers are not the custom-kernel numbers.", ""]
     if "eager_speedup_custom_vs_reference" in env:
         md += [f"Eager B=1, custom vs reference backend: {env['eager_speedup_custom_vs_reference']:.2f}x", ""]
+    if "train_graph_b8_median_ms" in env:
+        md += [f"Training step from a CUDA graph at B=8: {env['train_graph_b8_median_ms']:.2f} ms median", ""]
+    if "train_graph_best" in env:
+        best = env["train_graph_best"]
+        md += [f"Best training throughput (CUDA graph, batch sweep): {best['pairs_per_s']:.0f} frame pairs/s "
+               f"at B={best['batch']}", ""]
     md += [markdown_table(result["rows"], COLUMNS), "", "## Per-module breakdown (eager B=1, profiler labels)", "",
            "Times per forward inside each label: `cpu_ms` host time, `kernel_ms` the GPU kernels launched "
            "inside it, `gpu_span_ms` its span on the GPU timeline (first to last kernel, idle gaps included; "
@@ -335,6 +427,13 @@ def main(argv=None) -> int:
                     help="only the eager and torch.compile rows (file model-<device>-<date>-compile)")
     ap.add_argument("--graph-b64", action="store_true", help="also time CUDA-graph replay at B=64")
     ap.add_argument("--cpu-train", action="store_true", help="also time a B=8 training step on the CPU")
+    ap.add_argument("--train-sweep", type=lambda t: [int(x) for x in t.split(",")], default=[8, 16, 32, 64],
+                    metavar="B,B,...", help="batch sizes of the CUDA-graph training-step rows")
+    ap.add_argument("--train-compile", action="store_true",
+                    help="also time the training step under torch.compile (compilation takes minutes)")
+    ap.add_argument("--train-compile-mode", default="reduce-overhead")
+    ap.add_argument("--only-train", action="store_true",
+                    help="only the training-step rows (file model-<device>-<date>-train)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:

@@ -78,3 +78,32 @@ def test_environment_commit_override(monkeypatch):
     assert common.environment("cpu")["commit"] == "abc1234"
     monkeypatch.delenv("FOURDRVO_COMMIT")
     assert common.environment("cpu")["commit"] != "abc1234"
+
+
+def test_bench_model_training_rows_on_cpu(tmp_path):
+    """``--only-train`` on the CPU: the eager step is timed; the CUDA-graph row says why it cannot run."""
+    import json
+
+    from benchmarks import bench_model
+    assert bench_model.main(["--device", "cpu", "--quick", "--runs", "2", "--only-train", "--train-sweep", "2",
+                             "--backend", "custom", "--num-points", "64", "--image-size", "64", "96",
+                             "--out", str(tmp_path)]) == 0
+    (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
+    assert js.name.endswith("-train.json")
+    rows = {r["row"]: r for r in json.loads(js.read_text())["rows"]}
+    assert set(rows) == {"train step (fwd+bwd+Adam)", "train step (CUDA graph)"}
+    assert rows["train step (fwd+bwd+Adam)"]["status"] == "ok"
+    graph = rows["train step (CUDA graph)"]
+    assert graph["batch"] == 2 and graph["status"].startswith("failed: RuntimeError: cuda_graph=on")
+    assert "needs a CUDA device" in graph["status"]
+
+
+def test_bench_model_graph_training_summary_picks_the_best_batch():
+    from benchmarks.bench_model import graph_training_summary
+    rows = [{"row": "train step (CUDA graph)", "batch": 8, "median_ms": 10.0, "pairs_per_s": 800.0, "status": "ok"},
+            {"row": "train step (CUDA graph)", "batch": 32, "median_ms": 20.0, "pairs_per_s": 1600.0, "status": "ok"},
+            {"row": "train step (CUDA graph)", "batch": 64, "status": "failed: OutOfMemoryError: ..."},
+            {"row": "train step (fwd+bwd+Adam)", "batch": 8, "median_ms": 50.0, "pairs_per_s": 9000.0, "status": "ok"}]
+    assert graph_training_summary(rows) == {"train_graph_b8_median_ms": 10.0,
+                                            "train_graph_best": {"batch": 32, "pairs_per_s": 1600.0}}
+    assert graph_training_summary(rows[2:]) == {}

@@ -34,6 +34,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resume", help="run directory or checkpoint to continue from (exactly)")
     parser.add_argument("--init", help="fine-tune from a checkpoint's weights (e.g. the bundled model), "
                                        "with a fresh optimizer and schedule")
+    parser.add_argument("--cuda-graph", dest="cuda_graph", choices=["auto", "on", "off"],
+                        help="replay the training step from a CUDA graph (default auto: on CUDA, eager "
+                             "with a warning where capture fails)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -48,7 +51,8 @@ def config_from_args(args) -> TrainConfig:
         run_cfg = os.path.join(os.path.dirname(os.path.dirname(find_checkpoint(args.resume))), "config.json")
         if os.path.isfile(run_cfg):
             d.update(load_config_file(run_cfg))
-    for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed", "init"):
+    for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed", "init",
+                 "cuda_graph"):
         v = getattr(args, name, None)
         if v is not None:
             d[name] = v

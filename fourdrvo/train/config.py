@@ -40,6 +40,7 @@ class TrainConfig:
     init: str = ""                      # start from these weights (.safetensors; fresh optimizer / schedule)
     val_every: int = 1
     progress: bool = True
+    cuda_graph: str = "auto"            # auto | on | off: the step replayed from a CUDA graph (captured_step)
     model: Dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
 
     def to_dict(self) -> Dict[str, Any]:

@@ -29,6 +29,7 @@ import torch
 import torch.distributed as dist
 
 from fourdrvo.records import PairBatch
+from fourdrvo.train.captured_step import make_train_step
 from fourdrvo.train.config import TrainConfig, model_config
 from fourdrvo.train.distributed import DistInfo, init_distributed, resolve_device
 from fourdrvo.train.state import (find_checkpoint, load_training_state, save_training_checkpoint, set_rng_state,
@@ -241,6 +242,9 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
             _truncate_log(run_dir, start_epoch)
     log = _Log(run_dir, start_fresh=not resume) if info.main else None
     bf16 = cfg.bf16 and device.type == "cuda"
+    # The step per batch: eager, or replayed from a CUDA graph (captured_step).
+    train_step = make_train_step(cfg.cuda_graph, net, model, optimizer, device, lambda b: to_device(b, device),
+                                 grad_clip=cfg.grad_clip, bf16=bf16, distributed=info.world > 1)
     history: List[Dict[str, Any]] = []
     t_run = time.perf_counter()
     for epoch in range(start_epoch + 1, cfg.epochs + 1):
@@ -255,19 +259,11 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
         pending: List[torch.Tensor] = []   # per-step [loss, L_e, L_t], read back in groups (one sync each)
         t0 = time.perf_counter()
         samples = 0
+        graph_steps0 = train_step.graph_steps
         for step, batch in enumerate(loader):
             if step >= steps:
                 break
-            b = to_device(batch, device)
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
-                out = net(b)
-            terms = model.loss({k: v.float() if torch.is_floating_point(v) else v for k, v in out.items()}, b)
-            optimizer.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimizer.step()
-            pending.append(torch.stack([terms[n].detach().float() for n in ("loss", "L_e_final", "L_t_final")]))
+            pending.append(train_step(batch))  # this step's [loss, L_e_final, L_t_final], on the device
             samples += cfg.batch_size
             if len(pending) == _READBACK_EVERY or step == steps - 1:
                 # Reading the loss back every step would stall the launch queue of a GPU each step.
@@ -284,7 +280,8 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
         scheduler.step()
         elapsed = time.perf_counter() - t0
         row: Dict[str, Any] = {"epoch": epoch, "lr": lr, "steps": steps, "time_s": round(elapsed, 3),
-                               "samples_per_s": round(samples / max(elapsed, 1e-9), 3)}
+                               "samples_per_s": round(samples / max(elapsed, 1e-9), 3),
+                               "graph_steps": train_step.graph_steps - graph_steps0}
         row.update({f"train_{k}": v / max(steps, 1) for k, v in sums.items()})
         if val_ds is not None and info.main and (epoch % cfg.val_every == 0 or epoch == cfg.epochs):
             row.update(validate(model, val_ds, device, cfg, bf16))
