@@ -258,3 +258,50 @@ def project_points(K: Array, T_cam_radar: Array, points: Array) -> Tuple[Array, 
     Kt = Km.transpose(-1, -2) if _is_torch(Km) else np.swapaxes(Km, -1, -2)
     uvw = (pc / z) @ Kt
     return uvw[..., :2], depth
+
+
+# ----------------------------------------------------------------------------------------------
+# SO(3) / SE(3) exponential-map helpers (numpy, one float64 vector or matrix at a time)
+#
+# Used by the classical baselines (constant-twist motion of the Doppler fit, rotation bounds)
+# and the map refiner. Unlike the functions above they take no batch dimension and no torch
+# tensors: they are called per frame on small float64 arrays.
+# ----------------------------------------------------------------------------------------------
+def so3_hat(w: np.ndarray) -> np.ndarray:
+    """Skew-symmetric ``[w]_x[3, 3]`` of ``w[3]``: ``so3_hat(w) @ p == np.cross(w, p)``."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``phi[3]`` (rad), Rodrigues."""
+    th = float(np.linalg.norm(phi))
+    K = so3_hat(phi)
+    if th < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th ** 2 * K @ K
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector ``phi[3]`` (rad) of ``R[3, 3]`` (angle < pi; inaccurate close to pi,
+    where ``sin`` of the angle vanishes)."""
+    c = max(min(0.5 * (np.trace(R) - 1.0), 1.0), -1.0)
+    th = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) * 0.5
+    if th < 1e-9:
+        return w
+    return w * th / math.sin(th)
+
+
+def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """``V(phi)`` with ``t = V(phi) @ (v * dt)`` for a constant body twist (SE(3) exponential)."""
+    th = float(np.linalg.norm(phi))
+    K = so3_hat(phi)
+    if th < 1e-6:
+        return np.eye(3) + 0.5 * K + K @ K / 6.0
+    return np.eye(3) + (1 - math.cos(th)) / th ** 2 * K + (th - math.sin(th)) / th ** 3 * K @ K
+
+
+def constant_twist_pose(R: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+    """``T_{k<-k+1}`` of a constant body twist with rotation ``R`` over the interval and body velocity
+    ``v[3]`` (m/s, sensor frame): ``t = V(log R) v dt``."""
+    return make_pose(R, so3_left_jacobian(so3_log(R)) @ (np.asarray(v, np.float64) * dt))

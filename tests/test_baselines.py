@@ -156,9 +156,14 @@ def test_doppler_sign_convention():
     assert vr[0] == pytest.approx(-5.0)
     ev = B.fit_ego_velocity(pts, vr, iterations=20)
     assert ev.v == pytest.approx(v, abs=1e-9)
-    # ... and a dataset with the opposite sign is handled by vr_sign=-1
+    # ... and a dataset with the opposite sign is handled by vr_sign=-1 (on a scan with enough
+    # points for the fit to count as non-degenerate)
+    rng = np.random.default_rng(1)
+    scan = np.column_stack([rng.uniform(5, 40, 30), rng.uniform(-15, 15, 30), rng.uniform(-1, 2, 30)])
+    vr = -(scan / np.linalg.norm(scan, axis=1, keepdims=True)) @ v
     dop = B.DopplerBaseline("ackermann", vr_sign=-1)
-    T = dop.estimate(pts, pts, -vr, -vr, 0.1)
+    T = dop.estimate(scan, scan, -vr, -vr, 0.1)
+    assert dop.last_status == "ok"
     assert T[:3, 3] == pytest.approx([0.5, 0, 0], abs=1e-9)
 
 

@@ -1,0 +1,127 @@
+"""Scan-to-local-map refinement of given relative poses (e.g. the network's): :class:`MapRefiner`.
+
+The hybrid of a learned front-end and a classical back-end: each pair's initial guess
+``T_{k<-k+1}`` (from 4DRVO-Net or any other predictor) seeds KISS-ICP's scan-to-local-map
+registration, so the result keeps the guess's robustness where the map is ambiguous and gains the
+map's low drift where it is not. The registration is the ``kiss-icp`` baseline itself
+(:class:`~fourdrvo.baselines.kiss.KissIcpBaseline`, same settings): its ``estimate`` takes the
+``init`` as KISS-ICP's own prediction (``last_delta``), and KISS-ICP then aligns the new scan to
+its voxel map of the scans registered before (points within ``max_range``, ``voxel_size`` 0.5 m,
+adaptive correspondence threshold).
+
+Use::
+
+    rel = refine_sequence(frames, initial_rel_poses)            # [n-1, 4, 4], T_{k<-k+1}
+
+or, one pair at a time in sequence order (what an evaluation loop does)::
+
+    refiner = MapRefiner(); refiner.reset()
+    T_k = refiner.refine(frames[k], frames[k + 1], network_T_k)
+
+:class:`MapRefinedPredictor` wraps any ``predict(seq, k, init) -> PairPrediction`` predictor of the
+evaluation pipeline (``fourdrvo eval``) so that its pose is refined before it is returned.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from fourdrvo.baselines.common import check_init, check_points
+from fourdrvo.baselines.kiss import KissIcpBaseline
+from fourdrvo.geometry import orthonormalize
+
+__all__ = ["MapRefinedPredictor", "MapRefiner", "refine_sequence"]
+
+
+class MapRefiner:
+    """Refines per-pair initial guesses by KISS-ICP scan-to-local-map registration.
+
+    Stateful like KISS-ICP: call :meth:`reset` at the start of a sequence, then :meth:`refine` for
+    pairs (0, 1), (1, 2), ... in order; the first call starts the map with ``prev_points``.
+
+    Args:
+        kiss: the registration (default: the ``kiss-icp`` baseline with its default settings).
+    """
+
+    def __init__(self, kiss: Optional[KissIcpBaseline] = None):
+        self.kiss = kiss if kiss is not None else KissIcpBaseline()
+        self.last_converged = True
+
+    def reset(self) -> None:
+        """Forget the map (start of a sequence)."""
+        self.kiss.reset()
+
+    def settings(self) -> dict:
+        return {"registration": "kiss-icp scan-to-local-map", "kiss": self.kiss.settings()}
+
+    def refine(self, prev_points, cur_points, initial) -> np.ndarray:
+        """Refined ``T_{k<-k+1}`` (float64 4x4) of frames k (``prev_points``) and k+1
+        (``cur_points``, ``[N, >=3]``, extra columns ignored) from the guess ``initial[4, 4]``
+        (its rotation is orthonormalised first: network poses are float32). ValueError naming the
+        argument for malformed input. Where the registration gives a non-finite pose, the guess is
+        returned and :attr:`last_converged` is False."""
+        if initial is None:
+            raise ValueError("initial: expected a finite 4x4 pose, got None")
+        T0 = check_init(initial).copy()
+        T0[:3, :3] = orthonormalize(T0[:3, :3])
+        T = self.kiss.estimate(check_points(prev_points, "prev_points"), check_points(cur_points, "cur_points"),
+                               init=T0)
+        self.last_converged = self.kiss.last_converged
+        return T
+
+
+def refine_sequence(frames: Sequence[np.ndarray], initial_rel_poses, refiner: Optional[MapRefiner] = None) -> np.ndarray:
+    """Refine the relative poses of one sequence by scan-to-local-map registration.
+
+    Args:
+        frames: ``n`` radar scans ``[N_k, >=3]`` (x, y, z, ... in the radar frame, m).
+        initial_rel_poses: ``[n-1, 4, 4]`` initial ``T_{k<-k+1}`` (e.g. the network's poses).
+        refiner: a :class:`MapRefiner` (default: a new one with the ``kiss-icp`` settings); it is
+            reset first.
+    Returns:
+        float64 ``[n-1, 4, 4]`` refined ``T_{k<-k+1}``.
+    Raises:
+        ValueError naming ``frames[i]`` / ``initial_rel_poses`` for malformed input.
+    """
+    n = len(frames)
+    if n < 2:
+        raise ValueError(f"frames: need at least 2 frames to refine motion, got {n}")
+    init = np.asarray(initial_rel_poses, dtype=np.float64)
+    if init.shape != (n - 1, 4, 4):
+        raise ValueError(f"initial_rel_poses: expected shape ({n - 1}, 4, 4) for {n} frames, got {init.shape}")
+    if not np.isfinite(init).all():
+        raise ValueError("initial_rel_poses: contains NaN/Inf")
+    xyz = [check_points(f, f"frames[{i}]") for i, f in enumerate(frames)]
+    refiner = refiner if refiner is not None else MapRefiner()
+    refiner.reset()
+    return np.stack([refiner.refine(xyz[k], xyz[k + 1], init[k]) for k in range(n - 1)])
+
+
+class MapRefinedPredictor:
+    """A predictor of the evaluation pipeline whose poses are refined by a :class:`MapRefiner`.
+
+    ``predict(seq, k, init)`` calls the wrapped predictor, then refines its ``T`` against the map
+    built from ``seq.frames[0..k]``; the other fields of its prediction (confidences, points) are
+    kept. Pairs must come in order within a sequence, as the pipeline runs them. ``name`` is the
+    wrapped predictor's plus ``"+map"``.
+    """
+
+    def __init__(self, predictor: Any, refiner: Optional[MapRefiner] = None):
+        self.predictor = predictor
+        self.refiner = refiner if refiner is not None else MapRefiner()
+        self.name = f"{predictor.name}+map"
+
+    def reset(self) -> None:
+        self.predictor.reset()
+        self.refiner.reset()
+
+    def predict(self, seq: Any, k: int, init: np.ndarray):
+        pred = self.predictor.predict(seq, k, init)
+        T = self.refiner.refine(seq.frames[k], seq.frames[k + 1], pred.T)
+        return dataclasses.replace(pred, T=T)
+
+    def settings(self) -> dict:
+        inner = getattr(self.predictor, "settings", None)
+        return {"predictor": inner() if callable(inner) else {}, "refine": self.refiner.settings()}
