@@ -1,0 +1,108 @@
+"""Scan-to-local-map refinement of noisy initial poses on a clip with a known map."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fourdrvo import baselines as B
+from fourdrvo import metrics as M
+from fourdrvo.evaluate import PairPrediction, SequenceData
+from fourdrvo.geometry import euler_to_matrix, invert_pose, make_pose, rotation_angle
+from fourdrvo.trajectory import relative_to_absolute
+
+from test_baselines import make_clip
+
+
+@pytest.fixture(scope="module")
+def clip():
+    """The synthetic street of the baseline tests (fixed scatterers seen with 3 cm noise and
+    dropout from a known weaving drive, 20 moving targets per scan), 30 frames."""
+    return make_clip(n=30, seed=2)
+
+
+def noisy(gt_rel, seed=0, sigma_t=0.05, sigma_r_deg=0.3):
+    """The GT relative poses with independent per-frame errors, as a network's poses carry."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for T in gt_rel:
+        dR = euler_to_matrix(np.radians(rng.normal(0.0, sigma_r_deg, 3)))
+        out.append(T @ make_pose(dR, rng.normal(0.0, sigma_t, 3)))
+    return np.stack(out)
+
+
+def end_error(gt_rel, rel):
+    E = invert_pose(relative_to_absolute(rel)[-1]) @ relative_to_absolute(gt_rel)[-1]
+    return float(np.linalg.norm(E[:3, 3])), float(math.degrees(rotation_angle(E[:3, :3])))
+
+
+def test_refinement_is_finite_and_not_worse_than_noisy_guesses(clip):
+    frames, gt = clip
+    init = noisy(gt)
+    refined = B.refine_sequence(frames, init)
+    assert refined.shape == gt.shape and refined.dtype == np.float64 and np.isfinite(refined).all()
+    assert np.allclose(refined[:, 3], [0, 0, 0, 1])
+    fe0, fe = M.frame_errors_relative(gt, init), M.frame_errors_relative(gt, refined)
+    # per frame: the map removes most of the guesses' 5 cm / 0.3 deg noise
+    assert fe.rte < 0.5 * fe0.rte and fe.rae < fe0.rae, (fe.rte, fe0.rte, fe.rae, fe0.rae)
+    # drift over the clip: not worse than the guesses'
+    (t0, r0), (t1, r1) = end_error(gt, init), end_error(gt, refined)
+    assert t1 <= t0 and r1 <= r0, (t0, t1, r0, r1)
+
+
+def test_refiner_uses_the_guess(clip):
+    """The guess is what seeds the registration (a refiner that ignored it would do as well as
+    KISS-ICP alone, 0.017 m per frame here): the exact guess stays exact to a few cm, a guess
+    1.5 m off along the road on every frame is only partly corrected (the correspondence search is
+    local)."""
+    frames, gt = clip
+    good = B.refine_sequence(frames, gt)
+    assert M.frame_errors_relative(gt, good).rte < 0.05
+    bad = gt.copy()
+    bad[:, 0, 3] += 1.5
+    off = B.refine_sequence(frames, bad)
+    assert np.isfinite(off).all()
+    assert 0.3 < M.frame_errors_relative(gt, off).rte < 1.5
+
+
+def test_map_refined_predictor_wraps_a_predictor(clip):
+    frames, gt = clip
+    init = noisy(gt, seed=1)
+
+    class Replay:
+        name = "net"
+
+        def reset(self):
+            pass
+
+        def predict(self, seq, k, init_):
+            return PairPrediction(init[k], confidence=np.ones(3), points=np.zeros((3, 3)))
+
+    seq = SequenceData("clip", frames, gt).validate()
+    wrapped = B.MapRefinedPredictor(Replay())
+    assert wrapped.name == "net+map"
+    wrapped.reset()
+    preds = [wrapped.predict(seq, k, np.eye(4)) for k in range(len(gt))]
+    assert np.array_equal(preds[0].confidence, np.ones(3))       # the other fields are kept
+    rel = np.stack([p.T for p in preds])
+    assert np.allclose(rel, B.refine_sequence(frames, init))
+    assert wrapped.settings()["refine"]["kiss"] == B.make_baseline("kiss-icp").settings()
+
+
+def test_bad_input(clip):
+    frames, gt = clip
+    with pytest.raises(ValueError, match="frames: need at least 2"):
+        B.refine_sequence(frames[:1], gt[:0])
+    with pytest.raises(ValueError, match=r"initial_rel_poses: expected shape \(29, 4, 4\)"):
+        B.refine_sequence(frames, gt[:-1])
+    nan = gt.copy()
+    nan[3, 0, 3] = np.nan
+    with pytest.raises(ValueError, match="initial_rel_poses: contains NaN"):
+        B.refine_sequence(frames, nan)
+    bad = list(frames)
+    bad[2] = bad[2][:, :2]
+    with pytest.raises(ValueError, match=r"frames\[2\]: expected an array of shape"):
+        B.refine_sequence(bad, gt)
+    with pytest.raises(ValueError, match="initial: expected a finite 4x4 pose, got None"):
+        B.MapRefiner().refine(frames[0], frames[1], None)
