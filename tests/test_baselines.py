@@ -8,7 +8,8 @@ import pytest
 
 from fourdrvo import baselines as B
 from fourdrvo import metrics as M
-from fourdrvo.geometry import euler_to_matrix, invert_pose, make_pose, rotation_angle, transform_points
+from fourdrvo.geometry import (constant_twist_pose, euler_to_matrix, invert_pose, make_pose, rotation_angle, so3_exp,
+                               so3_log, transform_points)
 from fourdrvo.trajectory import relative_to_absolute
 
 
@@ -71,7 +72,7 @@ def observe(world: np.ndarray, T_w_s: np.ndarray, v_s: np.ndarray, rng, noise: f
 
 def twist_pose(v, w, dt=0.1):
     """T_{k<-k+1} of a constant body twist (v m/s, w rad/s)."""
-    return B.constant_twist_pose(B.so3_exp(np.asarray(w, float) * dt), np.asarray(v, float), dt)
+    return constant_twist_pose(so3_exp(np.asarray(w, float) * dt), np.asarray(v, float), dt)
 
 
 def make_clip(n: int = 40, seed: int = 0, speed: float = 6.0, yaw_rate_deg: float = 8.0, dt: float = 0.1):
@@ -180,12 +181,12 @@ def test_doppler_ackermann_yaw_from_lateral_velocity():
 
 def test_se3_helpers():
     phi = np.array([0.1, -0.2, 0.3])
-    assert B.so3_log(B.so3_exp(phi)) == pytest.approx(phi)
+    assert so3_log(so3_exp(phi)) == pytest.approx(phi)
     # constant twist integrated by many small steps equals the closed form
     v, w = np.array([5.0, 0.5, 0.1]), np.array([0.2, 0.1, 0.8])
     T = np.eye(4)
     for _ in range(1000):
-        T = T @ make_pose(B.so3_exp(w * 1e-4), B.so3_exp(w * 0.5e-4) @ v * 1e-4)   # midpoint rule
+        T = T @ make_pose(so3_exp(w * 1e-4), so3_exp(w * 0.5e-4) @ v * 1e-4)   # midpoint rule
     assert twist_pose(v, w) == pytest.approx(T, abs=1e-8)
 
 

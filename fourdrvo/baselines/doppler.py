@@ -25,13 +25,22 @@ constant-velocity guess):
   axle centre moves on a circle of radius ~3.5 m (kerb-to-kerb turning circle ~10-11 m,
   wheelbase ~2.7 m), so its yaw rate is at most speed / 3.5 m; ``min_turn_radius`` = 3 m leaves a
   margin. The fitted speed is the sensor's, which is never below the rear axle's, so the bound
-  holds for any lever arm. ``max_rotation_rate``
-  (60 deg/s) caps it above the largest measured rates: View-of-Delft's ground truth peaks at
-  ~5 deg per 10-Hz frame (50 deg/s) and the synthetic generator's limit is 0.85 rad/s
-  (48.7 deg/s); 30-40 deg/s, typical of urban turns, would clip real frames. A rotation estimate
-  beyond the bound is rejected and replaced by the constant-velocity guess's rotation, scaled down
-  to the bound if it exceeds it. This is what stops a GICP match that jumped to a 180-degree roll
-  after a stop from being fed back as the next frame's guess.
+  holds for any lever arm. ``max_rotation_rate`` (60 deg/s) caps it above the largest measured
+  rates: View-of-Delft's ground truth peaks at ~5 deg per 10-Hz frame (50 deg/s) and the
+  synthetic generator's limit is 0.85 rad/s (48.7 deg/s); 30-40 deg/s, typical of urban turns,
+  would clip real frames. A rotation estimate beyond the bound is rejected and replaced by the
+  constant-velocity guess's rotation, scaled down to the bound if it exceeds it. This is what
+  stops a GICP match that jumped to a 180-degree roll after a stop from being fed back as the
+  next frame's guess.
+
+Why the default thresholds: ``min_inliers`` = 10 is five times the 2-point minimal sample.
+``max_condition`` = 10: inliers over +-60 deg of azimuth give ~1.5, and 10 is reached near
++-10 deg, where the lateral velocity is ten times less certain than the longitudinal one.
+``standstill_speed`` = 0.1 m/s is 1 cm per 10-Hz frame, and about ten standard deviations of the
+speed fitted from 200 points with 0.08 m/s Doppler noise (~0.01 m/s), so a moving car is not
+taken for a standing one. ``min_lever_arm`` = 0.5 m: the yaw-rate error is the ``v_y`` error over
+the lever arm, ~0.01 m/s / 0.5 m = 0.02 rad/s or 0.1 deg per frame, already as large as
+View-of-Delft's median per-frame yaw (0.09 deg).
 
 ``last_status`` tells what happened in the last call: ``"ok"``, ``"standstill"``,
 ``"fallback-velocity"`` (no usable Doppler fit: the guess was returned), ``"fallback-rotation"``
