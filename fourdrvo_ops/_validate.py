@@ -82,9 +82,33 @@ def positive_int(name: str, k) -> None:
         raise ValueError(f"{name}: must be >= 1, got {k}")
 
 
+def point_dim(name: str, t: torch.Tensor) -> None:
+    """Points ``[B, N, D]`` need D >= 1 (the C++ check_point_dim: the distance sums start from
+    coordinate 0)."""
+    if t.shape[2] < 1:
+        raise ValueError(f"{name}: expected at least one coordinate per point (D >= 1), got {_fmt(t)}")
+
+
+def k_output(k: int, out_shape: Sequence[int]) -> None:
+    """k may exceed the points there are (padding), so what it asks for is bounded instead (the C++
+    check_k_output): k < 2^31 (the kernels count a row's slots in int32) and an output of shape
+    ``out_shape`` (ending in k) whose element count int64 can hold."""
+    shape = shape_list(out_shape)
+    if k >= 2 ** 31:
+        raise ValueError(f"k: must be < 2^31 (the kernels count the k slots of a row in int32), got {k} "
+                         f"(output shape {shape})")
+    numel = 1
+    for s in out_shape:
+        numel *= s
+    if numel >= 2 ** 63:
+        raise ValueError(f"k: the output of shape {shape} for k = {k} has more elements than int64 can count")
+
+
 def fps_args(points, k, lengths_, start_idx) -> None:
     tensor("points", points, dim=3, floating=True)
+    point_dim("points", points)
     positive_int("k", k)
+    k_output(k, (points.shape[0], k))
     lengths("lengths", lengths_, points.shape[0], points.device)
     if start_idx is not None:
         tensor("start_idx", start_idx, dim=1, index=True)
@@ -96,6 +120,8 @@ def fps_args(points, k, lengths_, start_idx) -> None:
 def knn_args(query, ref, k, query_lengths, ref_lengths) -> None:
     tensor("query", query, dim=3, floating=True)
     tensor("ref", ref, dim=3, floating=True)
+    point_dim("query", query)
+    point_dim("ref", ref)
     positive_int("k", k)
     same_device(query=query, ref=ref)
     same_dtype(query=query, ref=ref)
@@ -103,8 +129,40 @@ def knn_args(query, ref, k, query_lengths, ref_lengths) -> None:
         raise ValueError(f"ref: batch size {ref.shape[0]} does not match query's {query.shape[0]}")
     if query.shape[2] != ref.shape[2]:
         raise ValueError(f"ref: point dimension D={ref.shape[2]} does not match query's D={query.shape[2]}")
+    k_output(k, (query.shape[0], query.shape[1], k))
     lengths("query_lengths", query_lengths, query.shape[0], query.device)
     lengths("ref_lengths", ref_lengths, query.shape[0], query.device)
+
+
+def knn_interpolate_args(src_xyz, src_features, dst_xyz, k, src_lengths, eps) -> None:
+    """The checks of ``knn_interpolate`` (op and reference), naming its own arguments; ``knn`` then
+    checks the rest."""
+    tensor("src_features", src_features, dim=3, floating=True)
+    tensor("src_xyz", src_xyz, dim=3, floating=True)
+    tensor("dst_xyz", dst_xyz, dim=3, floating=True)
+    point_dim("src_xyz", src_xyz)
+    point_dim("dst_xyz", dst_xyz)
+    same_dtype(src_xyz=src_xyz, dst_xyz=dst_xyz)
+    if tuple(src_features.shape[:2]) != tuple(src_xyz.shape[:2]):
+        raise ValueError(f"src_features: expected shape [B={src_xyz.shape[0]}, N={src_xyz.shape[1]}, C] to match "
+                         f"src_xyz, got {tuple(src_features.shape)}")
+    if dst_xyz.shape[0] != src_xyz.shape[0] or dst_xyz.shape[2] != src_xyz.shape[2]:
+        raise ValueError(f"dst_xyz: expected shape [B={src_xyz.shape[0]}, M, D={src_xyz.shape[2]}] to match "
+                         f"src_xyz, got {tuple(dst_xyz.shape)}")
+    if not eps > 0:
+        raise ValueError(f"eps: must be > 0, got {eps}")
+
+
+def sample_and_group_args(xyz, features) -> None:
+    """The checks of ``sample_and_group`` (op and reference) naming its own arguments; FPS and knn
+    then check the rest."""
+    tensor("xyz", xyz, dim=3, floating=True)
+    point_dim("xyz", xyz)
+    if features is not None:
+        tensor("features", features, dim=3, floating=True)
+        if tuple(features.shape[:2]) != tuple(xyz.shape[:2]):
+            raise ValueError(f"features: expected shape [B={xyz.shape[0]}, N={xyz.shape[1]}, C] to match xyz, "
+                             f"got {tuple(features.shape)}")
 
 
 def idx_batch(name: str, idx: torch.Tensor, batch: int, min_dim: int = 1) -> None:

@@ -53,7 +53,7 @@ def knn_interpolate(src_xyz: torch.Tensor, src_features: torch.Tensor, dst_xyz: 
     dominates, no NaN).
 
     Args:
-        src_xyz: ``[B, N, D]`` source coordinates (float dtype).
+        src_xyz: ``[B, N, D]`` source coordinates (float dtype, D >= 1).
         src_features: ``[B, N, C]`` source features (float dtype; the weights are cast to it).
         dst_xyz: ``[B, M, D]`` destination coordinates, same dtype and device as ``src_xyz``.
         k: neighbours per destination point (>= 1; fewer valid sources give padding slots).
@@ -66,15 +66,7 @@ def knn_interpolate(src_xyz: torch.Tensor, src_features: torch.Tensor, dst_xyz: 
     Differentiable with respect to ``src_features`` and, through the weights, to ``src_xyz`` and
     ``dst_xyz``. Same values and gradients as ``fourdrvo_ops.reference.knn_interpolate``.
     """
-    V.tensor("src_features", src_features, dim=3, floating=True)
-    V.tensor("src_xyz", src_xyz, dim=3, floating=True)
-    V.tensor("dst_xyz", dst_xyz, dim=3, floating=True)
-    V.same_dtype(src_xyz=src_xyz, dst_xyz=dst_xyz)
-    if tuple(src_features.shape[:2]) != tuple(src_xyz.shape[:2]):
-        raise ValueError(f"src_features: expected shape [B={src_xyz.shape[0]}, N={src_xyz.shape[1]}, C] to match "
-                         f"src_xyz, got {tuple(src_features.shape)}")
-    if not eps > 0:
-        raise ValueError(f"eps: must be > 0, got {eps}")
+    V.knn_interpolate_args(src_xyz, src_features, dst_xyz, k, src_lengths, eps)
     dist2, idx = knn(dst_xyz, src_xyz, k, None, src_lengths)
     w = idw_weights(dist2, idx, eps)
     return weighted_gather_sum(src_features, idx, w.to(src_features.dtype))
@@ -87,7 +79,7 @@ def sample_and_group(xyz: torch.Tensor, features: Optional[torch.Tensor], npoint
     coordinates relative to each sample.
 
     Args:
-        xyz: ``[B, N, 3]`` (any D) point coordinates, float dtype.
+        xyz: ``[B, N, 3]`` (any D >= 1) point coordinates, float dtype.
         features: optional ``[B, N, C]`` point features (any float dtype), or None.
         npoint: samples per cloud (>= 1).
         k: neighbours per sample (>= 1).
@@ -104,11 +96,7 @@ def sample_and_group(xyz: torch.Tensor, features: Optional[torch.Tensor], npoint
     Differentiable with respect to ``xyz`` (through both gathers) and ``features``; the indices are
     not. Same values and gradients as ``fourdrvo_ops.reference.sample_and_group``.
     """
-    if features is not None:
-        V.tensor("features", features, dim=3, floating=True)
-        if tuple(features.shape[:2]) != tuple(xyz.shape[:2]):
-            raise ValueError(f"features: expected shape [B={xyz.shape[0]}, N={xyz.shape[1]}, C] to match xyz, "
-                             f"got {tuple(features.shape)}")
+    V.sample_and_group_args(xyz, features)
     fps_idx = furthest_point_sample(xyz, npoint, lengths)
     new_xyz = gather(xyz, fps_idx)
     new_len = None if lengths is None else torch.clamp(lengths, max=npoint)

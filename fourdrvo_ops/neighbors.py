@@ -16,9 +16,11 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, query_lengths: Optional[
     """Exact k nearest neighbours of every query point among the reference points of its cloud.
 
     Args:
-        query: ``[B, M, D]`` float16/bfloat16/float32/float64.
+        query: ``[B, M, D]`` float16/bfloat16/float32/float64, D >= 1 (else ValueError naming it).
         ref: ``[B, N, D]``, same dtype and device as ``query``.
-        k: neighbours per query (>= 1, any size; k <= 32 takes the register fast path on CUDA).
+        k: neighbours per query (1 <= k < 2^31; k > N is fine, the extra slots are padding; k <= 32
+            takes the register fast path on CUDA). A k whose output ``[B, M, k]`` cannot be counted
+            or allocated raises an error naming k and the output shape.
         query_lengths, ref_lengths: optional int64 ``[B]`` valid counts of padded batches.
 
     Returns:

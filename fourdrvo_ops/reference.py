@@ -108,12 +108,25 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, query_lengths: Optional[
         idx = torch.where(okk, si, torch.full_like(si, -1))
         if kk < k:
             idx = torch.cat([idx, idx.new_full((B, M, k - kk), -1)], -1)
-    # Differentiable distances recomputed on the chosen neighbours.
-    safe = idx.clamp(min=0)
-    nbr = torch.gather(r, 1, safe.reshape(B, -1, 1).expand(-1, -1, r.shape[-1])).reshape(B, M, k, -1)
-    dist2 = _sqdist(q[:, :, None, :], nbr)
+    # Differentiable distances recomputed on the chosen neighbours (padding reads a zero row, so
+    # N = 0 works too; explicit sizes, not -1, since B, M or N may be 0). A non-finite query is all
+    # padding: it is zeroed first, or its NaN would leak into the gradient through 0 * NaN.
+    D = r.shape[-1]
+    q = torch.where(qvalid[..., None], q, torch.zeros((), dtype=acc, device=q.device))
+    nbr = torch.gather(_zero_row_appended(r), 1, _pad_to_last_row(idx, N).reshape(B, M * k, 1).expand(B, M * k, D))
+    dist2 = _sqdist(q[:, :, None, :], nbr.reshape(B, M, k, D))
     dist2 = torch.where(idx >= 0, dist2, torch.full_like(dist2, float("inf")))
     return dist2.to(query.dtype), idx
+
+
+def _zero_row_appended(t: torch.Tensor) -> torch.Tensor:
+    """``[B, N, C]`` -> ``[B, N + 1, C]`` with a zero row N: padding indices read it (also where N = 0)."""
+    return torch.cat([t, t.new_zeros((t.shape[0], 1, t.shape[2]))], 1)
+
+
+def _pad_to_last_row(idx: torch.Tensor, n: int) -> torch.Tensor:
+    """Padding (-1) -> n, the zero row of ``_zero_row_appended``."""
+    return torch.where(idx >= 0, idx, torch.full_like(idx, n))
 
 
 def gather(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -123,8 +136,7 @@ def gather(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         raise IndexError(f"idx: values must lie in [-1, {N}) (N = features.shape[1]), got min "
                          f"{int(idx.min())}, max {int(idx.max())}")
     flat = idx.flatten(1) if idx.dim() > 1 else idx[:, None]  # not reshape(B, -1): B may be 0
-    g = torch.gather(features, 1, flat.clamp(min=0)[..., None].expand(-1, -1, C))
-    g = torch.where((flat >= 0)[..., None], g, torch.zeros_like(g))
+    g = torch.gather(_zero_row_appended(features), 1, _pad_to_last_row(flat, N)[..., None].expand(-1, -1, C))
     return g.reshape(*idx.shape, C)
 
 
@@ -154,10 +166,20 @@ def deform_sample(value: torch.Tensor, spatial_shapes: torch.Tensor, level_start
     for lvl, ((h, w), s0) in enumerate(zip(shapes, starts)):
         v = value[:, s0:s0 + h * w].to(acc)  # [B, h*w, H, D]
         v = v.permute(0, 2, 3, 1).reshape(B * H, D, h, w)
-        grid = (2 * loc[:, :, :, lvl].to(acc) - 1).permute(0, 2, 1, 3, 4).reshape(B * H, Q, P, 2)
+        lx = loc[:, :, :, lvl].to(acc)  # [B, Q, H, P, 2]
+        # The op's rule (common/bilinear.h): a sample with no corner inside the level (also a NaN or
+        # Inf location) contributes 0 and gets 0 gradient whatever its weight; grid_sample alone
+        # would give NaN for a non-finite location, and 0 times an Inf weight is NaN.
+        px, py = lx[..., 0] * w - 0.5, lx[..., 1] * h - 0.5
+        inside = (px >= -1) & (px < w) & (py >= -1) & (py < h)
+        lx = torch.where(inside[..., None], lx, torch.full_like(lx, 0.5))
+        grid = (2 * lx - 1).permute(0, 2, 1, 3, 4).reshape(B * H, Q, P, 2)
         sampled = F.grid_sample(v, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        wl = weight[:, :, :, lvl].to(acc).permute(0, 2, 1, 3).reshape(B * H, 1, Q, P)
-        out = out + (sampled * wl).sum(-1)
+        keep = inside.permute(0, 2, 1, 3).reshape(B * H, 1, Q, P)
+        zero = torch.zeros((), dtype=acc, device=value.device)
+        # the weight is masked too: an Inf weight times the zero gradient of a dropped sample is NaN
+        wl = torch.where(keep, weight[:, :, :, lvl].to(acc).permute(0, 2, 1, 3).reshape(B * H, 1, Q, P), zero)
+        out = out + torch.where(keep, sampled * wl, zero).sum(-1)
     return out.reshape(B, H, D, Q).permute(0, 3, 1, 2).reshape(B, Q, H * D).to(value.dtype)
 
 
@@ -201,14 +223,18 @@ def softmax_aggregate(scores: torch.Tensor, values: torch.Tensor, idx: Optional[
     s = scores.to(acc)
     if idx is not None:
         s = s.masked_fill((idx < 0)[..., None], float("-inf"))
-    w = torch.softmax(s, dim=2)
-    w = torch.nan_to_num(w, nan=0.0)  # all neighbours padded: weights 0, output 0
+    # A channel whose scores are all -inf (every neighbour padded, say) has weights 0, output 0 and
+    # gradient 0: softmax alone would give NaN there, in the output and in the gradient.
+    dead = (s == float("-inf")).all(dim=2, keepdim=True)
+    zero = torch.zeros((), dtype=acc, device=s.device)
+    w = torch.where(dead, zero, torch.softmax(torch.where(dead, zero, s), dim=2))
     return (w * values.to(acc)).sum(2).to(scores.dtype)
 
 
 def knn_interpolate(src_xyz: torch.Tensor, src_features: torch.Tensor, dst_xyz: torch.Tensor, k: int = 3,
                     src_lengths: Optional[torch.Tensor] = None, eps: float = 1e-6) -> torch.Tensor:
     """Inverse-distance KNN interpolation built from the reference ``knn`` + ``weighted_gather_sum``."""
+    V.knn_interpolate_args(src_xyz, src_features, dst_xyz, k, src_lengths, eps)
     dist2, idx = knn(dst_xyz, src_xyz, k, None, src_lengths)
     w = _idw_weights(dist2, idx, eps)
     return weighted_gather_sum(src_features, idx, w.to(src_features.dtype))
@@ -229,6 +255,7 @@ def _idw_weights(dist2: torch.Tensor, idx: torch.Tensor, eps: float) -> torch.Te
 
 def sample_and_group(xyz: torch.Tensor, features: Optional[torch.Tensor], npoint: int, k: int,
                      lengths: Optional[torch.Tensor] = None):
+    V.sample_and_group_args(xyz, features)
     fps_idx = furthest_point_sample(xyz, npoint, lengths)
     new_xyz = gather(xyz, fps_idx)
     new_len = None if lengths is None else torch.clamp(lengths, max=npoint)

@@ -16,9 +16,11 @@ def furthest_point_sample(points: torch.Tensor, k: int, lengths: Optional[torch.
     """Iterative farthest point sampling.
 
     Args:
-        points: ``[B, N, D]`` float16/bfloat16/float32/float64 (any D; D=3 has the fast CUDA path).
+        points: ``[B, N, D]`` float16/bfloat16/float32/float64 (any D >= 1, else ValueError naming
+            points; D=3 has the fast CUDA path).
             Non-contiguous tensors are fine.
-        k: number of samples per cloud (>= 1).
+        k: number of samples per cloud (1 <= k < 2^31; k > N gives padding). An output ``[B, k]`` that
+            cannot be allocated raises an error naming k and the shape.
         lengths: optional int64 ``[B]``: cloud b uses points ``[0, lengths[b])`` (padded batches).
         start_idx: optional int64 ``[B]``: first sample of each cloud (default 0). On CPU an entry
             outside ``[0, lengths[b])`` raises; on CUDA (no host sync allowed) it is clamped to 0.

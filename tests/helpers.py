@@ -24,3 +24,14 @@ def non_contiguous(t):
     v = big[..., ::2]
     assert not v.is_contiguous()
     return v
+
+
+def expected_error(impl):
+    """What an argument check raises: ValueError eagerly. Under torch.compile(fullgraph=True) the same
+    message arrives wrapped by dynamo: TorchRuntimeError from a fake kernel, Unsupported from a
+    Python check in traced code (both TorchDynamoException)."""
+    if impl == "compile":
+        import torch._dynamo.exc
+
+        return torch._dynamo.exc.TorchDynamoException
+    return ValueError

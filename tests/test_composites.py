@@ -7,7 +7,7 @@ import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
 from conftest import CUDA, DEVICES
-from helpers import random_points
+from helpers import expected_error, random_points
 
 knn_interpolate = fourdrvo_ops.knn_interpolate
 sample_and_group = fourdrvo_ops.sample_and_group
@@ -175,6 +175,35 @@ def test_cuda_equals_cpu():
         torch.testing.assert_close(a.cpu(), b)
 
 
+@pytest.mark.parametrize("sizes", [(2, 0, 4), (2, 5, 0), (0, 5, 4)])  # (B, N sources, M destinations)
+def test_reference_knn_interpolate_empty_inputs_match_op(sizes):
+    # The reference raised for N = 0 or M = 0 (its gather and knn did), the op returns zero rows.
+    B, N, M = sizes
+    src, f, dst = torch.randn(B, N, 3), torch.randn(B, N, 4), torch.randn(B, M, 3)
+    out = knn_interpolate(src, f, dst, 3)
+    torch.testing.assert_close(out, R.knn_interpolate(src, f, dst, 3))
+    assert out.shape == (B, M, 4) and (out == 0).all() == (N == 0 or out.numel() == 0)
+
+
+@pytest.mark.parametrize("B, N", [(2, 0), (0, 6)])
+def test_reference_sample_and_group_empty_inputs_match_op(B, N):
+    xyz, f = torch.randn(B, N, 3), torch.randn(B, N, 2)
+    for a, b in zip(sample_and_group(xyz, f, 3, 2), R.sample_and_group(xyz, f, 3, 2)):
+        assert a.shape == b.shape and torch.equal(a, b)
+
+
+@pytest.mark.parametrize("impl", ["op", "reference", "compile"])
+def test_zero_point_dimension_raises_naming_the_argument(impl):
+    # D = 0 crashed knn and FPS underneath (the distance sum reads coordinate 0).
+    ki, sg = {"op": (knn_interpolate, sample_and_group), "reference": (R.knn_interpolate, R.sample_and_group),
+              "compile": (torch.compile(knn_interpolate, fullgraph=True, backend="aot_eager", dynamic=False),
+                          torch.compile(sample_and_group, fullgraph=True, backend="aot_eager", dynamic=False))}[impl]
+    with pytest.raises(expected_error(impl), match=r"src_xyz: expected at least one coordinate per point \(D >= 1\)"):
+        ki(torch.randn(1, 4, 0), torch.randn(1, 4, 2), torch.randn(1, 3, 0))
+    with pytest.raises(expected_error(impl), match=r"xyz: expected at least one coordinate per point \(D >= 1\)"):
+        sg(torch.randn(1, 4, 0), None, 2, 2)
+
+
 class TestBadInput:
     def test_features_shape(self):
         with pytest.raises(ValueError, match="src_features"):
@@ -185,6 +214,12 @@ class TestBadInput:
     def test_eps(self):
         with pytest.raises(ValueError, match="eps"):
             knn_interpolate(torch.randn(1, 8, 3), torch.randn(1, 8, 2), torch.randn(1, 4, 3), eps=0.0)
+
+    def test_destination_shape(self):
+        with pytest.raises(ValueError, match="dst_xyz"):
+            knn_interpolate(torch.randn(1, 8, 3), torch.randn(1, 8, 2), torch.randn(1, 4, 2))
+        with pytest.raises(ValueError, match="dst_xyz"):
+            R.knn_interpolate(torch.randn(2, 8, 3), torch.randn(2, 8, 2), torch.randn(1, 4, 3))
 
     def test_coordinates(self):
         with pytest.raises(TypeError, match="src_xyz"):

@@ -191,6 +191,17 @@ def test_linear_weight_gradient_is_one_cat():
     assert "slice_backward" not in m.names and m.names.count("cat") == 1, m.names
 
 
+def test_reference_preact_empty_frame2_matches_op():
+    # The reference raised for M = 0 (every neighbour padding; its gather read index 0 of nothing).
+    a = {**cv_inputs(M=1, K=3), "idx": torch.full((2, 9, 3), -1)}
+    a["feat2"], a["xyz2"] = a["feat2"][:, :0], a["xyz2"][:, :0]
+    out, g = grads_of(cvp, a, 1.0)
+    rout, rg = grads_of(R.cost_volume_preact, a, 1.0)
+    assert torch.equal(out, rout) and (out == 0).all()
+    for key in FLOAT_KEYS:
+        torch.testing.assert_close(g[key], rg[key], msg=key)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_preact_gradcheck_float64(device):
     a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, dtype=torch.float64, seed=7)
@@ -298,11 +309,9 @@ def test_softmax_aggregate_channel_blocks_match_reference(device, dtype, C):
     tol = TOL[torch.float32] if dtype == torch.float32 else dict(atol=5e-2, rtol=5e-2)
     torch.testing.assert_close(out.cpu().double(), ref, **tol)
     torch.testing.assert_close(gv.cpu().double(), gvr, **tol)
-    # the reference's score gradient is NaN in an all -inf channel (softmax of -inf); ours is 0
-    inf_ch = torch.zeros_like(gsr, dtype=torch.bool)
-    inf_ch[0, 0, :, 0] = inf_ch[0, 0, :, C - 1] = True
-    assert (gs.cpu()[inf_ch] == 0).all()
-    torch.testing.assert_close(gs.cpu().double()[~inf_ch], gsr[~inf_ch], **tol)
+    # an all -inf channel: score gradient 0 in both (the reference's was NaN, softmax of -inf)
+    assert (gs[0, 0, :, 0] == 0).all() and (gs[0, 0, :, C - 1] == 0).all()
+    torch.testing.assert_close(gs.cpu().double(), gsr, **tol)
     assert (out[1, 2] == 0).all() and (out[0, 0, 0] == 0) and (out[0, 0, C - 1] == 0)
     assert (gs[idx < 0] == 0).all() and (gv[idx < 0] == 0).all()
 
@@ -311,7 +320,7 @@ def test_softmax_aggregate_channel_blocks_match_reference(device, dtype, C):
 def test_softmax_aggregate_stable_and_minus_inf(device):
     s, v, idx = sa_inputs(device=device, dtype=torch.float32, seed=1, pad=False)
     s = s + 1e4  # exp would overflow without the max subtraction
-    s[0, 0, :, 0] = float("-inf")  # a channel with every score -inf: output 0 (reference: nan_to_num)
+    s[0, 0, :, 0] = float("-inf")  # a channel with every score -inf: output 0, gradient 0
     s[0, 1, 0, :] = float("-inf")  # one neighbour ignored
     out, gs, gv = sa_grads(sagg, s, v, idx, torch.ones(2, 6, 7, device=device))
     ref, gsr, gvr = sa_grads(R.softmax_aggregate, s.cpu(), v.cpu(), idx.cpu(), torch.ones(2, 6, 7))
@@ -319,6 +328,7 @@ def test_softmax_aggregate_stable_and_minus_inf(device):
     torch.testing.assert_close(out.cpu(), ref)
     torch.testing.assert_close(gv.cpu(), gvr)
     assert torch.isfinite(gs).all() and (gs[0, 0, :, 0] == 0).all()
+    torch.testing.assert_close(gs.cpu(), gsr)  # the reference's was NaN in the -inf channel
 
 
 @pytest.mark.parametrize("device", DEVICES)

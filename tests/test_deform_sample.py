@@ -173,6 +173,22 @@ def test_borders_and_outside(device, dtype):
     torch.testing.assert_close(out[0, 1].double().cpu(), 0.25 * w[0, 1, 0, 0, 0] * v[0, S - 1, 0])
 
 
+def test_reference_non_finite_location_contributes_zero():
+    # The reference gave NaN for a NaN / Inf location (grid_sample's), and NaN for a sample outside
+    # the level with an Inf weight (0 * Inf); the op's contract is 0 and zero gradients for both.
+    ss, st, S = levels([(4, 5)])
+    value = torch.randn(1, S, 1, 3, dtype=torch.float64)
+    loc = torch.tensor([(float("nan"), 0.5), (0.5, float("inf")), (-0.5, 0.5), (0.3, 0.6)],
+                       dtype=torch.float64).view(1, 4, 1, 1, 1, 2)
+    weight = torch.tensor([1.0, 2.0, float("inf"), 0.5], dtype=torch.float64).view(1, 4, 1, 1, 1)
+    go = torch.randn(1, 4, 3, dtype=torch.float64)
+    out, gv, gl, gw = grads(deform_sample, value, ss, st, loc, weight, go)
+    rout, rgv, rgl, rgw = ref_grads(value, ss, st, loc, weight, go)
+    assert (rout[:, :3] == 0).all() and (rgl[:, :3] == 0).all() and (rgw[:, :3] == 0).all()
+    for a, b in ((out, rout), (gv, rgv), (gl, rgl), (gw, rgw)):
+        torch.testing.assert_close(a, b)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_batch_sizes_and_empty(device):
     for B in (1, 3, 5):  # no divisibility constraint (Deformable-DETR's im2col_step)

@@ -6,7 +6,7 @@ import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
 from conftest import CUDA, DEVICES, FLOAT_DTYPES
-from helpers import non_contiguous, random_points
+from helpers import expected_error, non_contiguous, random_points
 
 fps = fourdrvo_ops.furthest_point_sample
 
@@ -130,6 +130,22 @@ def test_export():
 
     ep = torch.export.export(M(), (random_points(1, 16),))
     assert "fourdrvo.furthest_point_sample" in str(ep.graph)
+
+
+@pytest.mark.parametrize("impl", ["op", "reference", "compile"])
+def test_zero_point_dimension_raises(impl):
+    # D = 0 crashed the kernel from k = 2 on (the distance sum reads coordinate 0).
+    fn = {"op": fps, "reference": R.furthest_point_sample,
+          "compile": torch.compile(fps, fullgraph=True, backend="aot_eager", dynamic=False)}[impl]
+    with pytest.raises(expected_error(impl), match=r"points: expected at least one coordinate per point \(D >= 1\)"):
+        fn(torch.randn(1, 4, 0), 2)
+
+
+@pytest.mark.parametrize("impl", ["op", "reference"])
+def test_k_too_large_names_k(impl):
+    fn = {"op": fps, "reference": R.furthest_point_sample}[impl]
+    with pytest.raises(expected_error(impl), match=r"k: must be < 2\^31 .*\(output shape \[2, 1099511627776\]\)"):
+        fn(torch.randn(2, 4, 3), 2 ** 40)
 
 
 class TestBadInput:

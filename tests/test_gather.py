@@ -86,6 +86,16 @@ def test_empty_and_all_padding(device):
     assert g.shape == (2, 0, 3)
 
 
+def test_reference_empty_cloud_matches_op():
+    # The reference raised for N = 0 (torch.gather of the clamped index 0), the op gives zero rows.
+    e = torch.empty(2, 0, 3, requires_grad=True)
+    pad = torch.full((2, 4), -1, dtype=torch.long)
+    out = R.gather(e, pad)
+    assert torch.equal(out, gather(e, pad)) and out.shape == (2, 4, 3)
+    (g,) = torch.autograd.grad(out.sum(), e)
+    assert g.shape == (2, 0, 3)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_gradcheck_float64(device):
     f = _feats(2, 6, 3, device, torch.float64, seed=8).requires_grad_()

@@ -7,7 +7,7 @@ import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
 from conftest import CUDA, DEVICES, FLOAT_DTYPES
-from helpers import non_contiguous, random_points
+from helpers import expected_error, non_contiguous, random_points
 
 knn = fourdrvo_ops.knn
 
@@ -197,6 +197,33 @@ def test_cuda_graph_capture_and_replay():
     assert torch.equal(i.cpu(), ir) and torch.equal(d.cpu(), dr)
 
 
+@pytest.mark.parametrize("B, M, N", [(0, 3, 4), (2, 0, 4), (2, 3, 0), (0, 0, 0)])
+def test_reference_empty_inputs_match_op(B, M, N):
+    # The reference raised on every empty size (torch.gather into N = 0, reshape(B, -1) of 0 elements).
+    q, r = torch.randn(B, M, 3, requires_grad=True), torch.randn(B, N, 3, requires_grad=True)
+    d, i = knn(q, r, 2)
+    dr, ir = R.knn(q, r, 2)
+    assert torch.equal(i, ir) and torch.equal(d, dr)
+    g = torch.autograd.grad(dr.sum(), (q, r), allow_unused=True)
+    assert all(x is None or x.shape == y.shape for x, y in zip(g, (q, r)))
+
+
+def test_reference_nan_query_gets_zero_gradient():
+    # "padded slots get no gradient": a non-finite query is all padding, so its gradient is 0 (the
+    # reference's recomputed distance was NaN there, and 0 * NaN leaked into the gradient).
+    q = torch.randn(1, 3, 3)
+    q[0, 1, 2] = float("nan")
+    r = torch.randn(1, 5, 3)
+    grads = []
+    for fn in (knn, R.knn):
+        qq, rr = q.clone().requires_grad_(), r.clone().requires_grad_()
+        d, _ = fn(qq, rr, 2)
+        grads.append(torch.autograd.grad(d, (qq, rr), torch.ones_like(d)))
+    for a, b in zip(*grads):
+        assert not b.isnan().any()
+        torch.testing.assert_close(a, b)
+
+
 class TestBadInput:
     def test_wrong_rank(self):
         with pytest.raises(ValueError, match="query"):
@@ -215,6 +242,34 @@ class TestBadInput:
     def test_k_not_positive(self):
         with pytest.raises(ValueError, match="k"):
             knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3), 0)
+
+    @pytest.mark.parametrize("impl", ["op", "reference", "compile"])
+    def test_zero_point_dimension(self, impl):
+        # D = 0 crashed the kernels (the distance sum reads coordinate 0); the fake kernel let it through.
+        fn = {"op": knn, "reference": R.knn,
+              "compile": torch.compile(knn, fullgraph=True, backend="aot_eager", dynamic=False)}[impl]
+        with pytest.raises(expected_error(impl), match=r"query: expected at least one coordinate per point \(D >= 1\)"):
+            fn(torch.randn(1, 1, 0), torch.randn(1, 1, 0), 1)
+        with pytest.raises(expected_error(impl), match=r"ref: expected at least one coordinate"):
+            fn(torch.randn(1, 2, 3), torch.randn(1, 4, 0), 2)
+
+    @pytest.mark.parametrize("impl", ["op", "reference", "compile"])
+    def test_k_too_large_names_k_and_the_output(self, impl):
+        fn = {"op": knn, "reference": R.knn,
+              "compile": torch.compile(knn, fullgraph=True, backend="aot_eager", dynamic=False)}[impl]
+        # k past the kernels' int32 slot counter (this was an allocator error naming nothing)
+        with pytest.raises(expected_error(impl), match=r"k: must be < 2\^31 .*got 1099511627776 \(output shape \[1, 1, "):
+            fn(torch.randn(1, 1, 3), torch.randn(1, 1, 3), 2 ** 40)
+        # an output [B, M, k] past int64's element count (expanded inputs make B * M that large)
+        q = torch.randn(1, 1, 1).expand(2 ** 40, 2 ** 20, 1)
+        with pytest.raises(expected_error(impl), match=r"k: the output of shape \[1099511627776, 1048576, 2147483647\] for k"):
+            fn(q, q, 2 ** 31 - 1)
+
+    def test_k_output_that_cannot_be_allocated_names_k(self):
+        # k < 2^31 but B * M * k * 12 bytes far beyond any memory: the allocator's failure, named.
+        q = torch.randn(1, 3, 3).expand(2 ** 20, 3, 3)
+        with pytest.raises(RuntimeError, match=r"k: cannot allocate the output of shape \[1048576, 3, 2147483647\]"):
+            knn(q, q, 2 ** 31 - 1)
 
     def test_integer_coordinates(self):
         with pytest.raises(TypeError, match="query"):

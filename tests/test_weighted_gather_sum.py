@@ -110,6 +110,18 @@ def test_empty_sizes(device):
     assert ge.shape == (2, 0, 3) and (gw == 0).all()
 
 
+@pytest.mark.parametrize("per_channel", [False, True])
+def test_reference_empty_cloud_matches_op(per_channel):
+    # The reference raised for N = 0; the op sums nothing (zero rows).
+    e = torch.empty(2, 0, 3, requires_grad=True)
+    idx = torch.full((2, 4, 2), -1)
+    w = torch.randn(2, 4, 2, *([3] if per_channel else []), requires_grad=True)
+    out = R.weighted_gather_sum(e, idx, w)
+    assert torch.equal(out, wgs(e, idx, w)) and out.shape == (2, 4, 3)
+    ge, gw = torch.autograd.grad(out.sum(), (e, w))
+    assert ge.shape == (2, 0, 3) and (gw == 0).all()
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("per_channel", [False, True])
 def test_gradcheck_float64(device, per_channel):

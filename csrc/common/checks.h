@@ -3,8 +3,10 @@
 #pragma once
 
 #include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
 #include <c10/util/Exception.h>
 #include <c10/util/Optional.h>
+#include <c10/util/safe_numerics.h>
 
 #include <string>
 
@@ -69,6 +71,40 @@ inline void check_positive(int64_t k, const char* name) {
 // Kernels index with int32 inside one cloud; the batch offsets are 64-bit.
 inline void check_fits_int32(int64_t n, const char* what) {
   TORCH_CHECK_VALUE(n < (int64_t(1) << 31), what, " must be < 2^31, got ", n);
+}
+
+// Points [B, N, D] need at least one coordinate: the distance sums of common/distance.h start from
+// coordinate 0 (D = 0 would read past an empty row).
+inline void check_point_dim(const at::Tensor& t, const char* name) {
+  TORCH_CHECK_VALUE(t.size(2) >= 1, name, ": expected at least one coordinate per point (D >= 1), got ", describe(t));
+}
+
+// k (samples or neighbours per row) may exceed the points there are: the extra slots are padding.
+// So k alone bounds nothing, and what it bounds is checked instead: the kernels count the k slots
+// of a row in int32, and the output out_shape (whose last entry is k) must have an element count
+// int64 can hold. Before any allocation, so the error names k, not the allocator.
+inline void check_k_output(int64_t k, at::IntArrayRef out_shape) {
+  TORCH_CHECK_VALUE(k < (int64_t(1) << 31), "k: must be < 2^31 (the kernels count the k slots of a row in int32), got ",
+                    k, " (output shape ", out_shape, ")");
+  int64_t numel = 1;
+  bool overflow = false;
+  for (const int64_t s : out_shape) overflow = c10::mul_overflows(numel, s, &numel) || overflow;
+  TORCH_CHECK_VALUE(!overflow, "k: the output of shape ", out_shape, " for k = ", k,
+                    " has more elements than int64 can count");
+}
+
+// at::empty for an output whose size k chose (see check_k_output): an allocation failure names k
+// and the shape, which the allocator's own message does not. Out-of-memory stays OutOfMemoryError.
+inline at::Tensor empty_k_output(at::IntArrayRef shape, const at::TensorOptions& opts, int64_t k) {
+  try {
+    return at::empty(shape, opts);
+  } catch (const c10::OutOfMemoryError& e) {
+    TORCH_CHECK_WITH(OutOfMemoryError, false, "k: cannot allocate the output of shape ", shape, " for k = ", k, ": ",
+                     e.what_without_backtrace());
+  } catch (const c10::Error& e) {
+    TORCH_CHECK(false, "k: cannot allocate the output of shape ", shape, " for k = ", k, ": ",
+                e.what_without_backtrace());
+  }
 }
 
 }  // namespace fourdrvo

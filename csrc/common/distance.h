@@ -43,6 +43,9 @@ FDR_HD double add_rn(double a, double b) {
 #endif
 }
 
+// Both forms need D >= 1 (they start from coordinate 0): the op checks reject D = 0
+// (check_point_dim in common/checks.h) before any kernel runs.
+//
 // d = |a - b|^2 over D coordinates (D a compile-time constant: the loop unrolls into registers).
 template <int D, typename T>
 FDR_HD T sqdist(const T* a, const T* b) {

@@ -9,9 +9,10 @@ inline void check_fps_args(const at::Tensor& points, int64_t k, const c10::optio
                            const c10::optional<at::Tensor>& start_idx) {
   check_dim(points, 3, "points", "[B, N, D]");
   check_float(points, "points");
+  check_point_dim(points, "points");
   check_positive(k, "k");
   check_fits_int32(points.size(1), "points: N");
-  check_fits_int32(k, "k");
+  check_k_output(k, {points.size(0), k});
   check_lengths(lengths, "lengths", points.size(0), points.size(1), points);
   if (start_idx.has_value()) {
     const at::Tensor& s = *start_idx;
@@ -28,6 +29,8 @@ inline void check_knn_args(const at::Tensor& query, const at::Tensor& ref, int64
   check_dim(ref, 3, "ref", "[B, N, D]");
   check_float(query, "query");
   check_float(ref, "ref");
+  check_point_dim(query, "query");
+  check_point_dim(ref, "ref");
   check_positive(k, "k");
   check_same_device(query, "query", ref, "ref");
   check_same_dtype(query, "query", ref, "ref");
@@ -37,6 +40,7 @@ inline void check_knn_args(const at::Tensor& query, const at::Tensor& ref, int64
                     " does not match query's D=", query.size(2));
   check_fits_int32(ref.size(1), "ref: N");
   check_fits_int32(query.size(1), "query: M");
+  check_k_output(k, {query.size(0), query.size(1), k});
   check_lengths(qlen, "query_lengths", query.size(0), query.size(1), query);
   check_lengths(rlen, "ref_lengths", query.size(0), ref.size(1), query);
 }

@@ -62,7 +62,7 @@ at::Tensor fps_cpu(const at::Tensor& points_in, int64_t k, const c10::optional<a
   check_fps_args(points_in, k, lengths, start_idx);
   const at::Tensor points = points_in.contiguous();
   const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
-  at::Tensor out = at::empty({B, k}, points.options().dtype(at::kLong));
+  at::Tensor out = empty_k_output({B, k}, points.options().dtype(at::kLong), k);
   at::Tensor len_c = lengths.has_value() ? lengths->contiguous() : at::Tensor();
   at::Tensor start_c = start_idx.has_value() ? start_idx->contiguous() : at::Tensor();
   const int64_t* lp = len_c.defined() ? len_c.data_ptr<int64_t>() : nullptr;

@@ -33,8 +33,8 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
                                            const c10::optional<at::Tensor>& rlen) {
   check_knn_args(query_in, ref_in, k, qlen, rlen);
   const int64_t B = query_in.size(0), M = query_in.size(1), N = ref_in.size(1), D = query_in.size(2);
-  at::Tensor dist = at::empty({B, M, k}, query_in.options());
-  at::Tensor idx = at::empty({B, M, k}, query_in.options().dtype(at::kLong));
+  at::Tensor dist = empty_k_output({B, M, k}, query_in.options(), k);
+  at::Tensor idx = empty_k_output({B, M, k}, query_in.options().dtype(at::kLong), k);
   at::Tensor ql = qlen.has_value() ? qlen->contiguous() : at::Tensor();
   at::Tensor rl = rlen.has_value() ? rlen->contiguous() : at::Tensor();
   const int64_t* qlp = ql.defined() ? ql.data_ptr<int64_t>() : nullptr;

@@ -335,7 +335,7 @@ at::Tensor fps_cuda(const at::Tensor& points_in, int64_t k, const c10::optional<
   c10::cuda::CUDAGuard guard(points_in.device());
   const at::Tensor points = points_in.contiguous();
   const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
-  at::Tensor out = at::empty({B, k}, points.options().dtype(at::kLong));
+  at::Tensor out = empty_k_output({B, k}, points.options().dtype(at::kLong), k);
   if (B == 0) return out;
   at::Tensor lc = lengths.has_value() ? lengths->contiguous() : at::Tensor();
   at::Tensor sc = start_idx.has_value() ? start_idx->contiguous() : at::Tensor();

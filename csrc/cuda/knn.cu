@@ -186,8 +186,8 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query_in, const at
   const at::Tensor query = query_in.contiguous();
   const at::Tensor ref = ref_in.contiguous();
   const int64_t B = query.size(0), M = query.size(1), N = ref.size(1), D = query.size(2);
-  at::Tensor dist = at::empty({B, M, k}, query.options());
-  at::Tensor idx = at::empty({B, M, k}, query.options().dtype(at::kLong));
+  at::Tensor dist = empty_k_output({B, M, k}, query.options(), k);
+  at::Tensor idx = empty_k_output({B, M, k}, query.options().dtype(at::kLong), k);
   if (B == 0 || M == 0) return {dist, idx};
   at::Tensor ql = qlen.has_value() ? qlen->contiguous() : at::Tensor();
   at::Tensor rl = rlen.has_value() ? rlen->contiguous() : at::Tensor();
@@ -210,7 +210,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query_in, const at
                                        idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
       }
     } else {
-      at::Tensor dacc = at::empty({B, M, k}, query.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+      at::Tensor dacc = empty_k_output({B, M, k}, query.options().dtype(c10::CppTypeToScalarType<acc_t>::value), k);
       knn_generic_kernel<scalar_t, acc_t><<<blocks, kQueriesPerBlock, 0, stream>>>(
           qp, rp, qlp, rlp, dacc.data_ptr<acc_t>(), idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
