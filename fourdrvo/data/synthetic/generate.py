@@ -1,28 +1,85 @@
 """Synthetic View-of-Delft-format dataset generation (clips of frames, written with VodWriter).
 
 Determinism: clip ``c`` of seed ``S`` draws its trajectory, scene and per-frame detection counts
-from ``default_rng([S, c, 0])``, its textures from ``default_rng([S, c, 1])`` and frame ``k``'s radar
-noise from ``default_rng([S, c, 2, k])``, so any split of the work over processes writes the same
-bytes.
+from ``default_rng([S, c, 0])``, its textures from ``default_rng([S, c, 1])``, frame ``k``'s radar
+noise from ``default_rng([S, c, 2, k])`` and its domain randomisation (rig, scene type, driving
+style, sensor noise, camera look) from ``default_rng([S, c, 4])``, so any split of the work over
+processes writes the same bytes. A clip given by a :class:`ClipSpec` (the held-out test set,
+``configs/synthetic_testset.json``) uses ``[spec.seed, 0, ...]`` instead.
+
+Seed spaces: dataset seeds (``--seed``) are below :data:`TEST_SEED_BASE`, test-set clip seeds at
+or above it, so no training or validation clip can equal a test clip; :class:`SynthConfig` refuses
+a dataset seed in the test space unless ``allow_test_seeds`` is set.
+
+Output safety: ``generate_dataset`` refuses a non-empty output folder; with ``overwrite=True`` it
+first removes exactly the files listed in that folder's ``synth_manifest.json`` (written by an
+earlier run, before any data file) and refuses if anything else is there.
 """
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
 from fourdrvo.data.synthetic.camera import Renderer
-from fourdrvo.data.synthetic.radar import PROFILES, RadarProfile, simulate_scan
-from fourdrvo.data.synthetic.scene import Scene, build_scene
-from fourdrvo.data.synthetic.trajectory import Trajectory, simulate_trajectory
-from fourdrvo.data.synthetic.writer import VodWriter, format_calib, format_pose
+from fourdrvo.data.synthetic.radar import PROFILES, RadarProfile, simulate_scan, surface_points
+from fourdrvo.data.synthetic.rig import Rig, random_rig, vod_rig
+from fourdrvo.data.synthetic.scene import PRESETS, Scene, build_scene
+from fourdrvo.data.synthetic.trajectory import DrivingStyle, Trajectory, random_style, simulate_trajectory
+from fourdrvo.data.synthetic.writer import MANIFEST, VodWriter, format_calib, format_pose, prepare_output
 from fourdrvo.data.vod import VOD_IMAGE_SIZE, VOD_P2, VOD_T_CAM_LIDAR, VOD_T_CAM_RADAR, Calibration
 from fourdrvo.geometry import euler_to_matrix, invert_pose, make_pose
+
+#: dataset seeds live below this, test-set clip seeds at or above it
+TEST_SEED_BASE = 1_000_000
+#: scene types drawn per clip (old town and city streets are the most common in Delft)
+SCENE_WEIGHTS = {"old_town": 0.25, "street": 0.35, "wide_road": 0.15, "campus": 0.15, "parking": 0.10}
+
+
+@dataclass(frozen=True)
+class ClipSpec:
+    """One explicitly specified clip (the held-out test set): its seed (>= TEST_SEED_BASE), frame
+    count, scene type, a manoeuvre script (see ``trajectory._maneuvers``), the initial speed and
+    a description of what it covers."""
+
+    name: str
+    seed: int
+    n_frames: int
+    scene: str = "street"
+    script: Tuple[dict, ...] = ()
+    v0: float = 5.0
+    covers: str = ""
+
+
+def load_clip_specs(path: str) -> List[ClipSpec]:
+    """``configs/synthetic_testset.json`` -> clip specs (ValueError naming the file and entry)."""
+    with open(path) as f:
+        try:
+            doc = json.load(f)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    out = []
+    for i, c in enumerate(doc.get("clips", [])):
+        try:
+            spec = ClipSpec(name=str(c["name"]), seed=int(c["seed"]), n_frames=int(c["frames"]),
+                            scene=str(c.get("scene", "street")), script=tuple(c.get("script", ())),
+                            v0=float(c.get("v0", 5.0)), covers=str(c.get("covers", "")))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: clips[{i}] is malformed ({exc!r}); needs name, seed, frames") from None
+        if spec.seed < TEST_SEED_BASE:
+            raise ValueError(f"{path}: clips[{i}] seed {spec.seed} is below TEST_SEED_BASE={TEST_SEED_BASE}")
+        if spec.scene not in PRESETS:
+            raise ValueError(f"{path}: clips[{i}] scene {spec.scene!r} unknown; choose from {sorted(PRESETS)}")
+        out.append(spec)
+    if not out:
+        raise ValueError(f"{path}: no clips listed")
+    return out
 
 
 @dataclass
@@ -44,6 +101,11 @@ class SynthConfig:
         render_scale: the camera image is rendered at this fraction of ``image_size`` and resized
             up to it (0.5 by default: keeps generation >= 5 frames/s at 1936 x 1216; the model's
             input is 640 x 400, below the rendered resolution).
+        randomize: draw the rig, scene type, driving style, radar noise levels and camera look
+            per clip (True by default); False keeps VoD's rig (``T_cam_radar`` as given), the
+            "street" scene, the default style and the profile's noise.
+        clip_specs: explicit clips (the test set) instead of ``n_clips`` random ones.
+        allow_test_seeds: permit a dataset ``seed`` >= TEST_SEED_BASE (the test-set space).
     """
 
     n_clips: int = 4
@@ -60,6 +122,32 @@ class SynthConfig:
     split: Tuple[float, float, float] = (0.6, 0.15, 0.25)
     density: float = 1.0
     render_scale: float = 0.5
+    randomize: bool = True
+    clip_specs: Optional[Tuple[ClipSpec, ...]] = None
+    allow_test_seeds: bool = False
+
+    def __post_init__(self):
+        if self.clip_specs is not None:
+            self.clip_specs = tuple(self.clip_specs)
+            self.n_clips = len(self.clip_specs)
+        if self.seed >= TEST_SEED_BASE and not self.allow_test_seeds:
+            raise ValueError(f"seed: {self.seed} is in the held-out test-set seed space (>= {TEST_SEED_BASE}); "
+                             "training / validation data must use seeds below it (allow_test_seeds to override)")
+        if self.seed < 0:
+            raise ValueError(f"seed: must be >= 0, got {self.seed}")
+
+    def frames_of(self, c: int) -> int:
+        return self.clip_specs[c].n_frames if self.clip_specs else self.n_frames
+
+    def first_id_of(self, c: int) -> int:
+        return self.first_frame_id + sum(self.frames_of(i) for i in range(c))
+
+    def total_frames(self) -> int:
+        return sum(self.frames_of(c) for c in range(self.n_clips))
+
+    def clip_key(self, c: int) -> Tuple[int, int]:
+        """The seed entropy prefix of clip c (see the module docstring)."""
+        return (self.clip_specs[c].seed, 0) if self.clip_specs else (self.seed, c)
 
     def radar_profile(self) -> RadarProfile:
         if isinstance(self.profile, RadarProfile):
@@ -76,10 +164,14 @@ class SynthConfig:
         return P
 
     def clip_names(self) -> List[str]:
+        if self.clip_specs:
+            return [s.name for s in self.clip_specs]
         return [f"{self.clip_prefix}_{c:03d}" for c in range(self.n_clips)]
 
     def split_table(self) -> Dict[str, List[str]]:
         names = self.clip_names()
+        if self.clip_specs:
+            return {"train": [], "val": [], "test": names}
         n = len(names)
         n_test = int(round(self.split[2] * n)) if n >= 2 else 0
         n_val = max(1, int(round(self.split[1] * n))) if n >= 3 and self.split[1] > 0 else 0
@@ -99,24 +191,97 @@ class ClipTruth:
     kinds: List[np.ndarray] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class CameraLook:
+    """Per-clip camera rendition: exposure gain, per-channel (BGR) colour gains, gamma, Gaussian
+    blur (sigma in rendered pixels; 0 = none) and sensor noise (std, grey levels)."""
+
+    gain: float = 1.0
+    colour: Tuple[float, float, float] = (1.0, 1.0, 1.0)
+    gamma: float = 1.0
+    blur: float = 0.0
+    noise: float = 0.0
+
+    def apply(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.blur > 0.05:
+            img = cv2.GaussianBlur(img, (0, 0), self.blur)
+        lut = np.arange(256, dtype=np.float64) / 255.0
+        out = []
+        for ch in range(3):
+            t = np.clip(255.0 * (lut ** self.gamma) * self.gain * self.colour[ch], 0, 255).astype(np.uint8)
+            out.append(cv2.LUT(img[..., ch], t))
+        img = cv2.merge(out)
+        if self.noise > 0.05:
+            n = rng.normal(0.0, self.noise, img.shape[:2]).astype(np.float32)
+            img = cv2.add(img.astype(np.float32), n[..., None].repeat(3, axis=2)).clip(0, 255).astype(np.uint8)
+        return img
+
+
+def random_look(rng: np.random.Generator) -> CameraLook:
+    return CameraLook(gain=float(rng.uniform(0.65, 1.35)), colour=tuple(float(v) for v in rng.uniform(0.88, 1.12, 3)),
+                      gamma=float(rng.uniform(0.8, 1.25)), blur=float(rng.choice([0.0, rng.uniform(0.3, 1.6)])),
+                      noise=float(rng.uniform(0.0, 5.0)))
+
+
+def random_noise_profile(rng: np.random.Generator, base: RadarProfile) -> RadarProfile:
+    """The base profile with this clip's sensor noise levels and false-return rates (a spread
+    around the base values: sensors, weather and mounting differ between drives)."""
+    f = lambda lo, hi: float(rng.uniform(lo, hi))
+    return replace(base, sigma_range=base.sigma_range * f(0.7, 1.4), sigma_az_deg=base.sigma_az_deg * f(0.7, 1.4),
+                   sigma_el_deg=base.sigma_el_deg * f(0.7, 1.4), sigma_vr=base.sigma_vr * f(0.6, 1.6),
+                   el_outlier_frac=base.el_outlier_frac * f(0.5, 1.5), clutter_frac=base.clutter_frac * f(0.6, 1.6),
+                   ghost_frac=base.ghost_frac * f(0.5, 1.6), sidelobe_frac=base.sidelobe_frac * f(0.5, 1.6),
+                   score_temperature=base.score_temperature * f(0.8, 1.2))
+
+
 class ClipSimulator:
-    """Trajectory + world + renderer of one clip; ``frame(k)`` produces frame k's files."""
+    """Trajectory + world + rig + renderer of one clip; ``frame(k)`` produces frame k's files.
+
+    Attributes set per clip: ``rig`` (:class:`fourdrvo.data.synthetic.rig.Rig`), ``scene_type``,
+    ``style`` (driving), ``profile`` (radar noise levels), ``look`` (camera), ``T_cam_radar``.
+    """
 
     def __init__(self, cfg: SynthConfig, clip_index: int, with_images: bool = True):
         self.cfg, self.c = cfg, clip_index
-        self.profile = cfg.radar_profile()
-        rng = np.random.default_rng([cfg.seed, clip_index, 0])
-        self.traj: Trajectory = simulate_trajectory(rng, cfg.n_frames)
-        self.scene: Scene = build_scene(rng, self.traj, density=cfg.density)
+        key = list(cfg.clip_key(clip_index))
+        spec = cfg.clip_specs[clip_index] if cfg.clip_specs else None
+        self.n_frames = cfg.frames_of(clip_index)
+        base = cfg.radar_profile()
+        rr = np.random.default_rng(key + [4])
+        if cfg.randomize:
+            self.rig: Rig = random_rig(rr)
+            names = list(SCENE_WEIGHTS)
+            self.scene_type = spec.scene if spec else str(rr.choice(names, p=list(SCENE_WEIGHTS.values())))
+            self.style: DrivingStyle = random_style(rr)
+            self.profile = random_noise_profile(rr, base)
+            self.look = random_look(rr)
+            self.T_cam_radar = self.rig.T_cam_radar()
+        else:
+            self.rig = replace(vod_rig(), radar_height=base.radar_height)
+            self.scene_type = spec.scene if spec else "street"
+            self.style = DrivingStyle()
+            self.profile = base
+            self.look = CameraLook()
+            self.T_cam_radar = np.asarray(cfg.T_cam_radar, dtype=np.float64)
+        self.profile = replace(self.profile, radar_height=self.rig.radar_height)
+        rng = np.random.default_rng(key + [0])
+        self.traj: Trajectory = simulate_trajectory(rng, self.n_frames, style=self.style,
+                                                    script=spec.script if spec else (),
+                                                    v0=spec.v0 if spec else None)
+        self.scene: Scene = build_scene(rng, self.traj, density=cfg.density, preset=self.scene_type)
         lo, hi = self.profile.n_fov
-        x = np.empty(cfg.n_frames)
+        x = np.empty(self.n_frames)
         x[0] = rng.standard_normal()
-        for k in range(1, cfg.n_frames):          # smoothly varying detection count (AR(1))
+        for k in range(1, self.n_frames):          # smoothly varying detection count (AR(1))
             x[k] = 0.9 * x[k - 1] + np.sqrt(1 - 0.81) * rng.standard_normal()
         self.n_target = np.round((lo + hi) / 2 + (hi - lo) / 2 * np.tanh(0.8 * x)).astype(int)
-        self.T_cam_radar = np.asarray(cfg.T_cam_radar, dtype=np.float64)
-        self.T_body_radar = make_pose(np.eye(3), np.array([0.0, 0.0, self.profile.radar_height]))
+        self.T_body_radar = self.rig.T_body_radar()
+        self.T_body_cam = self.T_body_radar @ invert_pose(self.T_cam_radar)
         self.T_odom_radar = self.traj.T_world_body @ self.T_body_radar
+        # radar velocity: the body's plus the yaw-rate lever-arm term w x r (r = body -> radar, world)
+        r_w = np.einsum("kij,j->ki", self.traj.T_world_body[:, :3, :3], self.T_body_radar[:3, 3])
+        w = self.traj.yaw_rate
+        self.v_radar_world = self.traj.v_world + np.stack([-w * r_w[:, 1], w * r_w[:, 0], np.zeros_like(w)], axis=1)
         self.P2 = cfg.P2()
         self.calib = Calibration(P2=self.P2, T_cam_radar=self.T_cam_radar)
         # fixed map and UTM frames (VoD ships all three; only odomToCamera is used for odometry)
@@ -130,38 +295,47 @@ class ClipSimulator:
         K_render[0] *= self.render_size[0] / W
         K_render[1] *= self.render_size[1] / H
         self.renderer = Renderer(self.scene, K_render, self.render_size,
-                                 np.random.default_rng([cfg.seed, clip_index, 1])) if with_images else None
+                                 np.random.default_rng(key + [1])) if with_images else None
         self.radar_calib = format_calib(self.P2, self.T_cam_radar)
         self.lidar_calib = format_calib(self.P2, VOD_T_CAM_LIDAR)
+        self._key = key
+
+    def rig_record(self) -> str:
+        """The clip's ``clips/<name>.rig.json``: rig, scene type, style and radar noise levels."""
+        d = json.loads(self.rig.to_json())
+        d["scene_type"] = self.scene_type
+        d["driving_style"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.style).items()}
+        d["radar_profile"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.profile).items()}
+        d["camera_look"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.look).items()}
+        return json.dumps(d, indent=1) + "\n"
 
     def frame_id(self, k: int) -> int:
-        return self.cfg.first_frame_id + self.c * self.cfg.n_frames + k
+        return self.cfg.first_id_of(self.c) + k
 
     def radar(self, k: int) -> Tuple[np.ndarray, np.ndarray]:
-        rng = np.random.default_rng([self.cfg.seed, self.c, 2, k])
-        v_world = self.traj.v_world[k]         # the radar sits above the body origin: same velocity
-        return simulate_scan(self.scene, self.T_odom_radar[k], v_world, float(self.traj.times[k]),
+        rng = np.random.default_rng(self._key + [2, k])
+        return simulate_scan(self.scene, self.T_odom_radar[k], self.v_radar_world[k], float(self.traj.times[k]),
                              int(self.n_target[k]), rng, self.profile, self.calib, self.cfg.image_size)
 
     def image(self, k: int) -> np.ndarray:
         T_world_cam = self.T_odom_radar[k] @ invert_pose(self.T_cam_radar)
         img = self.renderer.render(T_world_cam, float(self.traj.times[k]))
+        img = self.look.apply(img, np.random.default_rng(self._key + [5, k]))
         if self.render_size != tuple(self.cfg.image_size):
             img = cv2.resize(img, tuple(self.cfg.image_size), interpolation=cv2.INTER_LINEAR)
         return img
 
     def _lidar_scan(self, k: int) -> np.ndarray:
         """Geometry-only LiDAR stand-in float32 ``[M, 4]`` (x, y, z, reflectance) in the LiDAR
-        frame: static scatterers within 60 m plus a ground ring. It exists so the lidar/ folder is
-        complete for tools that expect it; fourdrvo never reads it."""
+        frame: points on the surfaces within 60 m plus a ground ring. It exists so the lidar/
+        folder is complete for tools that expect it; fourdrvo never reads it."""
         n = self.cfg.lidar_points
         if n <= 0:
             return np.zeros((0, 4), np.float32)
-        rng = np.random.default_rng([self.cfg.seed, self.c, 3, k])
+        rng = np.random.default_rng(self._key + [3, k])
         T_world_lidar = self.T_odom_radar[k] @ invert_pose(self.T_cam_radar) @ VOD_T_CAM_LIDAR
         o = T_world_lidar[:3, 3]
-        sc = self.scene.sc_pos
-        pts = sc[np.linalg.norm(sc[:, :2] - o[None, :2], axis=1) < 60.0]
+        pts = surface_points(self.scene, self.T_odom_radar[k], float(self.traj.times[k]), rng)
         r = np.sqrt(rng.uniform(4.0, 900.0, n)); a = rng.uniform(-np.pi, np.pi, n)
         ground = np.stack([o[0] + r * np.cos(a), o[1] + r * np.sin(a), np.zeros(n)], axis=1)
         pts = np.concatenate([pts, ground])
@@ -193,9 +367,22 @@ class ClipSimulator:
         return kinds if keep_kinds else None
 
 
+#: thread pools that would otherwise start one thread per core in every worker process
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
+              "VECLIB_MAXIMUM_THREADS")
+
+
+def _init_worker():
+    # The env (THREAD_ENV = 1) was set before the process started, so numpy's BLAS read it at
+    # import; OpenCV and torch (if something imported it) are capped here.
+    cv2.setNumThreads(1)
+    import sys
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
 def _work(args):
     cfg, out, c, k0, k1 = args
-    cv2.setNumThreads(1)
     sim = ClipSimulator(cfg, c)
     w = VodWriter(out)
     for k in range(k0, k1):
@@ -203,48 +390,87 @@ def _work(args):
     return k1 - k0
 
 
-def generate_dataset(out: str, cfg: SynthConfig, workers: int = 1, progress: bool = True,
-                     keep_kinds: bool = False) -> List[ClipTruth]:
-    """Write ``cfg.n_clips`` clips of ``cfg.n_frames`` frames under ``out`` (VoD layout + clips/).
+def planned_files(cfg: SynthConfig) -> List[str]:
+    """Every file (relative to the output root) a run of ``cfg`` writes, the manifest included."""
+    from fourdrvo.data.vod import frame_stem
 
-    Returns the generator's ground truth per clip (true ``T_odom_radar`` per frame). With
-    ``workers > 1`` clips are cut into chunks of frames that run in separate processes.
+    files = [MANIFEST]
+    for c, name in enumerate(cfg.clip_names()):
+        files += [f"clips/{name}.txt", f"clips/{name}.rig.json"]
+        for k in range(cfg.frames_of(c)):
+            stem = frame_stem(cfg.first_id_of(c) + k)
+            for sensor in ("radar", "lidar"):
+                files += [f"{sensor}/training/velodyne/{stem}.bin", f"{sensor}/training/calib/{stem}.txt",
+                          f"{sensor}/training/image_2/{stem}.jpg", f"{sensor}/training/pose/{stem}.json"]
+    files.append("clips/split.json")
+    return files
+
+
+def generate_dataset(out: str, cfg: SynthConfig, workers: int = 1, progress: bool = True,
+                     keep_kinds: bool = False, overwrite: bool = False) -> List[ClipTruth]:
+    """Write ``cfg.n_clips`` clips under ``out`` (VoD layout + clips/ with ``<name>.txt``,
+    ``<name>.rig.json`` and ``split.json``, + ``synth_manifest.json``).
+
+    ``out`` must be empty or absent; with ``overwrite`` a folder an earlier run wrote is replaced
+    (only the files of its manifest are removed; anything else there makes it refuse). Returns the
+    generator's ground truth per clip (true ``T_odom_radar`` per frame). With ``workers > 1``
+    clips are cut into chunks of frames that run in separate processes.
     """
     from tqdm import tqdm
 
-    if cfg.n_frames < 2:
-        raise ValueError("n_frames must be >= 2 (odometry needs frame pairs)")
+    for c in range(cfg.n_clips):
+        if cfg.frames_of(c) < 2:
+            raise ValueError("n_frames must be >= 2 (odometry needs frame pairs)")
     cfg.radar_profile()
+    files = planned_files(cfg)
+    prepare_output(out, files, overwrite)
     writer = VodWriter(out)
     truths = []
-    bar = tqdm(total=cfg.n_clips * cfg.n_frames, unit="frame", desc="synth", disable=not progress)
+    bar = tqdm(total=cfg.total_frames(), unit="frame", desc="synth", disable=not progress)
+    sims = []
     if workers <= 1:
         for c in range(cfg.n_clips):
             sim = ClipSimulator(cfg, c)
             kinds = []
-            for k in range(cfg.n_frames):
+            for k in range(sim.n_frames):
                 kk = sim.write_frame(writer, k, keep_kinds)
                 if keep_kinds:
                     kinds.append(kk)
                 bar.update(1)
-            truths.append(ClipTruth(cfg.clip_names()[c], [sim.frame_id(k) for k in range(cfg.n_frames)],
+            sims.append(sim)
+            truths.append(ClipTruth(cfg.clip_names()[c], [sim.frame_id(k) for k in range(sim.n_frames)],
                                     sim.T_odom_radar.copy(), kinds))
     else:
         # as few tasks as keep every worker busy: each task pays a process start and a scene build
-        per_clip = max(1, -(-workers // cfg.n_clips))
-        chunk = -(-cfg.n_frames // per_clip)
-        tasks = [(cfg, out, c, k0, min(k0 + chunk, cfg.n_frames))
-                 for c in range(cfg.n_clips) for k0 in range(0, cfg.n_frames, chunk)]
-        # spawn, not fork: forking a process that already runs OpenCV / torch thread pools can deadlock
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-            for n in ex.map(_work, tasks):
-                bar.update(n)
+        tasks = []
+        for c in range(cfg.n_clips):
+            nf = cfg.frames_of(c)
+            per_clip = max(1, -(-workers // cfg.n_clips))
+            chunk = max(-(-nf // per_clip), 1)
+            tasks += [(cfg, out, c, k0, min(k0 + chunk, nf)) for k0 in range(0, nf, chunk)]
+        saved = {k: os.environ.get(k) for k in THREAD_ENV}
+        os.environ.update({k: "1" for k in THREAD_ENV})
+        try:
+            # spawn, not fork: forking a process that already runs OpenCV / torch thread pools can deadlock
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_init_worker) as ex:
+                for n in ex.map(_work, tasks):
+                    bar.update(n)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
         for c in range(cfg.n_clips):
             sim = ClipSimulator(cfg, c, with_images=False)
-            truths.append(ClipTruth(cfg.clip_names()[c], [sim.frame_id(k) for k in range(cfg.n_frames)],
+            sims.append(sim)
+            truths.append(ClipTruth(cfg.clip_names()[c], [sim.frame_id(k) for k in range(sim.n_frames)],
                                     sim.T_odom_radar.copy()))
     bar.close()
-    for t in truths:
+    for t, sim in zip(truths, sims):
         writer.write_clip(t.name, t.frame_ids)
+        writer.write_text(f"clips/{t.name}.rig.json", sim.rig_record())
     writer.write_split(cfg.split_table())
+    writer.finish_manifest(files)
     return truths

@@ -1,68 +1,96 @@
-"""4D radar simulation: which scatterers return, with what noise, Doppler and RCS.
+"""4D radar simulation: detections drawn anew every scan on the scene's extended surfaces.
 
-Per frame (all in the radar frame: x forward, y left, z up):
+A real automotive radar (the ZF FRGen21 of View-of-Delft) reports a few hundred peaks of its
+range-azimuth-Doppler spectrum per scan; where on a wall a peak appears depends on the aspect
+angle (specular glints sit where the surface faces the sensor), on fading and on which
+resolution cell wins. So no scatterer is fixed in the world here. Per scan:
 
-1. candidates: static wall scatterers, parked cars and poles, and the moving objects' scatterers
-   (with their world velocity, including the yaw-rate term), within ``max_range`` and the radar's
-   azimuth / elevation field of view;
-2. occlusion: a 0.5 deg azimuth ray cast against facades (tall) and cars, cyclists and fences
-   (low: a point above them stays visible);
-3. detection: a Gumbel-top-k draw on ``RCS - 10 * range_exponent * log10(r)`` (a radar-equation
-   like score with a random fading term) picks the frame's number of detections, separately for
-   points that will pass the camera field-of-view / |z| <= 3 m filter and for the rest;
-4. clutter (ground and random returns) and multipath ghosts (a real detection mirrored behind a
-   visible facade, RCS reduced) are added;
-5. measurement noise on range, azimuth and elevation; ``v_r`` = radial component of the point's
-   velocity relative to the sensor (negative = approaching) + noise, and ``v_r_compensated`` =
-   ``v_r + u . v_sensor`` (the radial component of the absolute velocity, from the true ego motion);
-   RCS = base RCS by surface + per-detection fluctuation; time = 0.
+1. surfaces: every vertical face near the sensor (facades, fences and hedges, the four sides of
+   parked cars, bicycles, poles and tree trunks, of the moving cars, cyclists and pedestrians)
+   and the kerb lines; faces turned away from the sensor are dropped;
+2. candidates: a Poisson number of points per face (``density`` per metre by kind, plus corner
+   and wheel reflectors on cars) at uniformly random positions on the face, fresh every scan;
+3. reflectivity: base RCS by kind + a specular lobe ``spec_gain * exp(-(incidence / spec_width)^2)``
+   + ``20 log10 cos(incidence)`` (grazing surfaces fade), so the strong returns of a wall sit at
+   the foot of the perpendicular from the sensor and slide along the wall as the car moves;
+4. visibility: the field of view (azimuth, elevation, range) and occlusion by a 0.5 deg azimuth
+   ray cast against facades (tall) and fences / cars (low: a ray above them passes);
+5. detection: score = RCS - 10 * range_exponent * log10(r) + a Gumbel fading term; one detection
+   per range-azimuth resolution cell (the strongest), then the scan's number of detections inside
+   the camera field of view (``n_target``) and outside it are the top scores;
+6. false returns: multipath ghosts (a detection mirrored behind a visible facade), sidelobes
+   (copies of the strongest detections at the same range, a few degrees off in azimuth, much
+   weaker), ground clutter and random clutter (some with random Doppler);
+7. measurement noise on range, azimuth and (coarse) elevation, with a heavy-tailed share of
+   elevation errors (ground-bounce multipath); ``v_r`` = radial velocity relative to the sensor
+   (negative = approaching) + noise (extra spread on pedestrians and cyclists: limbs, wheels),
+   ``v_r_compensated = v_r + u . v_sensor``; RCS = the detection's reflectivity + fluctuation.
+
+Geometry is computed in a *level* frame (the radar origin, the radar's heading, world z up) so
+that heights above the ground are exact whatever the radar's mounting pitch / roll; points are
+reported in the radar frame (x forward, y left, z up).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Dict, Optional, Tuple
+from dataclasses import dataclass
+from typing import Dict, Tuple
 
 import numpy as np
 
-from fourdrvo.data.synthetic.scene import (CAR, CLUTTER, CYCLIST, FACADE, FENCE, GHOST, GROUND, PARKED_CAR,
-                                           PEDESTRIAN, POLE, RCS_MAX, RCS_MIN, RCS_MODEL, Scene)
+from fourdrvo.data.synthetic.scene import (BICYCLE, CAR, CLUTTER, CYCLIST, FACADE, FENCE, GHOST, GROUND, KERB,
+                                           PARKED_CAR, PEDESTRIAN, POLE, RCS_MAX, RCS_MIN, RCS_MODEL, SIDELOBE,
+                                           TREE, Scene)
 from fourdrvo.data.vod import Calibration, fov_mask
 
 
 @dataclass(frozen=True)
 class RadarProfile:
     """Sensor model. ``n_fov`` is the range of the per-frame number of detections that pass the
-    camera field-of-view and |z| <= 3 m filter (VoD: about 180-230, notes 1.2)."""
+    camera field-of-view and |z| <= 3 m filter (VoD: about 180-300, notes 1.2)."""
 
     name: str = "vod"
     n_fov: Tuple[int, int] = (185, 295)
     out_fov_ratio: float = 0.35        # detections outside that filter, relative to n_fov
-    max_range: float = 95.0
+    max_range: float = 100.0
     az_fov_deg: float = 75.0
     el_fov_deg: float = 16.0
-    sigma_range: float = 0.10          # m (range resolution 0.2 m)
-    sigma_az_deg: float = 0.6
-    sigma_el_deg: float = 1.2          # the ZF FRGen21 elevation is coarse
-    sigma_vr: float = 0.08             # m/s
+    range_res: float = 0.2             # m, one detection per range x azimuth cell
+    az_res_deg: float = 1.5
+    sigma_range: float = 0.10          # m
+    sigma_az_deg: float = 0.8
+    sigma_el_deg: float = 2.5          # the ZF FRGen21 elevation is coarse
+    el_outlier_frac: float = 0.12      # share of detections with a gross elevation error
+    el_outlier_deg: float = 7.0
+    sigma_vr: float = 0.10             # m/s
     sigma_rcs: float = 3.0             # dB fluctuation per detection
-    clutter_frac: float = 0.06
-    ghost_frac: float = 0.04
+    clutter_frac: float = 0.08
+    ghost_frac: float = 0.05
+    sidelobe_frac: float = 0.04
     range_exponent: float = 1.6        # score = RCS - 10 * range_exponent * log10(r)
+    el_beam_db: float = 12.0           # antenna gain loss (dB) at the edge of the elevation field
+    az_beam_db: float = 4.0            # ... and of the azimuth field
     score_temperature: float = 7.0     # dB scale of the Gumbel fading term
-    radar_height: float = 0.484        # m above ground (from VoD's T_cam_radar and 1.30 m camera height)
+    density: float = 1.0               # scales the candidate density of every surface
+    radar_height: float = 0.484        # m above ground (VoD's T_cam_radar and 1.30 m camera height)
 
 
 PROFILES: Dict[str, RadarProfile] = {
     "vod": RadarProfile(),
     # the paper's in-house radar returns about twice as many points (sampled to N = 512)
-    "dense": RadarProfile(name="dense", n_fov=(440, 580), max_range=100.0, sigma_az_deg=0.4,
-                          sigma_el_deg=0.8, sigma_range=0.08),
+    "dense": RadarProfile(name="dense", n_fov=(440, 580), max_range=100.0, sigma_az_deg=0.5,
+                          sigma_el_deg=1.2, sigma_range=0.08, az_res_deg=1.0, density=2.0),
 }
 
-
-def _rot2(yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    return c, s
+# per kind: candidates per metre of face, extra candidates per face, height band (m above the
+# ground), specular gain (dB) and lobe width (deg)
+_DENSITY = {FACADE: 3.0, FENCE: 2.0, KERB: 0.25, PARKED_CAR: 4.0, CAR: 4.0, BICYCLE: 3.0, CYCLIST: 4.0,
+            PEDESTRIAN: 6.0, POLE: 3.0, TREE: 4.0}
+_EXTRA = {PARKED_CAR: 1.0, CAR: 1.0, POLE: 0.6, TREE: 0.4, PEDESTRIAN: 0.4, CYCLIST: 0.5, BICYCLE: 0.3}
+_BAND = {PARKED_CAR: (0.2, 1.1), CAR: (0.2, 1.1), BICYCLE: (0.2, 1.0), CYCLIST: (0.2, 1.8), PEDESTRIAN: (0.1, 1.8),
+         POLE: (0.0, 6.0), TREE: (0.0, 2.6)}
+_SPEC = {FACADE: (18.0, 5.0), FENCE: (10.0, 8.0), KERB: (10.0, 4.0), PARKED_CAR: (14.0, 8.0), CAR: (14.0, 8.0),
+         BICYCLE: (4.0, 20.0), CYCLIST: (4.0, 20.0), PEDESTRIAN: (0.0, 30.0), POLE: (0.0, 90.0), TREE: (0.0, 90.0)}
+_BLOCKS = (PARKED_CAR, CAR, CYCLIST)
 
 
 def _ray_hits(dirs: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -80,7 +108,8 @@ def _ray_hits(dirs: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _box_edges(c, yaw, dims):
-    """Box footprints -> 4 edge segments each: (a [4B, 2], b [4B, 2])."""
+    """Box footprints -> 4 edge segments each, counter-clockwise (outward normal = (e_y, -e_x)):
+    (a [4B, 2], b [4B, 2])."""
     if len(c) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     l, w = dims[:, 0] / 2, dims[:, 1] / 2
@@ -94,6 +123,193 @@ def _box_edges(c, yaw, dims):
     return a, b
 
 
+@dataclass
+class _Faces:
+    """Vertical faces of one scan (level frame): segment ends, height band, kind, the owning
+    object's planar velocity ``v [S, 2]``, yaw rate ``w [S]`` and centre ``c [S, 2]``, and an
+    outward normal ``n [S, 2]`` (zero: two-sided, e.g. walls)."""
+    a: np.ndarray
+    b: np.ndarray
+    z0: np.ndarray
+    z1: np.ndarray
+    kind: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+    c: np.ndarray
+    n: np.ndarray
+
+
+def _faces(scene: Scene, to_level, o_xy: np.ndarray, t: float, max_r: float):
+    """Every face within ``max_r`` of the sensor, plus the occluder lists (tall, low + heights)."""
+    A, B, Z0, Z1, K, V, W, C, N = [], [], [], [], [], [], [], [], []
+
+    def add(a, b, z0, z1, kind, v=None, w=None, c=None, n=None):
+        m = len(a)
+        if m == 0:
+            return
+        A.append(a); B.append(b); Z0.append(z0); Z1.append(z1); K.append(kind)
+        V.append(np.zeros((m, 2)) if v is None else v); W.append(np.zeros(m) if w is None else w)
+        C.append(a if c is None else c); N.append(np.zeros((m, 2)) if n is None else n)
+
+    near_w = np.minimum(np.linalg.norm(scene.wall_p0 - o_xy, axis=1),
+                        np.linalg.norm(scene.wall_p1 - o_xy, axis=1)) < max_r + 10 if len(scene.wall_p0) else \
+        np.zeros(0, bool)
+    wa, wb = to_level(scene.wall_p0[near_w]), to_level(scene.wall_p1[near_w])
+    wh, wk = scene.wall_h[near_w], scene.wall_kind[near_w]
+    add(wa, wb, np.zeros(len(wa)), np.minimum(wh, 8.0), wk)
+    tall = wk == FACADE
+    occ_tall = (wa[tall], wb[tall])
+    low_a, low_b, low_h = [wa[~tall]], [wb[~tall]], [wh[~tall]]
+    if len(scene.kerb_p0):
+        near_k = np.linalg.norm(scene.kerb_p0 - o_xy, axis=1) < max_r
+        ka, kb = to_level(scene.kerb_p0[near_k]), to_level(scene.kerb_p1[near_k])
+        add(ka, kb, np.full(len(ka), 0.02), np.full(len(ka), 0.14), np.full(len(ka), KERB))
+
+    def add_boxes(c_w, yaw, dims, kinds, v=None, w=None):
+        if len(c_w) == 0:
+            return
+        c = to_level(c_w)
+        yaw_l = yaw - to_level.yaw
+        a, b = _box_edges(c, yaw_l, dims)
+        e = b - a
+        n = np.stack([e[:, 1], -e[:, 0]], axis=1) / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9)
+        k4 = np.repeat(kinds, 4)
+        mid = 0.5 * (a + b)
+        facing = (n * (-mid)).sum(1) > 0                          # the sensor is the origin
+        band = np.array([_BAND[k] for k in k4]).reshape(-1, 2)
+        z1 = np.minimum(band[:, 1], np.repeat(dims[:, 2], 4))
+        vv = None if v is None else np.repeat(to_level.rot(v), 4, axis=0)
+        ww = None if w is None else np.repeat(w, 4)
+        cc = np.repeat(c, 4, axis=0)
+        f = facing
+        add(a[f], b[f], band[f, 0], z1[f], k4[f], None if vv is None else vv[f], None if ww is None else ww[f],
+            cc[f], n[f])
+        blk = np.isin(k4, _BLOCKS)
+        low_a.append(a[blk]); low_b.append(b[blk]); low_h.append(np.repeat(dims[:, 2], 4)[blk])
+
+    if len(scene.box_c):
+        nb = np.linalg.norm(scene.box_c - o_xy, axis=1) < max_r + 5
+        add_boxes(scene.box_c[nb], scene.box_yaw[nb], scene.box_dims[nb], scene.box_kind[nb])
+    if len(scene.mov_s0):
+        mc, myaw, mv, mw = scene.mover_state(t)
+        nm = np.linalg.norm(mc - o_xy, axis=1) < max_r + 5
+        add_boxes(mc[nm], myaw[nm], scene.mov_dims[nm], scene.mov_kind[nm], mv[nm], mw[nm])
+    cat = lambda L, shape: np.concatenate(L) if L else np.zeros(shape)
+    faces = _Faces(cat(A, (0, 2)), cat(B, (0, 2)), cat(Z0, (0,)), cat(Z1, (0,)), cat(K, (0,)).astype(int),
+                   cat(V, (0, 2)), cat(W, (0,)), cat(C, (0, 2)), cat(N, (0, 2)))
+    return faces, occ_tall, (np.concatenate(low_a), np.concatenate(low_b), np.concatenate(low_h))
+
+
+class _Level:
+    """World -> level frame (radar origin, radar heading, world z up) for planar points."""
+
+    def __init__(self, o_xy: np.ndarray, yaw: float):
+        self.o, self.yaw = o_xy, yaw
+        c, s = np.cos(yaw), np.sin(yaw)
+        self.R = np.array([[c, -s], [s, c]])                      # level -> world
+
+    def __call__(self, xy):
+        return (np.asarray(xy) - self.o) @ self.R
+
+    def rot(self, v):
+        return np.asarray(v) @ self.R
+
+
+def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float):
+    """Fresh random points on the faces: positions (level frame, z above ground), kind, velocity
+    (level frame, 3-vector) and RCS (aspect-dependent)."""
+    L = np.linalg.norm(f.b - f.a, axis=1)
+    dens = np.array([_DENSITY.get(k, 1.0) for k in f.kind]) * density
+    extra = np.array([_EXTRA.get(k, 0.0) for k in f.kind]) * density
+    cnt = rng.poisson(L * dens + extra)
+    idx = np.repeat(np.arange(len(L)), cnt)
+    n = len(idx)
+    u = rng.random(n)
+    kind = f.kind[idx]
+    car = np.isin(kind, (CAR, PARKED_CAR))
+    # cars: a share of the candidates sits on corners and wheel arches (strong, stable reflectors)
+    corner = car & (rng.random(n) < 0.3)
+    u[corner] = np.array([0.03, 0.2, 0.8, 0.97])[rng.integers(4, size=int(corner.sum()))] + rng.normal(0, 0.02, int(corner.sum()))
+    u = np.clip(u, 0.0, 1.0)
+    xy = f.a[idx] + u[:, None] * (f.b[idx] - f.a[idx])
+    z = f.z0[idx] + rng.random(n) * (f.z1[idx] - f.z0[idx])
+    z[corner] = rng.uniform(0.3, 0.7, int(corner.sum()))
+    # velocity of a point of a rigid planar body: v_c + w x (p - c)
+    d = xy - f.c[idx]
+    w = f.w[idx]
+    vel = np.zeros((n, 3))
+    vel[:, 0] = f.v[idx, 0] - w * d[:, 1]
+    vel[:, 1] = f.v[idx, 1] + w * d[:, 0]
+    # incidence angle between the face normal and the line of sight (walls: their own normal)
+    e = f.b[idx] - f.a[idx]
+    nrm = np.stack([-e[:, 1], e[:, 0]], axis=1) / np.maximum(L[idx, None], 1e-9)
+    los = -xy / np.maximum(np.linalg.norm(xy, axis=1, keepdims=True), 1e-9)
+    cos_i = np.clip(np.abs((nrm * los).sum(1)), 0.0, 1.0)
+    inc = np.degrees(np.arccos(cos_i))
+    base = np.array([RCS_MODEL[k] for k in kind]).reshape(-1, 2)
+    spec = np.array([_SPEC[k] for k in kind]).reshape(-1, 2)
+    round_ = np.isin(kind, (POLE, TREE, PEDESTRIAN))            # no preferred aspect
+    rcs = rng.normal(base[:, 0], base[:, 1]) + spec[:, 0] * np.exp(-(inc / spec[:, 1]) ** 2) + \
+        np.where(round_, 0.0, 20.0 * np.log10(np.maximum(cos_i, 0.03)))
+    rcs[corner] += rng.normal(12.0, 5.0, int(corner.sum()))
+    return np.concatenate([xy, z[:, None]], axis=1), kind, vel, rcs
+
+
+def _occluded(p: np.ndarray, occ_tall, occ_low, o_z: float, az_fov: float) -> np.ndarray:
+    """bool: level-frame points hidden behind a facade, or behind a low object the ray passes
+    below (ray height at the occluder < the occluder's height)."""
+    bin_w = np.deg2rad(0.5)
+    n_bins = int(np.ceil(2 * az_fov / bin_w))
+    centers = -az_fov + (np.arange(n_bins) + 0.5) * bin_w
+    dirs = np.stack([np.cos(centers), np.sin(centers)], axis=1)
+    hit_tall = _ray_hits(dirs, *occ_tall)
+    tall_hit = hit_tall.min(1) if hit_tall.shape[1] else np.full(n_bins, np.inf)
+    la, lb, lh = occ_low
+    hit_low = _ray_hits(dirs, la, lb)
+    if hit_low.shape[1]:
+        j = hit_low.argmin(1)
+        low_hit = hit_low[np.arange(n_bins), j]
+        low_hgt = lh[j]
+    else:
+        low_hit = np.full(n_bins, np.inf); low_hgt = np.zeros(n_bins)
+    rh = np.hypot(p[:, 0], p[:, 1])
+    az = np.arctan2(p[:, 1], p[:, 0])
+    b = np.clip(((az + az_fov) / bin_w).astype(int), 0, n_bins - 1)
+    margin = 0.3
+    occl = rh > tall_hit[b] + margin
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ray_z = o_z + (p[:, 2] - o_z) * low_hit[b] / np.maximum(rh, 1e-6)
+    occl |= (rh > low_hit[b] + margin) & (ray_z < low_hgt[b])
+    return occl, hit_tall, tall_hit
+
+
+def surface_points(scene: Scene, T_world_sensor: np.ndarray, t: float, rng: np.random.Generator,
+                   density: float = 4.0, max_range: float = 60.0) -> np.ndarray:
+    """World points ``[M, 3]`` drawn on every face within ``max_range`` that faces the sensor (no
+    occlusion, no noise): a geometry stand-in for a dense scanner (the LiDAR folder)."""
+    o = T_world_sensor[:3, 3]
+    yaw = float(np.arctan2(T_world_sensor[1, 0], T_world_sensor[0, 0]))
+    lev = _Level(o[:2], yaw)
+    faces, _, _ = _faces(scene, lev, o[:2], t, max_range)
+    pl, _, _, _ = _sample_candidates(faces, rng, density)
+    pl = pl[np.linalg.norm(pl[:, :2], axis=1) < max_range]
+    return np.concatenate([pl[:, :2] @ lev.R.T + o[:2], pl[:, 2:3]], axis=1)
+
+
+def _measure(pts: np.ndarray, rng: np.random.Generator, profile: RadarProfile) -> np.ndarray:
+    """Measurement noise in spherical coordinates: range, azimuth and (coarse, heavy-tailed)
+    elevation."""
+    n = len(pts)
+    if n == 0:
+        return np.zeros((0, 3))
+    r = np.linalg.norm(pts, axis=1) + rng.normal(0, profile.sigma_range, n)
+    a = np.arctan2(pts[:, 1], pts[:, 0]) + rng.normal(0, np.deg2rad(profile.sigma_az_deg), n)
+    sig_e = np.where(rng.random(n) < profile.el_outlier_frac, profile.el_outlier_deg, profile.sigma_el_deg)
+    e = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])) + rng.normal(0, 1.0, n) * np.deg2rad(sig_e)
+    r = np.maximum(r, 0.5)
+    return np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], axis=1)
+
+
 def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.ndarray, t: float,
                   n_target: int, rng: np.random.Generator, profile: RadarProfile, calib: Calibration,
                   image_size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
@@ -101,174 +317,138 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
 
     Args:
         T_world_radar: float64 ``[4, 4]`` true radar pose; ``v_radar_world`` ``[3]`` its velocity.
-        n_target: detections wanted inside the camera FOV / |z| <= 3 m filter (incl. clutter/ghosts).
+        n_target: detections wanted inside the camera FOV / |z| <= 3 m filter (incl. false returns).
         calib, image_size: used for that filter (fourdrvo.data.vod.fov_mask).
     Returns:
         ``points`` float32 ``[N, 7]`` (x, y, z, RCS, v_r, v_r_compensated, time) and ``kind`` int
-        ``[N]`` (scene kinds; CLUTTER / GHOST for the false returns).
+        ``[N]`` (scene kinds; CLUTTER / GHOST / SIDELOBE for the false returns).
     """
     R = T_world_radar[:3, :3]
     o = T_world_radar[:3, 3]
+    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    lev = _Level(o[:2], yaw)
+    # level frame (x = radar heading, z = world up, origin at the radar) -> radar frame
+    c, s = np.cos(yaw), np.sin(yaw)
+    R_wl = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    R_rl = R.T @ R_wl
     max_r = profile.max_range
-    pos_w, vel_w, rcs, kind = [scene.sc_pos], [np.zeros_like(scene.sc_pos)], [scene.sc_rcs], [scene.sc_kind]
-    # static boxes near the sensor
-    near = np.nonzero(np.linalg.norm(scene.box_c - o[None, :2], axis=1) < max_r + 5)[0] if len(scene.box_c) else []
-    for i in near:
-        loc, r = scene.box_sc[i]
-        co, si = _rot2(scene.box_yaw[i])
-        p = np.stack([scene.box_c[i, 0] + co * loc[:, 0] - si * loc[:, 1],
-                      scene.box_c[i, 1] + si * loc[:, 0] + co * loc[:, 1], loc[:, 2]], axis=1)
-        pos_w.append(p); vel_w.append(np.zeros_like(p)); rcs.append(r); kind.append(np.full(len(p), scene.box_kind[i]))
-    # moving objects
-    mc, myaw, mv, mw = scene.mover_state(t) if len(scene.mov_s0) else (np.zeros((0, 2)),) * 4
-    near_m = np.nonzero(np.linalg.norm(mc - o[None, :2], axis=1) < max_r + 5)[0] if len(mc) else []
-    for i in near_m:
-        loc, r = scene.mov_sc[i]
-        co, si = _rot2(myaw[i])
-        dx = co * loc[:, 0] - si * loc[:, 1]
-        dy = si * loc[:, 0] + co * loc[:, 1]
-        p = np.stack([mc[i, 0] + dx, mc[i, 1] + dy, loc[:, 2]], axis=1)
-        v = np.stack([mv[i, 0] - mw[i] * dy, mv[i, 1] + mw[i] * dx, np.zeros_like(dx)], axis=1)
-        pos_w.append(p); vel_w.append(v); rcs.append(r); kind.append(np.full(len(p), scene.mov_kind[i]))
-    pos_w = np.concatenate(pos_w); vel_w = np.concatenate(vel_w)
-    rcs = np.concatenate(rcs); kind = np.concatenate(kind).astype(int)
+    az_fov = np.deg2rad(profile.az_fov_deg)
 
-    # ---- radar frame, FOV
-    p = (pos_w - o[None]) @ R                   # = R^T (p_w - o)
-    v_obj = vel_w @ R
-    v_sen = R.T @ v_radar_world
+    faces, occ_tall, occ_low = _faces(scene, lev, o[:2], t, max_r)
+    pl, kind, vel_l, rcs = _sample_candidates(faces, rng, profile.density)
+    ground_z = pl[:, 2].copy()
+    pl[:, 2] -= o[2]                                              # heights -> relative to the radar
+    p = pl @ R_rl.T                                               # radar frame
     rh = np.hypot(p[:, 0], p[:, 1])
     rr = np.linalg.norm(p, axis=1)
     az = np.arctan2(p[:, 1], p[:, 0])
     el = np.arctan2(p[:, 2], rh)
-    keep = (rr > 1.0) & (rr < max_r) & (np.abs(az) < np.deg2rad(profile.az_fov_deg)) & \
-           (np.abs(el) < np.deg2rad(profile.el_fov_deg))
-
-    # ---- occlusion by a 0.5 deg azimuth ray cast
-    bin_w = np.deg2rad(0.5)
-    n_bins = int(np.ceil(2 * np.deg2rad(profile.az_fov_deg) / bin_w))
-    centers = -np.deg2rad(profile.az_fov_deg) + (np.arange(n_bins) + 0.5) * bin_w
-    dirs = np.stack([np.cos(centers), np.sin(centers)], axis=1)
-
-    def to_r2(xy):
-        q = np.concatenate([xy - o[None, :2], np.zeros((len(xy), 1))], axis=1) @ R
-        return q[:, :2]
-
-    tall = scene.wall_kind == FACADE
-    wd0 = np.linalg.norm(scene.wall_p0 - o[None, :2], axis=1)
-    wd1 = np.linalg.norm(scene.wall_p1 - o[None, :2], axis=1)
-    wnear = np.minimum(wd0, wd1) < max_r + 10
-    ti = tall & wnear
-    hit_tall = _ray_hits(dirs, to_r2(scene.wall_p0[ti]), to_r2(scene.wall_p1[ti]))
-    tall_hit = hit_tall.min(1) if hit_tall.shape[1] else np.full(n_bins, np.inf)
-    low_a, low_b, low_h = [], [], []
-    fi = (~tall) & wnear
-    low_a.append(scene.wall_p0[fi]); low_b.append(scene.wall_p1[fi]); low_h.append(scene.wall_h[fi])
-    blocking = [i for i in near if scene.box_kind[i] == PARKED_CAR]
-    if blocking:
-        a, b = _box_edges(scene.box_c[blocking], scene.box_yaw[blocking], scene.box_dims[blocking])
-        low_a.append(a); low_b.append(b); low_h.append(np.repeat(scene.box_dims[blocking, 2], 4))
-    blocking_m = [i for i in near_m if scene.mov_kind[i] in (CAR, CYCLIST)]
-    if blocking_m:
-        a, b = _box_edges(mc[blocking_m], myaw[blocking_m], scene.mov_dims[blocking_m])
-        low_a.append(a); low_b.append(b); low_h.append(np.repeat(scene.mov_dims[blocking_m, 2], 4))
-    la, lb, lh = np.concatenate(low_a), np.concatenate(low_b), np.concatenate(low_h)
-    hit_low = _ray_hits(dirs, to_r2(la), to_r2(lb))
-    if hit_low.shape[1]:
-        j = hit_low.argmin(1)
-        low_hit = hit_low[np.arange(n_bins), j]
-        low_hgt = lh[j]
-    else:
-        low_hit = np.full(n_bins, np.inf); low_hgt = np.zeros(n_bins)
-    b = np.clip(((az + np.deg2rad(profile.az_fov_deg)) / bin_w).astype(int), 0, n_bins - 1)
-    margin = 0.3
-    occl = rh > tall_hit[b] + margin
-    behind_low = rh > low_hit[b] + margin
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ray_z = p[:, 2] * low_hit[b] / np.maximum(rh, 1e-6)      # ray height (radar frame) at the occluder
-    occl |= behind_low & (ray_z < low_hgt[b] - profile.radar_height)
+    keep = (rr > 1.0) & (rr < max_r) & (np.abs(az) < az_fov) & (np.abs(el) < np.deg2rad(profile.el_fov_deg))
+    occl, hit_tall, tall_hit = _occluded(np.concatenate([pl[:, :2], ground_z[:, None]], axis=1), occ_tall, occ_low,
+                                         float(o[2]), az_fov)
     keep &= ~occl
-
     idx = np.nonzero(keep)[0]
-    in_f = fov_mask(p[idx], calib, image_size, z_max=3.0)
+    # two-way antenna pattern: the gain falls off towards the edges of the elevation / azimuth field
+    beam = -profile.el_beam_db * (el[idx] / np.deg2rad(profile.el_fov_deg)) ** 2 - \
+        profile.az_beam_db * (az[idx] / az_fov) ** 2
+    score = rcs[idx] + beam - 10.0 * profile.range_exponent * np.log10(rr[idx]) + \
+        profile.score_temperature * rng.gumbel(size=len(idx))
+    # one detection per range x azimuth resolution cell: the strongest candidate
+    cell = np.floor(rr[idx] / profile.range_res).astype(np.int64) * 100000 + \
+        np.floor(np.degrees(az[idx]) / profile.az_res_deg).astype(np.int64)
+    order = np.argsort(-score)
+    _, first = np.unique(cell[order], return_index=True)
+    win = np.sort(order[first])
+    idx, score = idx[win], score[win]
+    # measured positions (noise before the field-of-view filter, as on the real sensor)
+    meas = _measure(p[idx], rng, profile)
+    in_f = fov_mask(meas, calib, image_size, z_max=3.0)
 
-    # ---- false returns budget
+    # ---- budget
     n_target = int(n_target)
     n_clutter = int(rng.poisson(profile.clutter_frac * n_target))
     n_ghost = int(rng.poisson(profile.ghost_frac * n_target))
-    n_real_in = max(n_target - n_clutter - n_ghost, 0)
+    n_side = int(rng.poisson(profile.sidelobe_frac * n_target))
+    n_real_in = max(n_target - n_clutter - n_ghost - n_side, 0)
     n_real_out = int(round(profile.out_fov_ratio * n_target))
 
-    score = rcs[idx] - 10.0 * profile.range_exponent * np.log10(rr[idx]) + \
-        profile.score_temperature * rng.gumbel(size=len(idx))
-
     def top(mask, k):
-        cand = idx[mask]
+        cand = np.nonzero(mask)[0]
         if k >= len(cand):
             return cand
-        sc = score[mask]
-        return cand[np.argpartition(-sc, k)[:k]]
+        return cand[np.argpartition(-score[mask], k)[:k]]
 
-    sel = np.concatenate([top(in_f, n_real_in), top(~in_f, n_real_out)])
+    j = np.concatenate([top(in_f, n_real_in), top(~in_f, n_real_out)])
+    sel = idx[j]
+    meas_sel = meas[j]
     # if the scene is too open to supply enough real returns, the shortfall becomes ground clutter
     shortfall = max(0, n_real_in - int(in_f.sum()))
 
+    v_obj = vel_l @ R_rl.T
+    v_sen = R.T @ v_radar_world
     pts = p[sel]
     u = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     vr_true = ((v_obj[sel] - v_sen[None]) * u).sum(1)
     rcs_sel = rcs[sel]
     kind_sel = kind[sel]
+    vr_true = vr_true + np.where(np.isin(kind_sel, (PEDESTRIAN, CYCLIST)), rng.normal(0, 0.6, len(sel)), 0.0)
 
-    # ---- ghosts: mirror a real detection across a visible facade line
+    # ---- ghosts: mirror a real detection across a visible facade line (level frame, planar)
     g_pts, g_vr, g_rcs = [], [], []
-    if n_ghost and len(sel) and ti.any():
-        a_r = to_r2(scene.wall_p0[ti]); b_r = to_r2(scene.wall_p1[ti])
+    ta, tb = occ_tall
+    if n_ghost and len(sel) and len(ta):
         vis_walls = np.unique(hit_tall.argmin(1)[np.isfinite(tall_hit)])
+        src = pl[sel]
         for _ in range(n_ghost if len(vis_walls) else 0):
             k = int(rng.integers(len(sel)))
             w = int(vis_walls[rng.integers(len(vis_walls))])
-            a2, b2 = a_r[w], b_r[w]
-            n = np.array([-(b2 - a2)[1], (b2 - a2)[0]]); n /= np.linalg.norm(n)
-            dist_src = (pts[k, :2] - a2) @ n
-            dist_sen = (-a2) @ n
+            a2, b2 = ta[w], tb[w]
+            nn = np.array([-(b2 - a2)[1], (b2 - a2)[0]]); nn /= np.linalg.norm(nn)
+            dist_src = (src[k, :2] - a2) @ nn
+            dist_sen = (-a2) @ nn
             if np.sign(dist_src) != np.sign(dist_sen):
                 continue                               # source behind that wall: no reflection path
-            g = pts[k].copy()
-            g[:2] = pts[k, :2] - 2 * dist_src * n
+            g = src[k].copy()
+            g[:2] = src[k, :2] - 2 * dist_src * nn
             if np.linalg.norm(g) >= max_r:
                 continue
-            g_pts.append(g); g_vr.append(vr_true[k]); g_rcs.append(rcs_sel[k] - rng.uniform(6.0, 18.0))
+            g_pts.append(R_rl @ g); g_vr.append(vr_true[k]); g_rcs.append(rcs_sel[k] - rng.uniform(6.0, 18.0))
+    # ---- sidelobes of the strongest detections: same range and Doppler, a few degrees off
+    s_pts, s_vr, s_rcs = [], [], []
+    if n_side and len(sel):
+        strong = np.argsort(-rcs_sel)[:max(1, len(sel) // 10)]
+        k = strong[rng.integers(len(strong), size=n_side)]
+        off = rng.choice([-1.0, 1.0], n_side) * rng.uniform(2.5, 9.0, n_side)
+        r_k = np.linalg.norm(pts[k], axis=1)
+        a_k = np.arctan2(pts[k, 1], pts[k, 0]) + np.deg2rad(off)
+        e_k = np.arcsin(np.clip(pts[k, 2] / r_k, -1, 1))
+        s_pts = np.stack([r_k * np.cos(e_k) * np.cos(a_k), r_k * np.cos(e_k) * np.sin(a_k), r_k * np.sin(e_k)], 1)
+        s_vr = vr_true[k]
+        s_rcs = rcs_sel[k] - rng.uniform(13.0, 25.0, n_side)
     # ---- clutter: ground returns (static) and random returns, mostly inside the camera FOV
     n_ground = n_clutter // 2 + shortfall
     n_rand = n_clutter - n_clutter // 2
     n_clutter = n_ground + n_rand
     cam_half = np.deg2rad(30.0)
     az_c = np.where(rng.random(n_clutter) < 0.8, rng.uniform(-cam_half, cam_half, n_clutter),
-                    rng.uniform(-np.deg2rad(profile.az_fov_deg), np.deg2rad(profile.az_fov_deg), n_clutter))
+                    rng.uniform(-az_fov, az_fov, n_clutter))
     r_c = np.concatenate([rng.uniform(3.0, 25.0, n_ground), 2.0 + rng.gamma(2.0, 12.0, n_rand)])
     r_c = np.minimum(r_c, max_r - 1.0)
-    z_c = np.concatenate([np.full(n_ground, -profile.radar_height) + rng.normal(0, 0.05, n_ground),
-                          rng.normal(0.3, 1.0, n_rand)])
-    c_pts = np.stack([r_c * np.cos(az_c), r_c * np.sin(az_c), z_c], axis=1)
+    z_c = np.concatenate([np.full(n_ground, -o[2]) + rng.normal(0, 0.05, n_ground), rng.normal(0.3, 1.0, n_rand)])
+    c_pts = np.stack([r_c * np.cos(az_c), r_c * np.sin(az_c), z_c], axis=1) @ R_rl.T
     uc = c_pts / np.linalg.norm(c_pts, axis=1, keepdims=True)
     c_vr = -(uc @ v_sen)
     rnd = np.arange(n_clutter) >= n_ground
     c_vr[rnd] += np.where(rng.random(n_rand) < 0.4, rng.normal(0, 2.5, n_rand), 0.0)
     c_rcs = np.concatenate([rng.normal(*RCS_MODEL[GROUND], n_ground), rng.normal(*RCS_MODEL[CLUTTER], n_rand)])
 
-    all_pts = np.concatenate([pts, np.array(g_pts).reshape(-1, 3), c_pts])
-    all_vr = np.concatenate([vr_true, np.array(g_vr), c_vr])
-    all_rcs = np.concatenate([rcs_sel, np.array(g_rcs), c_rcs])
-    all_kind = np.concatenate([kind_sel, np.full(len(g_pts), GHOST), np.full(n_clutter, CLUTTER)])
-
-    # ---- measurement noise in spherical coordinates
-    n = len(all_pts)
-    r = np.linalg.norm(all_pts, axis=1) + rng.normal(0, profile.sigma_range, n)
-    a = np.arctan2(all_pts[:, 1], all_pts[:, 0]) + rng.normal(0, np.deg2rad(profile.sigma_az_deg), n)
-    e = np.arctan2(all_pts[:, 2], np.hypot(all_pts[:, 0], all_pts[:, 1])) + \
-        rng.normal(0, np.deg2rad(profile.sigma_el_deg), n)
-    r = np.maximum(r, 0.5)
-    xyz = np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], axis=1)
+    false_pts = np.concatenate([np.array(g_pts).reshape(-1, 3), np.asarray(s_pts).reshape(-1, 3), c_pts])
+    xyz = np.concatenate([meas_sel, _measure(false_pts, rng, profile)])
+    all_vr = np.concatenate([vr_true, np.array(g_vr), np.asarray(s_vr), c_vr])
+    all_rcs = np.concatenate([rcs_sel, np.array(g_rcs), np.asarray(s_rcs), c_rcs])
+    all_kind = np.concatenate([kind_sel, np.full(len(g_pts), GHOST), np.full(len(s_vr), SIDELOBE),
+                               np.full(n_clutter, CLUTTER)])
+    n = len(xyz)
     v_r = all_vr + rng.normal(0, profile.sigma_vr, n)
     um = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
     v_comp = v_r + um @ v_sen

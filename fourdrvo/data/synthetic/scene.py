@@ -11,8 +11,10 @@ Everything stands on the flat ground plane z = 0 of the world (odom) frame:
   on the pavement, in both directions.
 
 Lateral offsets are measured from the road centre line (the ego path), positive to the left.
-The radar scatterers of static surfaces are sampled once here (world coordinates, base RCS in
-dBsm by surface type); objects carry a scatterer template in their own box frame.
+A :class:`ScenePreset` (old town, wide road, campus, parking lot) sets the street width, what lines
+it and how busy it is; ``build_scene`` draws one per clip. The scene holds only geometry (surfaces
+and objects): radar detections are drawn anew on those surfaces every scan (``radar.py``), so no
+scatterer is fixed in the world.
 """
 from __future__ import annotations
 
@@ -24,24 +26,73 @@ import numpy as np
 from fourdrvo.data.synthetic.trajectory import Trajectory
 
 # surface / object kinds (also used to pick RCS and colours)
-FACADE, FENCE, POLE, PARKED_CAR, CAR, CYCLIST, PEDESTRIAN, CLUTTER, GHOST, GROUND, TREE, KERB = range(12)
+FACADE, FENCE, POLE, PARKED_CAR, CAR, CYCLIST, PEDESTRIAN, CLUTTER, GHOST, GROUND, TREE, KERB, BICYCLE, \
+    SIDELOBE = range(14)
 KIND_NAMES = ("facade", "fence", "pole", "parked_car", "car", "cyclist", "pedestrian", "clutter", "ghost", "ground",
-              "tree", "kerb")
+              "tree", "kerb", "parked_bicycle", "sidelobe")
+#: kinds that move (their points carry a non-zero absolute radial velocity)
+MOVING_KINDS = (CAR, CYCLIST, PEDESTRIAN)
 
 # base RCS (mean, std) in dBsm per kind; VoD spans about -57..+51 dBsm (notes 1.2)
 RCS_MODEL = {FACADE: (2.0, 6.0), FENCE: (-2.0, 5.0), POLE: (8.0, 4.0), PARKED_CAR: (6.0, 6.0),
              CAR: (6.0, 6.0), CYCLIST: (-3.0, 4.0), PEDESTRIAN: (-8.0, 4.0), CLUTTER: (-15.0, 7.0),
-             GROUND: (-14.0, 5.0), TREE: (-1.0, 5.0), KERB: (-9.0, 5.0)}
+             GROUND: (-14.0, 5.0), TREE: (-1.0, 5.0), KERB: (-9.0, 5.0), BICYCLE: (-6.0, 4.0)}
 RCS_MIN, RCS_MAX = -57.0, 51.0
 
 # object dimensions (length, width, height) ranges
 DIMS = {CAR: ((3.8, 4.9), (1.65, 1.95), (1.4, 1.65)), PARKED_CAR: ((3.8, 4.9), (1.65, 1.95), (1.4, 1.7)),
         CYCLIST: ((1.6, 1.9), (0.5, 0.7), (1.6, 1.85)), PEDESTRIAN: ((0.4, 0.6), (0.4, 0.6), (1.6, 1.9)),
-        POLE: ((0.12, 0.2), (0.12, 0.2), (3.5, 8.0)), TREE: ((0.3, 0.6), (0.3, 0.6), (5.0, 10.0))}
+        POLE: ((0.12, 0.2), (0.12, 0.2), (3.5, 8.0)), TREE: ((0.3, 0.6), (0.3, 0.6), (5.0, 10.0)),
+        BICYCLE: ((1.6, 1.8), (0.35, 0.5), (0.95, 1.1))}
 
-EGO_LANE, ONCOMING_LANE, BIKE_LANE = 0.0, 3.3, -2.7
-PARKED_RIGHT, PARKED_LEFT = -4.4, 5.8
-PAVEMENT_RIGHT, PAVEMENT_LEFT = -6.6, 7.9
+EGO_LANE = 0.0
+
+
+@dataclass(frozen=True)
+class ScenePreset:
+    """What lines a street and how busy it is (offsets in m from the ego lane, left positive;
+    rates per 100 m of road; probabilities per block)."""
+
+    name: str
+    facade_right: Tuple[float, float]          # lateral distance ranges of the facades
+    facade_left: Tuple[float, float]
+    facade_prob: float                         # a block is a facade (else maybe a fence / hedge)
+    fence_prob: float
+    facade_height: Tuple[float, float]
+    parked_right: float                        # parked-car lines (offset); None-like = nan: none
+    parked_left: float
+    parked_prob: float                         # a stretch of kerb has a row of parked cars
+    bicycle_rate: float                        # parked bicycles (rows) per 100 m
+    pole_spacing: Tuple[float, float]
+    tree_prob: float
+    oncoming_lane: float
+    bike_lane: float
+    pavement_right: float
+    pavement_left: float
+    kerb_right: float
+    kerb_left: float
+    car_rate: float                            # oncoming cars per 100 m (ego-lane cars: half)
+    cyclist_rate: float
+    pedestrian_rate: float
+
+
+PRESETS = {
+    # narrow brick streets of an old town: facades 4-7 m from the lane, parked bicycles, few cars
+    "old_town": ScenePreset("old_town", (3.6, 5.0), (5.5, 7.0), 0.92, 0.5, (6.0, 14.0), float("nan"), 4.6, 0.3,
+                            6.0, (12.0, 25.0), 0.2, 2.9, -2.0, -3.2, 4.4, -2.0, 3.8, 0.6, 2.5, 2.5),
+    # the default city street of the older generator (VoD's Delft suburbs)
+    "street": ScenePreset("street", (8.2, 10.5), (9.6, 12.0), 0.82, 0.6, (5.0, 16.0), -4.4, 5.8, 0.55,
+                          0.8, (15.0, 35.0), 0.5, 3.3, -2.7, -6.6, 7.9, -3.4, 4.7, 1.6, 1.6, 1.2),
+    # wide arterial road: distant facades, central reservation fences, more and faster traffic
+    "wide_road": ScenePreset("wide_road", (13.0, 22.0), (16.0, 26.0), 0.6, 0.7, (8.0, 25.0), -6.5, float("nan"),
+                             0.25, 0.0, (20.0, 40.0), 0.6, 3.6, -4.2, -8.5, 11.0, -5.0, 7.2, 3.0, 1.0, 0.4),
+    # campus: isolated buildings set back, hedges, trees, many cyclists and pedestrians
+    "campus": ScenePreset("campus", (10.0, 25.0), (10.0, 25.0), 0.45, 0.7, (8.0, 20.0), float("nan"), float("nan"),
+                          0.0, 3.0, (18.0, 35.0), 0.8, 3.1, -2.6, -5.5, 6.5, -3.2, 4.5, 0.5, 3.5, 3.0),
+    # parking lot: rows of parked cars either side, few walls, slow traffic
+    "parking": ScenePreset("parking", (18.0, 30.0), (18.0, 30.0), 0.35, 0.5, (4.0, 10.0), -3.6, 4.6, 0.9,
+                           0.5, (20.0, 40.0), 0.3, 2.8, -2.2, -9.0, 9.5, -3.0, 4.0, 1.0, 0.4, 1.2),
+}
 
 
 class Road:
@@ -101,13 +152,10 @@ class Scene:
     mov_color: np.ndarray          # [M, 3]
     # lane markings: ground quads [Q, 4, 2]
     markings: np.ndarray
-    # static radar scatterers (world) and their base RCS / kind
-    sc_pos: np.ndarray             # [S, 3]
-    sc_rcs: np.ndarray             # [S]
-    sc_kind: np.ndarray            # [S]
-    # per-object scatterer templates in the box frame (x along length, y along width, z up)
-    box_sc: List[Tuple[np.ndarray, np.ndarray]] = field(default_factory=list)   # static boxes
-    mov_sc: List[Tuple[np.ndarray, np.ndarray]] = field(default_factory=list)   # moving objects
+    # kerb stones: ground-level line segments [K, 2] (radar targets only; not rendered)
+    kerb_p0: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    kerb_p1: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    preset: str = "street"
 
     def mover_state(self, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Moving objects at time ``t``: centres ``[M, 2]``, yaw ``[M]``, velocity ``[M, 2]``,
@@ -128,24 +176,6 @@ def _rcs(rng, kind, n):
     return np.clip(rng.normal(m, s, n), RCS_MIN, RCS_MAX)
 
 
-def _box_template(rng, kind, dims) -> Tuple[np.ndarray, np.ndarray]:
-    """Radar scatterers on an object's surface, box frame; cars get a few strong corner returns."""
-    l, w, h = dims
-    n = {CAR: 16, PARKED_CAR: 14, CYCLIST: 6, PEDESTRIAN: 4, POLE: 3, TREE: 10}[kind]
-    # points on the box perimeter (uniform by length), heights in the reflective band
-    per = 2 * (l + w)
-    u = rng.uniform(0, per, n)
-    x = np.where(u < l, u - l / 2, np.where(u < l + w, l / 2, np.where(u < 2 * l + w, l / 2 - (u - l - w), -l / 2)))
-    y = np.where(u < l, -w / 2, np.where(u < l + w, -w / 2 + (u - l), np.where(u < 2 * l + w, w / 2, w / 2 - (u - 2 * l - w))))
-    zmax = min(h, 4.0) if kind in (POLE, PEDESTRIAN, CYCLIST, TREE) else min(h, 1.1)
-    z = rng.uniform(0.25, zmax, n)
-    rcs = _rcs(rng, CAR if kind == PARKED_CAR else kind, n)
-    if kind in (CAR, PARKED_CAR):
-        strong = rng.random(n) < 0.12
-        rcs[strong] = np.clip(rng.normal(22.0, 7.0, strong.sum()), RCS_MIN, RCS_MAX)
-    return np.stack([x, y, z], axis=1), rcs
-
-
 def _color(rng, kind) -> np.ndarray:
     if kind in (CAR, PARKED_CAR):
         palette = np.array([[40, 40, 40], [200, 200, 205], [30, 30, 150], [140, 60, 20], [230, 230, 230],
@@ -158,8 +188,15 @@ def _color(rng, kind) -> np.ndarray:
     return np.clip(c, 0, 255).astype(np.uint8)
 
 
-def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0) -> Scene:
-    """Lay out a world around the clip's road (deterministic given ``rng``)."""
+def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0,
+                preset: "ScenePreset | str" = "street") -> Scene:
+    """Lay out a world around the clip's road (deterministic given ``rng``) in the style of
+    ``preset`` (a :class:`ScenePreset` or a key of :data:`PRESETS`)."""
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"preset: unknown scene type {preset!r}; choose from {sorted(PRESETS)}")
+        preset = PRESETS[preset]
+    P = preset
     road = Road(traj.road_xy, traj.road_s)
     s_lo = float(traj.s.min()) - 40.0
     s_hi = float(traj.s.max()) + 140.0
@@ -185,14 +222,16 @@ def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0
 
     for side in (-1.0, 1.0):
         s = s_lo
+        rng_d = P.facade_right if side < 0 else P.facade_left
+        kerb = abs(P.kerb_right if side < 0 else P.kerb_left)
         while s < s_hi:
             length = rng.uniform(8.0, 35.0)
-            if rng.random() < 0.82 * min(1.0, density):
-                d = side * (rng.uniform(8.2, 10.5) if side < 0 else rng.uniform(9.6, 12.0))
-                add_run(s, min(s + length, s_hi), d, rng.uniform(5.0, 16.0), FACADE, int(rng.integers(6)))
-            elif rng.random() < 0.6:
-                d = side * (rng.uniform(6.6, 7.4) if side < 0 else rng.uniform(7.9, 8.8))
-                add_run(s, min(s + length, s_hi), d, rng.uniform(1.0, 1.4), FENCE, int(rng.integers(2)))
+            if rng.random() < P.facade_prob * min(1.0, density):
+                d = side * rng.uniform(*rng_d)
+                add_run(s, min(s + length, s_hi), d, rng.uniform(*P.facade_height), FACADE, int(rng.integers(6)))
+            elif rng.random() < P.fence_prob:
+                d = side * rng.uniform(kerb + 1.5, max(kerb + 2.0, min(rng_d[0], kerb + 5.0)))
+                add_run(s, min(s + length, s_hi), d, rng.uniform(0.8, 1.6), FENCE, int(rng.integers(2)))
             s += length + (rng.uniform(0.0, 10.0) if rng.random() < 0.4 else 0.0)
 
     # ---------------------------------------------------------------- static boxes
@@ -205,25 +244,35 @@ def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0
         dims = [rng.uniform(*r) for r in DIMS[kind]]
         b_c.append(p[0]); b_yaw.append(h[0] + yaw_off); b_dims.append(dims); b_kind.append(kind)
 
-    for side, d_pole in ((-1.0, -5.8), (1.0, 7.0)):
+    for side in (-1.0, 1.0):
+        kerb = P.kerb_right if side < 0 else P.kerb_left
+        d_pole = kerb + side * 0.6
         s = s_lo + rng.uniform(0, 20)
         while s < s_hi:
             add_box(s, d_pole + rng.uniform(-0.3, 0.3), POLE)
-            s += rng.uniform(15.0, 35.0) / max(density, 0.2)
+            s += rng.uniform(*P.pole_spacing) / max(density, 0.2)
         s = s_lo + rng.uniform(0, 15)
         while s < s_hi:           # street trees on the pavement, in rows with gaps
-            if rng.random() < 0.5:
-                add_box(s, d_pole + side * rng.uniform(0.4, 1.0), TREE)
+            if rng.random() < P.tree_prob:
+                add_box(s, d_pole + side * rng.uniform(0.4, 1.5), TREE)
             s += rng.uniform(7.0, 14.0) / max(density, 0.2)
-        s = s_lo + rng.uniform(0, 10)
-        d_park = PARKED_RIGHT if side < 0 else PARKED_LEFT
-        while s < s_hi:
-            if rng.random() < 0.55:
-                n_row = int(rng.integers(1, 6))
-                for _ in range(n_row):
-                    add_box(s, d_park + rng.uniform(-0.2, 0.2), PARKED_CAR, rng.normal(0, 0.04))
-                    s += rng.uniform(5.2, 6.5)
-            s += rng.uniform(6.0, 30.0)
+        d_park = P.parked_right if side < 0 else P.parked_left
+        if np.isfinite(d_park):
+            s = s_lo + rng.uniform(0, 10)
+            while s < s_hi:
+                if rng.random() < P.parked_prob:
+                    n_row = int(rng.integers(1, 8))
+                    for _ in range(n_row):
+                        add_box(s, d_park + rng.uniform(-0.2, 0.2), PARKED_CAR, rng.normal(0, 0.04))
+                        s += rng.uniform(5.2, 6.5)
+                s += rng.uniform(4.0, 30.0)
+        # parked bicycles: racks of 3-12 bikes across the pavement, against the facades
+        n_racks = int(rng.poisson(P.bicycle_rate * (s_hi - s_lo) / 100.0 / 2.0))
+        for _ in range(n_racks):
+            s0 = rng.uniform(s_lo, s_hi)
+            d_b = kerb + side * rng.uniform(0.8, 1.6)
+            for j in range(int(rng.integers(3, 13))):
+                add_box(s0 + 0.65 * j, d_b, BICYCLE, np.pi / 2 + rng.normal(0, 0.15))
 
     # ---------------------------------------------------------------- moving objects
     m_s0, m_speed, m_dir, m_d, m_dims, m_kind = [], [], [], [], [], []
@@ -232,7 +281,7 @@ def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0
 
     def add_mover(kind, d, direction, speed, s_range):
         s0 = rng.uniform(*s_range)
-        if kind == CAR and d == EGO_LANE:
+        if kind == CAR and direction > 0 and abs(d - EGO_LANE) < 1.5:
             # same lane as the ego car: keep it well ahead of the ego at every frame
             gap = s0 + speed * times - ego_s
             if gap.min() < 9.0:
@@ -242,16 +291,18 @@ def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0
 
     span = (s_lo - 60.0, s_hi + 60.0)
     n_per_100m = lambda rate: int(rng.poisson(rate * (span[1] - span[0]) / 100.0 * density))
-    for _ in range(n_per_100m(1.6)):
-        add_mover(CAR, ONCOMING_LANE + rng.uniform(-0.3, 0.3), -1.0, rng.uniform(3.0, 12.0), (span[0], span[1] + 12.0 * t_end))
-    for _ in range(n_per_100m(0.8)):
-        add_mover(CAR, EGO_LANE + rng.uniform(-0.2, 0.2), 1.0, rng.uniform(3.0, 12.0), (float(ego_s[0]) + 10.0, span[1]))
-    for _ in range(n_per_100m(1.6)):
+    v_hi = 16.0 if P.name == "wide_road" else 12.0
+    for _ in range(n_per_100m(P.car_rate)):
+        add_mover(CAR, P.oncoming_lane + rng.uniform(-0.3, 0.3), -1.0, rng.uniform(3.0, v_hi),
+                  (span[0], span[1] + v_hi * t_end))
+    for _ in range(n_per_100m(P.car_rate / 2)):
+        add_mover(CAR, EGO_LANE + rng.uniform(-0.2, 0.2), 1.0, rng.uniform(3.0, v_hi), (float(ego_s[0]) + 10.0, span[1]))
+    for _ in range(n_per_100m(P.cyclist_rate)):
         direction = rng.choice([-1.0, 1.0])
-        add_mover(CYCLIST, BIKE_LANE + rng.uniform(-0.4, 0.4) + (0.0 if direction > 0 else -1.0), direction,
+        add_mover(CYCLIST, P.bike_lane + rng.uniform(-0.4, 0.4) + (0.0 if direction > 0 else -0.8), direction,
                   rng.uniform(2.5, 6.5), span)
-    for _ in range(n_per_100m(1.2)):
-        side = rng.choice([PAVEMENT_RIGHT, PAVEMENT_LEFT])
+    for _ in range(n_per_100m(P.pedestrian_rate)):
+        side = rng.choice([P.pavement_right, P.pavement_left])
         add_mover(PEDESTRIAN, side + rng.uniform(-0.5, 0.5), rng.choice([-1.0, 1.0]), rng.uniform(0.8, 1.7), span)
 
     # ---------------------------------------------------------------- lane markings
@@ -262,44 +313,27 @@ def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0
         quads.append(p)
     s = s_lo - (s_lo % 6.0)
     while s < s_hi:
-        strip(s, s + 3.0, 1.65, 0.12)          # dashed centre line
+        strip(s, s + 3.0, P.oncoming_lane / 2, 0.12)          # dashed centre line
         s += 6.0
     s = s_lo
     while s < s_hi:
         strip(s, s + 4.0, -1.9, 0.15)          # solid edge line (in pieces so it follows turns)
-        strip(s, s + 4.0, 5.0, 0.15)
+        strip(s, s + 4.0, P.oncoming_lane + 1.7, 0.15)
         s += 4.0
     markings = np.array(quads) if quads else np.zeros((0, 4, 2))
     if len(markings):
-        ok = road.distance(markings.reshape(-1, 2)).reshape(-1, 4).max(1) < 5.6
+        ok = road.distance(markings.reshape(-1, 2)).reshape(-1, 4).max(1) < P.oncoming_lane + 2.3
         markings = markings[ok]
 
-    # ---------------------------------------------------------------- static wall scatterers
-    sc_pos, sc_rcs, sc_kind = [], [], []
-    for p0, p1, h, kind in zip(w_p0, w_p1, w_h, w_kind):
-        L = np.linalg.norm(p1 - p0)
-        n = max(1, int(L / (0.2 if kind == FACADE else 0.35)))
-        u = (np.arange(n) + rng.random(n)) / n
-        xy = p0[None] + u[:, None] * (p1 - p0)[None]
-        # most returns come from the lower storey (the radar's elevation field is narrow)
-        z = np.where(rng.random(n) < 0.8, rng.uniform(0.15, min(h, 4.0), n), rng.uniform(0.15, min(h, 9.0), n))
-        sc_pos.append(np.concatenate([xy, z[:, None]], axis=1)); sc_rcs.append(_rcs(rng, kind, n))
-        sc_kind.append(np.full(n, kind))
-    # kerbs and road-surface irregularities (drains, patches): weak static returns near the ground
-    for d in (-3.4, 4.7):
-        ss = np.arange(s_lo, s_hi, 0.6) + rng.uniform(0, 0.6, int(np.ceil((s_hi - s_lo) / 0.6)))[:len(np.arange(s_lo, s_hi, 0.6))]
-        xy, _ = road.offset(ss, np.full(len(ss), d) + rng.normal(0, 0.1, len(ss)))
-        ok = road.distance(xy) > abs(d) - 0.5
-        xy = xy[ok]
-        sc_pos.append(np.concatenate([xy, rng.uniform(0.02, 0.15, (len(xy), 1))], axis=1))
-        sc_rcs.append(_rcs(rng, KERB, len(xy))); sc_kind.append(np.full(len(xy), KERB))
-    ss = rng.uniform(s_lo, s_hi, int((s_hi - s_lo) * 0.4))
-    xy, _ = road.offset(ss, rng.uniform(-3.0, 4.5, len(ss)))
-    sc_pos.append(np.concatenate([xy, np.zeros((len(xy), 1))], axis=1))
-    sc_rcs.append(_rcs(rng, GROUND, len(xy))); sc_kind.append(np.full(len(xy), GROUND))
-    sc_pos = np.concatenate(sc_pos) if sc_pos else np.zeros((0, 3))
-    sc_rcs = np.concatenate(sc_rcs) if sc_rcs else np.zeros(0)
-    sc_kind = np.concatenate(sc_kind) if sc_kind else np.zeros(0, dtype=int)
+    # ---------------------------------------------------------------- kerbs (radar only)
+    k_p0, k_p1 = [], []
+    for d in (preset.kerb_right, preset.kerb_left):
+        ss = np.arange(s_lo, s_hi, 4.0)
+        pts, _ = road.offset(ss, np.full(len(ss), d))
+        ok = road.distance(pts) > abs(d) - 0.5
+        for i in range(len(ss) - 1):
+            if ok[i] and ok[i + 1]:
+                k_p0.append(pts[i]); k_p1.append(pts[i + 1])
 
     box_dims = np.array(b_dims).reshape(-1, 3)
     box_kind = np.array(b_kind, dtype=int)
@@ -313,7 +347,6 @@ def build_scene(rng: np.random.Generator, traj: Trajectory, density: float = 1.0
         box_color=np.array([_color(rng, k) for k in box_kind]).reshape(-1, 3),
         mov_s0=np.array(m_s0), mov_speed=np.array(m_speed), mov_dir=np.array(m_dir), mov_d=np.array(m_d),
         mov_dims=mov_dims, mov_kind=mov_kind, mov_color=np.array([_color(rng, k) for k in mov_kind]).reshape(-1, 3),
-        markings=markings, sc_pos=sc_pos, sc_rcs=sc_rcs, sc_kind=sc_kind,
-        box_sc=[_box_template(rng, k, d) for k, d in zip(box_kind, box_dims)],
-        mov_sc=[_box_template(rng, k, d) for k, d in zip(mov_kind, mov_dims)],
+        markings=markings, kerb_p0=np.array(k_p0).reshape(-1, 2), kerb_p1=np.array(k_p1).reshape(-1, 2),
+        preset=preset.name,
     )

@@ -5,7 +5,11 @@ curvature kappa) driven by a random sequence of manoeuvres. Limits keep it VoD-l
 (notes/model-and-data.md 1.5: ~0.3 m/frame typical, <= 1.5 m/frame, yaw <= ~5 deg/frame):
 speed 0..15 m/s, acceleration -3..+2 m/s^2, lateral acceleration <= 3 m/s^2, yaw rate <= 0.85 rad/s
 (4.9 deg per 0.1 s frame). Small smooth roll/pitch (suspension) and a 1 cm bounce make the poses
-full 6-DoF.
+full 6-DoF. The body origin is the rear-axle centre on the ground (the unicycle's turning point).
+
+Manoeuvres come from a per-clip :class:`DrivingStyle` (cruise speeds, how often and how long it
+stops, with occasional long standstills at traffic lights, how sharp it turns), or from a fixed
+``script`` (the held-out test clips) continued by the style once the script is used up.
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ class Trajectory:
             before the start and after the end) sampled every ``road_step`` metres.
         road_s: float64 ``[R]`` arc length of ``road_xy`` (same origin as ``s``).
         times: float64 ``[M]`` frame times (s).
+        yaw_rate: float64 ``[M]`` body yaw rate (rad/s) at each frame.
     """
 
     T_world_body: np.ndarray
@@ -45,38 +50,78 @@ class Trajectory:
     road_xy: np.ndarray
     road_s: np.ndarray
     times: np.ndarray
+    yaw_rate: np.ndarray = None
 
 
-def _maneuvers(rng: np.random.Generator):
-    """Endless random manoeuvre generator: (kind, parameter dict)."""
+@dataclass(frozen=True)
+class DrivingStyle:
+    """How a clip is driven (drawn per clip by :func:`random_style`)."""
+
+    cruise: tuple = (1.5, 6.5)        # m/s, typical straight-road speeds
+    fast_prob: float = 0.2            # share of straights driven at up to V_MAX
+    p_turn: float = 0.35
+    p_stop: float = 0.15
+    hold: tuple = (0.8, 3.5)          # s, a short stop (stop-and-go)
+    long_hold_prob: float = 0.3       # share of stops that are a standstill at a red light
+    long_hold: tuple = (5.0, 20.0)
+    turn_angle_deg: tuple = (20.0, 95.0)
+    turn_radius: tuple = (7.0, 30.0)
+
+
+def random_style(rng: np.random.Generator) -> DrivingStyle:
+    """A driving style for one clip: calm suburb to stop-and-go town traffic."""
+    lo = rng.uniform(1.0, 3.0)
+    return DrivingStyle(cruise=(lo, lo + rng.uniform(2.5, 7.0)), fast_prob=rng.uniform(0.0, 0.35),
+                        p_turn=rng.uniform(0.15, 0.45), p_stop=rng.uniform(0.05, 0.3),
+                        hold=(0.5, rng.uniform(1.5, 4.0)), long_hold_prob=rng.uniform(0.0, 0.5),
+                        long_hold=(4.0, rng.uniform(8.0, 25.0)), turn_angle_deg=(15.0, rng.uniform(60.0, 100.0)),
+                        turn_radius=(rng.uniform(5.0, 9.0), rng.uniform(15.0, 35.0)))
+
+
+def _maneuvers(rng: np.random.Generator, style: DrivingStyle, script=()):
+    """Endless manoeuvre generator: the ``script`` items first (dicts with ``kind`` = straight
+    (length m, speed m/s), turn (angle_deg, signed, left positive; radius m; speed m/s) or stop
+    (hold s)), then random ones of ``style``: (kind, parameter dict)."""
+    for item in script:
+        item = dict(item)
+        kind = item.pop("kind")
+        if kind == "turn":
+            item["angle"] = np.deg2rad(item.pop("angle_deg"))
+        if kind not in ("straight", "turn", "stop"):
+            raise ValueError(f"script: unknown manoeuvre kind {kind!r} (straight, turn, stop)")
+        yield kind, item
     while True:
         u = rng.random()
-        if u < 0.5:
-            v = rng.uniform(1.5, 6.5) if rng.random() < 0.8 else rng.uniform(6.5, V_MAX)
+        if u < 1.0 - style.p_turn - style.p_stop:
+            v = rng.uniform(*style.cruise) if rng.random() >= style.fast_prob else rng.uniform(style.cruise[1], V_MAX)
             yield "straight", {"length": rng.uniform(15.0, 70.0), "speed": v}
-        elif u < 0.85:
-            yield "turn", {"angle": np.deg2rad(rng.uniform(20.0, 95.0)) * rng.choice([-1.0, 1.0]),
-                           "radius": rng.uniform(7.0, 30.0), "speed": rng.uniform(2.5, 7.0)}
+        elif u < 1.0 - style.p_stop:
+            yield "turn", {"angle": np.deg2rad(rng.uniform(*style.turn_angle_deg)) * rng.choice([-1.0, 1.0]),
+                           "radius": rng.uniform(*style.turn_radius), "speed": rng.uniform(2.5, 7.0)}
         else:
-            yield "stop", {"hold": rng.uniform(0.8, 3.5)}
+            long = rng.random() < style.long_hold_prob
+            yield "stop", {"hold": rng.uniform(*(style.long_hold if long else style.hold))}
 
 
 def simulate_trajectory(rng: np.random.Generator, n_frames: int, road_step: float = 0.5,
-                        road_extension: float = 250.0) -> Trajectory:
-    """Simulate ``n_frames`` frames of ego motion (deterministic given ``rng``)."""
+                        road_extension: float = 250.0, style: DrivingStyle = DrivingStyle(), script=(),
+                        v0=None) -> Trajectory:
+    """Simulate ``n_frames`` frames of ego motion (deterministic given ``rng``); ``script`` and
+    ``style`` as in :func:`_maneuvers`, ``v0`` the initial speed (m/s; random 0-8 by default)."""
     h = FRAME_DT / SUBSTEPS
     n_sub = (n_frames - 1) * SUBSTEPS + 1
     x, y = rng.uniform(-200.0, 200.0, size=2)
     psi = rng.uniform(-np.pi, np.pi)
-    v = rng.uniform(0.0, 8.0)
+    v = rng.uniform(0.0, 8.0) if v0 is None else float(v0)
     kappa = 0.0
     s = 0.0
-    man = _maneuvers(rng)
+    man = _maneuvers(rng, style, script)
     kind, par = next(man)
     prog = 0.0          # progress inside the manoeuvre (distance, heading or time)
     hold_t = 0.0
     stop_phase = 0
     xs = np.empty(n_sub); ys = np.empty(n_sub); psis = np.empty(n_sub); vs = np.empty(n_sub); ss = np.empty(n_sub)
+    wz = np.zeros(n_sub)
     path_pts = [(x, y, s)]
     for i in range(n_sub):
         xs[i], ys[i], psis[i], vs[i], ss[i] = x, y, psi, v, s
@@ -92,9 +137,9 @@ def simulate_trajectory(rng: np.random.Generator, n_frames: int, road_step: floa
             # leave enough heading for the curvature ramp-down
             ramp = kappa * kappa / (2.0 * DKAPPA_DS)
             if abs(prog) + ramp >= abs(par["angle"]):
-                kind, par = "straight", {"length": rng.uniform(10.0, 40.0), "speed": rng.uniform(2.0, 8.0)}
-                prog = 0.0
-                v_t, k_t = par["speed"], 0.0
+                kind, par = next(man)
+                prog = 0.0; stop_phase = 0
+                v_t, k_t = par.get("speed", v), 0.0
         if kind == "stop":
             k_t = 0.0
             if stop_phase == 0:
@@ -105,9 +150,9 @@ def simulate_trajectory(rng: np.random.Generator, n_frames: int, road_step: floa
                 v_t = 0.0
                 hold_t += h
                 if hold_t >= par["hold"]:
-                    kind, par = "straight", {"length": rng.uniform(15.0, 60.0), "speed": rng.uniform(2.0, 7.0)}
-                    prog = 0.0
-                    v_t = par["speed"]
+                    kind, par = next(man); prog = 0.0; stop_phase = 0
+                    v_t = par.get("speed", 0.0)
+                    k_t = 0.0
         # --- longitudinal control
         a = np.clip(1.2 * (v_t - v), A_MIN, A_MAX)
         v = float(np.clip(v + a * h, 0.0, V_MAX))
@@ -119,6 +164,7 @@ def simulate_trajectory(rng: np.random.Generator, n_frames: int, road_step: floa
         k_lim = min(YAW_RATE_MAX / max(v, 1e-6), A_LAT_MAX / max(v * v, 1e-6))
         k_eff = float(np.clip(kappa, -k_lim, k_lim))
         ds = v * h
+        wz[i] = k_eff * v
         psi_new = psi + k_eff * ds
         # midpoint integration of the unicycle
         pm = 0.5 * (psi + psi_new)
@@ -162,4 +208,5 @@ def simulate_trajectory(rng: np.random.Generator, n_frames: int, road_step: floa
     after = P[-1, :2][None] + k[:, None] * d1[None]
     road_xy = np.concatenate([before, P[:, :2], after])
     road_s = np.concatenate([P[0, 2] - k[::-1], P[:, 2], P[-1, 2] + k])
-    return Trajectory(T_world_body=T, v_world=v_world, s=ss[idx], road_xy=road_xy, road_s=road_s, times=times)
+    return Trajectory(T_world_body=T, v_world=v_world, s=ss[idx], road_xy=road_xy, road_s=road_s, times=times,
+                      yaw_rate=wz[idx])

@@ -1,17 +1,82 @@
 """Writes frames in the exact View-of-Delft layout (see fourdrvo.data.vod for the format).
 
 ``radar/training/{velodyne,calib,image_2,pose}``, ``lidar/training/{velodyne,calib,image_2,pose}``,
-``clips/<name>.txt`` (one frame id per line, CMFlow style) and ``clips/split.json``.
+``clips/<name>.txt`` (one frame id per line, CMFlow style), ``clips/<name>.rig.json`` (the clip's
+sensor rig, see ``rig.py``) and ``clips/split.json``; ``synth_manifest.json`` at the root lists
+every file of the dataset (written before the first data file, ``"complete": true`` at the end),
+so that a later ``--overwrite`` removes exactly those and nothing a user put there. Every file is
+written to a temporary name and renamed into place (a reader never sees half a file).
 """
 from __future__ import annotations
 
 import json
 import os
-from typing import Dict, Iterable, List
+from typing import Dict, Iterable, List, Sequence
 
 import numpy as np
 
 from fourdrvo.data.vod import frame_stem
+
+MANIFEST = "synth_manifest.json"
+
+
+def _atomic_write(path: str, data: bytes) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _write_manifest(root: str, files: Sequence[str], complete: bool) -> None:
+    doc = {"writer": "fourdrvo synth", "complete": complete, "files": list(files)}
+    _atomic_write(os.path.join(root, MANIFEST), (json.dumps(doc, indent=0) + "\n").encode())
+
+
+def _walk_files(root: str) -> List[str]:
+    out = []
+    for d, _, fs in os.walk(root):
+        out += [os.path.relpath(os.path.join(d, f), root).replace(os.sep, "/") for f in fs]
+    return sorted(out)
+
+
+def prepare_output(root: str, files: Sequence[str], overwrite: bool) -> None:
+    """Make ``root`` ready for a dataset of ``files`` (relative paths) and write its manifest.
+
+    An absent or empty folder is used as is. A non-empty one is refused unless ``overwrite``; then
+    its ``synth_manifest.json`` must exist and list every file in it (else: refused, nothing
+    removed), and exactly those files are removed (and the folders left empty by that).
+    Raises ``FileExistsError`` naming the folder and the reason.
+    """
+    root = os.fspath(root)
+    if os.path.exists(root) and not os.path.isdir(root):
+        raise FileExistsError(f"--out: {root} exists and is not a folder")
+    present = _walk_files(root) if os.path.isdir(root) else []
+    if present:
+        if not overwrite:
+            raise FileExistsError(f"--out: {root} is not empty; choose an empty folder, or pass --overwrite to "
+                                  f"replace a dataset fourdrvo synth wrote there (only the files its {MANIFEST} lists "
+                                  "are removed)")
+        man = os.path.join(root, MANIFEST)
+        if not os.path.isfile(man):
+            raise FileExistsError(f"--out: {root} has no {MANIFEST}: it was not written by fourdrvo synth, so "
+                                  "--overwrite removes nothing there; choose another folder")
+        try:
+            with open(man) as f:
+                listed = set(json.load(f)["files"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise FileExistsError(f"--out: {man} is unreadable ({exc!r}); nothing removed") from None
+        # temporary files of an interrupted write of a listed file are ours too
+        foreign = [p for p in present if p not in listed and p.split(".tmp")[0] not in listed]
+        if foreign:
+            raise FileExistsError(f"--out: {root} holds {len(foreign)} file(s) fourdrvo synth did not write "
+                                  f"(e.g. {foreign[0]}); nothing removed, move them away first")
+        for p in present:
+            os.remove(os.path.join(root, p))
+        for d, _, _ in sorted(os.walk(root), key=lambda x: -len(x[0])):
+            if d != root and not os.listdir(d):
+                os.rmdir(d)
+    os.makedirs(root, exist_ok=True)
+    _write_manifest(root, files, complete=False)
 
 
 def _fmt(x: float) -> str:
@@ -59,21 +124,24 @@ class VodWriter:
         radar = np.ascontiguousarray(radar, dtype="<f4")
         if radar.ndim != 2 or radar.shape[1] != 7:
             raise ValueError(f"radar must be [N, 7], got {radar.shape}")
-        radar.tofile(self._path("radar", "velodyne", frame_id, ".bin"))
-        np.ascontiguousarray(lidar, dtype="<f4").tofile(self._path("lidar", "velodyne", frame_id, ".bin"))
+        _atomic_write(self._path("radar", "velodyne", frame_id, ".bin"), radar.tobytes())
+        _atomic_write(self._path("lidar", "velodyne", frame_id, ".bin"),
+                      np.ascontiguousarray(lidar, dtype="<f4").tobytes())
         for sensor, calib in (("radar", radar_calib), ("lidar", lidar_calib)):
-            with open(self._path(sensor, "calib", frame_id, ".txt"), "w") as f:
-                f.write(calib)
-            with open(self._path(sensor, "pose", frame_id, ".json"), "w") as f:
-                f.write(pose)
-            with open(self._path(sensor, "image_2", frame_id, ".jpg"), "wb") as f:
-                f.write(jpeg)
+            _atomic_write(self._path(sensor, "calib", frame_id, ".txt"), calib.encode())
+            _atomic_write(self._path(sensor, "pose", frame_id, ".json"), pose.encode())
+            _atomic_write(self._path(sensor, "image_2", frame_id, ".jpg"), jpeg)
+
+    def write_text(self, rel: str, text: str) -> None:
+        """A text file at ``rel`` (relative to the root; its folder must exist)."""
+        _atomic_write(os.path.join(self.root, rel), text.encode())
 
     def write_clip(self, name: str, frame_ids: Iterable[int]) -> None:
-        with open(os.path.join(self.root, "clips", f"{name}.txt"), "w") as f:
-            f.write("".join(f"{frame_stem(i)}\n" for i in frame_ids))
+        self.write_text(f"clips/{name}.txt", "".join(f"{frame_stem(i)}\n" for i in frame_ids))
 
     def write_split(self, split: Dict[str, List[str]]) -> None:
-        with open(os.path.join(self.root, "clips", "split.json"), "w") as f:
-            json.dump(split, f, indent=1)
-            f.write("\n")
+        self.write_text("clips/split.json", json.dumps(split, indent=1) + "\n")
+
+    def finish_manifest(self, files: Sequence[str]) -> None:
+        """Mark the dataset complete (every listed file is written)."""
+        _write_manifest(self.root, files, complete=True)
