@@ -1,10 +1,13 @@
 """Synthetic data generation speed at full VoD resolution (1936 x 1216), end to end: trajectory,
 scene, radar, rendering, JPEG encoding and writing every file of both sensor folders.
 
-    python benchmarks/bench_synth.py [--clips 2] [--frames 50] [--workers 2] [--out DIR]
+    python benchmarks/bench_synth.py [--clips 2] [--frames 50] [--workers 1 2 4 8 16] [--out DIR]
 
-Target (issue "Data"): >= 5 frames/s on 2 CPU cores. Prints frames/s for 1 and for ``--workers``
-processes, and a per-stage breakdown of one process.
+Target (issue 19): >= 5 frames/s on 2 CPU cores. Prints a per-stage breakdown of one process and
+frames/s (and frames/s per worker) for every worker count of ``--workers``. Worker processes run
+with one thread each (``generate.THREAD_ENV`` = 1 before they start, ``cv2.setNumThreads(1)``,
+``torch.set_num_threads(1)`` where torch is loaded): one OpenCV / BLAS / OpenMP pool per core in
+every worker oversubscribed the cores of the GPU machine (16 workers: 14.7 frames/s before).
 """
 from __future__ import annotations
 
@@ -28,12 +31,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clips", type=int, default=2)
     ap.add_argument("--frames", type=int, default=50)
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--profile", default="vod")
     ap.add_argument("--out", default=None, help="scratch folder (default: a temporary one, removed)")
     args = ap.parse_args()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(f"python {platform.python_version()}, opencv {cv2.__version__}, numpy {np.__version__}, "
-          f"cpus {os.cpu_count()}, image 1936x1216, profile {args.profile}")
+          f"cpus {os.cpu_count()} (usable {cores}), image 1936x1216, profile {args.profile}")
 
     cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=0, profile=args.profile)
     # per-stage breakdown, one process
@@ -45,17 +49,18 @@ def main() -> int:
         t = time.perf_counter(); cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90]); stages["jpeg"] += time.perf_counter() - t
     print("per frame, one process: " + ", ".join(f"{k} {1000 * v / 20:.1f} ms" for k, v in stages.items()))
 
-    for workers in sorted({1, args.workers}):
+    for workers in sorted(set(args.workers)):
         out = args.out or tempfile.mkdtemp(prefix="bench_synth_")
         try:
             t = time.perf_counter()
-            generate_dataset(out, cfg, workers=workers, progress=False)
+            generate_dataset(out, cfg, workers=workers, progress=False, overwrite=args.out is not None)
             dt = time.perf_counter() - t
         finally:
             if args.out is None:
                 shutil.rmtree(out, ignore_errors=True)
-        n = cfg.n_clips * cfg.n_frames
-        print(f"workers={workers}: {n} frames in {dt:.1f} s = {n / dt:.1f} frames/s (incl. setup and writing)")
+        n = cfg.total_frames()
+        print(f"workers={workers}: {n} frames in {dt:.1f} s = {n / dt:.1f} frames/s "
+              f"({n / dt / workers:.2f} per worker; incl. process start, scene build and writing)")
     return 0
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from fourdrvo.data import vod
 from fourdrvo.data.synthetic import ClipSimulator, SynthConfig, generate_dataset
-from fourdrvo.data.synthetic.scene import CLUTTER, GHOST
+from fourdrvo.data.synthetic.scene import CLUTTER, GHOST, SIDELOBE
 from fourdrvo.data.vod import VodReader
 from fourdrvo.geometry import invert_pose, transform_points
 
@@ -40,7 +40,8 @@ def test_round_trip_ground_truth(small_set):
     fid = truths[1].frame_ids[0]
     assert fid == 12                                     # ids continue across clips
     cal = r.calib(fid)
-    np.testing.assert_allclose(cal.T_cam_radar, vod.VOD_T_CAM_RADAR, atol=1e-6)
+    # the rig is drawn per clip: the calib file carries that clip's extrinsics
+    np.testing.assert_allclose(cal.T_cam_radar, ClipSimulator(cfg, 1, with_images=False).T_cam_radar, atol=1e-6)
     np.testing.assert_allclose(cal.K[0, 0], vod.VOD_P2[0, 0] * SMALL[0] / 1936)
     assert r.image_size(fid) == SMALL and r.image(fid).shape == (SMALL[1], SMALL[0], 3)
     pts = r.radar(fid)
@@ -56,11 +57,19 @@ def test_round_trip_ground_truth(small_set):
     np.testing.assert_allclose(rec["mapToCamera"][2, :3], rec["odomToCamera"][2, :3], atol=1e-9)
 
 
-def test_camera_height_and_tilt_like_vod(small_set):
-    out, _, _ = small_set
-    T = VodReader(out).pose(0)["odomToCamera"]
+def test_camera_height_and_tilt_like_vod(tmp_path, small_set):
+    """Without randomisation the rig is VoD's exactly (calib = VoD's T_cam_radar, camera 1.30 m
+    above the ground, tilted ~6 deg down); with it, heights and tilts stay car-like."""
+    cfg = SynthConfig(n_clips=1, n_frames=3, seed=3, image_size=(160, 100), lidar_points=0, randomize=False)
+    generate_dataset(str(tmp_path), cfg, progress=False)
+    r = VodReader(str(tmp_path))
+    np.testing.assert_allclose(r.calib(0).T_cam_radar, vod.VOD_T_CAM_RADAR, atol=1e-6)
+    T = r.pose(0)["odomToCamera"]
     # VoD: odom z = -0.99 cam y + 0.12 cam z + 1.30 m (notes 1.4)
     assert abs(T[2, 3] - 1.30) < 0.05 and T[2, 1] < -0.98 and 0.08 < T[2, 2] < 0.16
+    out, _, _ = small_set
+    T = VodReader(out).pose(0)["odomToCamera"]
+    assert 1.15 < T[2, 3] < 1.85 and T[2, 1] < -0.97 and 0.0 < T[2, 2] < 0.25
 
 
 def test_deterministic_per_seed_and_across_workers(tmp_path, small_set):
@@ -108,7 +117,7 @@ def test_radar_statistics_vod_profile():
     points per frame after the filter in [150, 350]; clip medians of the per-frame range p50 in
     [18, 34] m and of p95 in [50, 90] m; RCS within [-57, 51] with a spread (std) of 5-15 dB; v_r
     within [-26, 19] m/s, std 0.8-6 m/s; dynamic share (|v_r_compensated| > 0.5 m/s) 2-20 %;
-    ghosts and clutter 1-25 % of the points each at most."""
+    ghosts and clutter 1-25 % of the points each, sidelobes 0.5-15 %."""
     pf, dyn, vr, rcs, kinds = _radar_stats("vod", seeds=(0, 1, 2))
     assert pf["n_fov"].min() >= 150 and pf["n_fov"].max() <= 350
     for chunk in np.split(pf["r50"], 3):
@@ -120,6 +129,7 @@ def test_radar_statistics_vod_profile():
     assert 0.02 <= dyn.mean() <= 0.20
     ghost, clutter = np.mean(kinds == GHOST), np.mean(kinds == CLUTTER)
     assert 0.01 <= ghost <= 0.25 and 0.01 <= clutter <= 0.25
+    assert 0.005 <= np.mean(kinds == SIDELOBE) <= 0.15
 
 
 def test_radar_statistics_dense_profile():

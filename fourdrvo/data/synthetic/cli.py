@@ -1,6 +1,12 @@
-"""``fourdrvo synth``: generate a synthetic View-of-Delft-format dataset."""
+"""``fourdrvo synth``: generate a synthetic View-of-Delft-format dataset.
+
+Training / validation sets come from ``--seed`` (below the test-set seed space); the held-out
+test set from ``--testset configs/synthetic_testset.json``. The output folder must be empty unless
+``--overwrite`` (which removes only the files of an earlier run's manifest).
+"""
 from __future__ import annotations
 
+import sys
 import time
 
 
@@ -18,20 +24,40 @@ def add_arguments(parser) -> None:
                         help="empty pose files at each clip start (reproduces a VoD quirk)")
     parser.add_argument("--lidar-points", type=int, default=4096, help="size of the LiDAR stand-in scans")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a dataset an earlier fourdrvo synth wrote in --out (only the files its "
+                             "synth_manifest.json lists are removed; anything else there makes it refuse)")
+    parser.add_argument("--no-randomize", action="store_true",
+                        help="VoD's rig, the 'street' scene and fixed noise levels for every clip (default: drawn "
+                             "per clip)")
+    parser.add_argument("--testset", default=None, metavar="JSON",
+                        help="write the held-out test clips of this seeds file (configs/synthetic_testset.json) "
+                             "instead of --clips/--frames/--seed")
+    parser.add_argument("--allow-test-seeds", action="store_true",
+                        help="permit a --seed in the test-set seed space (never for training data)")
 
 
 def run(args) -> int:
     from fourdrvo.data.synthetic import SynthConfig, generate_dataset
+    from fourdrvo.data.synthetic.generate import load_clip_specs
     from fourdrvo.data.vod import VOD_IMAGE_SIZE
 
-    cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=args.seed, profile=args.profile,
-                      image_size=tuple(args.image_size) if args.image_size else VOD_IMAGE_SIZE,
-                      missing_start_poses=args.missing_start_poses, lidar_points=args.lidar_points)
-    t0 = time.perf_counter()
-    generate_dataset(args.out, cfg, workers=args.workers, progress=not args.no_progress)
+    try:
+        specs = load_clip_specs(args.testset) if args.testset else None
+        cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=args.seed, profile=args.profile,
+                          image_size=tuple(args.image_size) if args.image_size else VOD_IMAGE_SIZE,
+                          missing_start_poses=args.missing_start_poses, lidar_points=args.lidar_points,
+                          randomize=not args.no_randomize, clip_specs=specs,
+                          allow_test_seeds=args.allow_test_seeds)
+        t0 = time.perf_counter()
+        generate_dataset(args.out, cfg, workers=args.workers, progress=not args.no_progress,
+                         overwrite=args.overwrite)
+    except (ValueError, OSError) as exc:
+        print(f"fourdrvo synth: error: {exc}", file=sys.stderr)
+        return 2
     dt = time.perf_counter() - t0
-    n = cfg.n_clips * cfg.n_frames
+    n = cfg.total_frames()
     split = cfg.split_table()
-    print(f"wrote {cfg.n_clips} clips x {cfg.n_frames} frames to {args.out} in {dt:.1f} s "
+    print(f"wrote {cfg.n_clips} clips x {cfg.frames_of(0)} frames to {args.out} in {dt:.1f} s "
           f"({n / dt:.1f} frames/s); split: " + ", ".join(f"{k} {len(v)}" for k, v in split.items()))
     return 0

@@ -71,6 +71,7 @@ class RadarProfile:
     az_beam_db: float = 4.0            # ... and of the azimuth field
     score_temperature: float = 7.0     # dB scale of the Gumbel fading term
     density: float = 1.0               # scales the candidate density of every surface
+    edge_share: float = 0.5            # share of wall candidates on the walls' vertical edges
     radar_height: float = 0.484        # m above ground (VoD's T_cam_radar and 1.30 m camera height)
 
 
@@ -88,9 +89,14 @@ _DENSITY = {FACADE: 3.0, FENCE: 2.0, KERB: 0.25, PARKED_CAR: 4.0, CAR: 4.0, BICY
 _EXTRA = {PARKED_CAR: 1.0, CAR: 1.0, POLE: 0.6, TREE: 0.4, PEDESTRIAN: 0.4, CYCLIST: 0.5, BICYCLE: 0.3}
 _BAND = {PARKED_CAR: (0.2, 1.1), CAR: (0.2, 1.1), BICYCLE: (0.2, 1.0), CYCLIST: (0.2, 1.8), PEDESTRIAN: (0.1, 1.8),
          POLE: (0.0, 6.0), TREE: (0.0, 2.6)}
-_SPEC = {FACADE: (18.0, 5.0), FENCE: (10.0, 8.0), KERB: (10.0, 4.0), PARKED_CAR: (14.0, 8.0), CAR: (14.0, 8.0),
+_SPEC = {FACADE: (18.0, 5.0), FENCE: (10.0, 8.0), KERB: (6.0, 4.0), PARKED_CAR: (14.0, 8.0), CAR: (14.0, 8.0),
          BICYCLE: (4.0, 20.0), CYCLIST: (4.0, 20.0), PEDESTRIAN: (0.0, 30.0), POLE: (0.0, 90.0), TREE: (0.0, 90.0)}
 _BLOCKS = (PARKED_CAR, CAR, CYCLIST)
+_EDGE_SPACING = {FACADE: 1.6, FENCE: 2.0}     # m between vertical edges (window reveals / posts)
+_FOCUS_BOOST = 3.0                               # candidate oversampling inside the camera sector
+_FOCUS_HALF_DEG = 40.0                           # (VoD camera HFOV +-32 deg, plus margin)
+_CELL_FILL = 1.0                                 # candidates per azimuth cell a face spans
+_EDGE_GAIN = 6.0                                 # dB, an edge against the flat wall (off-specular)
 
 
 def _ray_hits(dirs: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -215,21 +221,43 @@ class _Level:
         return np.asarray(v) @ self.R
 
 
-def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float):
+def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float, edge_share: float = 0.0,
+                       az_res_deg: float = 1.5):
     """Fresh random points on the faces: positions (level frame, z above ground), kind, velocity
-    (level frame, 3-vector) and RCS (aspect-dependent)."""
+    (level frame, 3-vector) and RCS (aspect-dependent).
+
+    ``edge_share`` of the facade / fence candidates sit on the surface's vertical edges (window
+    reveals, drainpipes, door frames, fence posts: every ``_EDGE_SPACING`` metres from the face's
+    start), at a random height; edges scatter at every aspect (no specular lobe needed) and are
+    what makes part of a wall's returns recur from scan to scan."""
     L = np.linalg.norm(f.b - f.a, axis=1)
     dens = np.array([_DENSITY.get(k, 1.0) for k in f.kind]) * density
     extra = np.array([_EXTRA.get(k, 0.0) for k in f.kind]) * density
-    cnt = rng.poisson(L * dens + extra)
+    # a face near the sensor covers many azimuth cells: candidates also scale with the cells it spans
+    span = np.abs(np.angle(np.exp(1j * (np.arctan2(f.b[:, 1], f.b[:, 0]) - np.arctan2(f.a[:, 1], f.a[:, 0])))))
+    cells = span / np.deg2rad(az_res_deg)
+    cnt = rng.poisson((L * dens + extra + _CELL_FILL * cells * density) * _FOCUS_BOOST)
     idx = np.repeat(np.arange(len(L)), cnt)
+    u = rng.random(len(idx))
+    # sampling effort goes where the scan's detections are counted: candidates outside the camera's
+    # azimuth sector (which supplies only out_fov_ratio of them) are thinned back to the base density
+    xy0 = f.a[idx] + u[:, None] * (f.b[idx] - f.a[idx])
+    out_sec = np.abs(np.arctan2(xy0[:, 1], xy0[:, 0])) > np.deg2rad(_FOCUS_HALF_DEG)
+    keep = ~out_sec | (rng.random(len(idx)) < 1.0 / _FOCUS_BOOST)
+    idx, u = idx[keep], u[keep]
     n = len(idx)
-    u = rng.random(n)
     kind = f.kind[idx]
     car = np.isin(kind, (CAR, PARKED_CAR))
     # cars: a share of the candidates sits on corners and wheel arches (strong, stable reflectors)
     corner = car & (rng.random(n) < 0.3)
     u[corner] = np.array([0.03, 0.2, 0.8, 0.97])[rng.integers(4, size=int(corner.sum()))] + rng.normal(0, 0.02, int(corner.sum()))
+    wall = np.isin(kind, (FACADE, FENCE))
+    edge = wall & (rng.random(n) < edge_share)
+    if edge.any():
+        sp = np.where(kind[edge] == FACADE, _EDGE_SPACING[FACADE], _EDGE_SPACING[FENCE])
+        Le = L[idx[edge]]
+        j = np.floor(u[edge] * Le / sp + 0.5)
+        u[edge] = j * sp / np.maximum(Le, 1e-9)
     u = np.clip(u, 0.0, 1.0)
     xy = f.a[idx] + u[:, None] * (f.b[idx] - f.a[idx])
     z = f.z0[idx] + rng.random(n) * (f.z1[idx] - f.z0[idx])
@@ -252,6 +280,8 @@ def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float):
     rcs = rng.normal(base[:, 0], base[:, 1]) + spec[:, 0] * np.exp(-(inc / spec[:, 1]) ** 2) + \
         np.where(round_, 0.0, 20.0 * np.log10(np.maximum(cos_i, 0.03)))
     rcs[corner] += rng.normal(12.0, 5.0, int(corner.sum()))
+    rcs[edge] += _EDGE_GAIN - spec[edge, 0] * np.exp(-(inc[edge] / spec[edge, 1]) ** 2) - \
+        20.0 * np.log10(np.maximum(cos_i[edge], 0.03)) * 0.5
     return np.concatenate([xy, z[:, None]], axis=1), kind, vel, rcs
 
 
@@ -335,7 +365,7 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     az_fov = np.deg2rad(profile.az_fov_deg)
 
     faces, occ_tall, occ_low = _faces(scene, lev, o[:2], t, max_r)
-    pl, kind, vel_l, rcs = _sample_candidates(faces, rng, profile.density)
+    pl, kind, vel_l, rcs = _sample_candidates(faces, rng, profile.density, profile.edge_share, profile.az_res_deg)
     ground_z = pl[:, 2].copy()
     pl[:, 2] -= o[2]                                              # heights -> relative to the radar
     p = pl @ R_rl.T                                               # radar frame

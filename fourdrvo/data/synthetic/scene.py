@@ -36,7 +36,7 @@ MOVING_KINDS = (CAR, CYCLIST, PEDESTRIAN)
 # base RCS (mean, std) in dBsm per kind; VoD spans about -57..+51 dBsm (notes 1.2)
 RCS_MODEL = {FACADE: (2.0, 6.0), FENCE: (-2.0, 5.0), POLE: (8.0, 4.0), PARKED_CAR: (6.0, 6.0),
              CAR: (6.0, 6.0), CYCLIST: (-3.0, 4.0), PEDESTRIAN: (-8.0, 4.0), CLUTTER: (-15.0, 7.0),
-             GROUND: (-14.0, 5.0), TREE: (-1.0, 5.0), KERB: (-9.0, 5.0), BICYCLE: (-6.0, 4.0)}
+             GROUND: (-14.0, 5.0), TREE: (-1.0, 5.0), KERB: (-14.0, 5.0), BICYCLE: (-6.0, 4.0)}
 RCS_MIN, RCS_MAX = -57.0, 51.0
 
 # object dimensions (length, width, height) ranges

@@ -186,12 +186,17 @@ def simulate_trajectory(rng: np.random.Generator, n_frames: int, road_step: floa
     # small smooth roll/pitch (suspension) and bounce, plus pitch from acceleration
     t = times
     ph = rng.uniform(0, 2 * np.pi, size=6)
-    roll = np.deg2rad(0.35) * np.sin(2 * np.pi * 0.23 * t + ph[0]) + np.deg2rad(0.15) * np.sin(2 * np.pi * 0.71 * t + ph[1])
-    pitch = np.deg2rad(0.30) * np.sin(2 * np.pi * 0.19 * t + ph[2]) + np.deg2rad(0.12) * np.sin(2 * np.pi * 0.83 * t + ph[3])
+    # road-induced sway grows with speed (a car standing at a light does not sway: exact zero motion)
+    sway = np.clip(vs[idx] / 2.0, 0.0, 1.0)
+    roll = sway * (np.deg2rad(0.35) * np.sin(2 * np.pi * 0.23 * t + ph[0]) +
+                   np.deg2rad(0.15) * np.sin(2 * np.pi * 0.71 * t + ph[1]))
+    pitch = sway * (np.deg2rad(0.30) * np.sin(2 * np.pi * 0.19 * t + ph[2]) +
+                    np.deg2rad(0.12) * np.sin(2 * np.pi * 0.83 * t + ph[3]))
     acc = np.gradient(vs[idx], FRAME_DT) if n_frames > 1 else np.zeros(1)
+    acc = np.where(vs[idx] > 0.0, acc, 0.0)
     pitch = pitch - np.deg2rad(0.25) * np.clip(acc, -3, 3)      # nose dives when braking
-    z = 0.01 * np.sin(2 * np.pi * 0.9 * t + ph[4])
-    vz = 0.01 * 2 * np.pi * 0.9 * np.cos(2 * np.pi * 0.9 * t + ph[4])
+    z = sway * 0.01 * np.sin(2 * np.pi * 0.9 * t + ph[4])
+    vz = np.gradient(z, FRAME_DT) if n_frames > 1 else np.zeros(1)
     eul = np.stack([roll, pitch, psis[idx]], axis=1)
     T = make_pose(euler_to_matrix(eul), np.stack([xs[idx], ys[idx], z], axis=1))
     v_world = np.stack([vx, vy, vz], axis=1)

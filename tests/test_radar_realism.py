@@ -1,0 +1,209 @@
+"""Synthetic radar realism (issue 19): detections that do not repeat between scans, VoD-like
+counts and ranges, per-clip rig randomisation that the VoD reader sees, the held-out test set and
+its seed space, static frames that still see moving traffic, and ``fourdrvo synth`` output safety.
+"""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from fourdrvo.data import vod
+from fourdrvo.data.synthetic import ClipSimulator, SynthConfig, generate_dataset
+from fourdrvo.data.synthetic.generate import TEST_SEED_BASE, load_clip_specs
+from fourdrvo.data.synthetic.scene import MOVING_KINDS
+from fourdrvo.data.synthetic.writer import MANIFEST
+from fourdrvo.data.vod import VodReader
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TESTSET = os.path.join(ROOT, "configs", "synthetic_testset.json")
+TINY = (160, 100)
+
+
+def _crop(sim, pts):
+    return pts[vod.fov_mask(pts, sim.calib, vod.VOD_IMAGE_SIZE)]
+
+
+def _nn_mean(a, b):
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    return float(d.min(0).mean())
+
+
+def test_consecutive_scans_do_not_repeat_points():
+    """Under the TRUE pose, scan k+1's points are not re-measurements of scan k's.
+
+    Threshold from the sensor model: if every detection of k+1 re-observed a scatterer of scan k,
+    its distance to that scatterer would be the difference of two measurement errors, whose RMS is
+    ``sqrt(2) * sqrt(sigma_r^2 + (r sigma_az)^2 + (r sigma_el)^2)`` at the point's range r (with
+    the profile's noise levels), and the nearest neighbour is at most that far. The observed mean
+    nearest-neighbour distance must exceed the mean of that bound over the points: detections are
+    drawn anew on the surfaces, not picked from fixed scatterers. (A fixed-scatterer generator with
+    this noise fails it: its NN distances sit below the bound.)"""
+    sim = ClipSimulator(SynthConfig(n_clips=1, n_frames=40, seed=5), 0, with_images=False)
+    rel = np.linalg.inv(sim.T_odom_radar[:-1]) @ sim.T_odom_radar[1:]
+    p = sim.profile
+    nn, bound = [], []
+    for k in range(0, 38, 4):
+        a = _crop(sim, sim.radar(k)[0])[:, :3].astype(np.float64)
+        b = _crop(sim, sim.radar(k + 1)[0])[:, :3].astype(np.float64)
+        b = b @ rel[k][:3, :3].T + rel[k][:3, 3]
+        r = np.linalg.norm(b, axis=1)
+        s_pos = np.sqrt(p.sigma_range ** 2 + (r * np.deg2rad(p.sigma_az_deg)) ** 2 + (r * np.deg2rad(p.sigma_el_deg)) ** 2)
+        nn.append(_nn_mean(a, b))
+        bound.append(float(np.mean(np.sqrt(2.0) * s_pos)))
+    assert np.mean(nn) > np.mean(bound), (np.mean(nn), np.mean(bound))
+
+
+def test_same_wall_returns_different_points_each_scan():
+    """With the sensor standing still (a stop), two scans of the same static world still differ."""
+    specs = load_clip_specs(TESTSET)
+    spec = next(s for s in specs if "stop" in s.name)
+    sim = ClipSimulator(SynthConfig(clip_specs=[spec]), 0, with_images=False)
+    step = np.linalg.norm(np.diff(sim.T_odom_radar[:, :2, 3], axis=0), axis=1)   # planar: the body still bobs
+    k = int(np.flatnonzero(step < 1e-4)[0])
+    a, b = sim.radar(k)[0], sim.radar(k + 1)[0]
+    static = lambda p: p[np.abs(p[:, 5]) < 0.3][:, :3].astype(np.float64)
+    assert _nn_mean(static(a), static(b)) > 0.3
+
+
+def test_static_frames_still_see_moving_traffic():
+    """At a standstill the ego speed is 0, yet moving objects give non-zero radial velocities."""
+    specs = load_clip_specs(TESTSET)
+    spec = next(s for s in specs if "light" in s.name)
+    sim = ClipSimulator(SynthConfig(clip_specs=[spec]), 0, with_images=False)
+    step = np.linalg.norm(np.diff(sim.T_odom_radar[:, :2, 3], axis=0), axis=1)   # planar: the body still bobs
+    still = np.flatnonzero(step < 1e-4)
+    assert len(still) >= 30                                    # a long standstill (9 s at 10 Hz)
+    moving_pts, moving_kind = 0, 0
+    for k in still[::5]:
+        pts, kind = sim.radar(int(k))
+        moving_pts += int(np.sum(np.abs(pts[:, 4]) > 0.5))    # v_r itself: the sensor is at rest
+        moving_kind += int(np.isin(kind, MOVING_KINDS).sum())
+        assert np.abs(pts[~np.isin(kind, MOVING_KINDS), 5]).mean() < 1.0
+    assert moving_pts > 0 and moving_kind > 0
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_point_count_and_ranges_like_vod(seed):
+    """VoD (notes 1.2): ~180-300 points per scan after the camera-FOV / |z| <= 3 m crop; range
+    p50 18-34 m and p95 58-85 m before it. Asserted: crop count of every scan in [140, 360] with a
+    clip mean in [180, 300]; clip medians of p50 in [16, 36] m and of p95 in [50, 92] m; some
+    detections beyond 60 m (the tail)."""
+    sim = ClipSimulator(SynthConfig(n_clips=1, n_frames=30, seed=seed), 0, with_images=False)
+    n, p50, p95, far = [], [], [], 0
+    for k in range(30):
+        pts = sim.radar(k)[0]
+        r = np.linalg.norm(pts[:, :3], axis=1)
+        n.append(len(_crop(sim, pts))); p50.append(np.median(r)); p95.append(np.percentile(r, 95))
+        far += int(np.sum(r > 60))
+    assert 140 <= min(n) and max(n) <= 360 and 180 <= np.mean(n) <= 300, (min(n), max(n), np.mean(n))
+    assert 16 <= np.median(p50) <= 36 and 50 <= np.median(p95) <= 92, (np.median(p50), np.median(p95))
+    assert far > 0
+
+
+def test_randomisation_varies_the_rig_and_the_reader_sees_it(tmp_path):
+    """Two seeds give different extrinsics; each clip's calib files carry its rig, the reader's
+    T_odom_radar equals the simulated radar pose, and clips/<name>.rig.json records the rig."""
+    out = str(tmp_path / "d")
+    cfg = SynthConfig(n_clips=2, n_frames=3, seed=11, image_size=TINY, lidar_points=0)
+    truths = generate_dataset(out, cfg, progress=False)
+    r = VodReader(out)
+    T = [r.calib(t.frame_ids[0]).T_cam_radar for t in truths]
+    assert np.abs(T[0] - T[1]).max() > 1e-3
+    other = ClipSimulator(SynthConfig(n_clips=1, n_frames=3, seed=12), 0, with_images=False)
+    assert np.abs(other.T_cam_radar - T[0]).max() > 1e-3
+    for t, Tc in zip(truths, T):
+        np.testing.assert_allclose(r.odom_radar_poses(t.name), t.T_odom_radar, atol=1e-6)
+        rig = json.load(open(os.path.join(out, "clips", f"{t.name}.rig.json")))
+        np.testing.assert_allclose(np.array(rig["T_cam_radar"]).reshape(4, 4), Tc, atol=1e-6)
+        assert 0.0 <= rig["lever_arm"] <= 4.0
+    levers = [json.load(open(os.path.join(out, "clips", f"{t.name}.rig.json")))["lever_arm"] for t in truths]
+    assert levers[0] != levers[1]
+
+
+def test_radar_velocity_includes_the_lever_arm():
+    """The radar ahead of the rear axle moves sideways in a turn: v_r_compensated of static
+    points stays ~0 only with the w x r term (here checked against the true pose differences)."""
+    specs = load_clip_specs(TESTSET)
+    spec = next(s for s in specs if "sharp" in s.name)
+    sim = ClipSimulator(SynthConfig(clip_specs=[spec]), 0, with_images=False)
+    P = sim.T_odom_radar
+    v_fd = (P[2:, :3, 3] - P[:-2, :3, 3]) / 0.2                 # central differences of the radar position
+    err = np.linalg.norm(v_fd - sim.v_radar_world[1:-1], axis=1)
+    assert np.median(err) < 0.05 and sim.rig.lever_arm > 0.3
+
+
+def test_testset_is_held_out_and_covers_the_manoeuvres():
+    specs = load_clip_specs(TESTSET)
+    assert len(specs) >= 10 and all(s.n_frames >= 200 for s in specs)
+    assert all(s.seed >= TEST_SEED_BASE for s in specs) and len({s.seed for s in specs}) == len(specs)
+    with pytest.raises(ValueError, match="test-set seed space"):
+        SynthConfig(seed=TEST_SEED_BASE + 1)
+    SynthConfig(seed=TEST_SEED_BASE + 1, allow_test_seeds=True)
+    kinds = {"straight": 0, "left": 0, "right": 0, "stop": 0}
+    for s in specs:
+        turns = [i["angle_deg"] for i in s.script if i["kind"] == "turn"]
+        kinds["left"] += any(a > 0 for a in turns)
+        kinds["right"] += any(a < 0 for a in turns)
+        kinds["straight"] += not turns
+        kinds["stop"] += any(i["kind"] == "stop" for i in s.script)
+    assert all(v >= 2 for v in kinds.values()), kinds
+
+
+def test_testset_trajectories_follow_their_script():
+    """The left-turn clip turns left by ~90 deg, the straight one barely turns."""
+    from fourdrvo.geometry import matrix_to_euler
+
+    specs = {s.name: s for s in load_clip_specs(TESTSET)}
+    yaw = {}
+    for name in ("test_00_straight", "test_02_left_turn", "test_03_right_turn"):
+        sim = ClipSimulator(SynthConfig(clip_specs=[specs[name]]), 0, with_images=False)
+        rel = np.linalg.inv(sim.T_odom_radar[0]) @ sim.T_odom_radar[-1]
+        yaw[name] = np.degrees(matrix_to_euler(rel[:3, :3])[2])
+    assert abs(yaw["test_00_straight"]) < 5
+    assert 75 < yaw["test_02_left_turn"] < 105 and -105 < yaw["test_03_right_turn"] < -75, yaw
+
+
+# ---------------------------------------------------------------------------------------------
+# output safety (issue 15 item 6)
+def _synth(args):
+    from fourdrvo.cli import main
+    return main(["synth", "--clips", "1", "--frames", "2", "--image-size", "160", "100", "--lidar-points", "0",
+                 "--no-progress"] + args)
+
+
+def test_synth_refuses_a_non_empty_folder(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("precious")
+    assert _synth(["--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert _synth(["--out", str(out), "--overwrite"]) == 2          # no manifest: not ours
+    assert (out / "notes.txt").read_text() == "precious" and sorted(os.listdir(out)) == ["notes.txt"]
+
+
+def test_synth_overwrite_removes_only_its_own_files(tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert _synth(["--out", str(out), "--seed", "1"]) == 0
+    man = json.load(open(out / MANIFEST))
+    assert man["complete"] is True
+    on_disk = sorted(os.path.relpath(os.path.join(d, f), out).replace(os.sep, "/")
+                     for d, _, fs in os.walk(out) for f in fs)
+    assert on_disk == sorted(man["files"])                           # the manifest lists every file
+    before = open(out / "radar/training/velodyne/00000.bin", "rb").read()
+    assert _synth(["--out", str(out), "--seed", "1"]) == 2           # refused without --overwrite
+    assert _synth(["--out", str(out), "--seed", "2", "--overwrite"]) == 0
+    assert open(out / "radar/training/velodyne/00000.bin", "rb").read() != before
+    # a user file inside: refused, nothing removed
+    (out / "clips" / "my_clip.txt").write_text("00000\n")
+    assert _synth(["--out", str(out), "--seed", "3", "--overwrite"]) == 2
+    assert "did not write" in capsys.readouterr().err
+    assert (out / "clips" / "my_clip.txt").exists() and (out / "radar/training/velodyne/00001.bin").exists()
+    # a smaller dataset replacing a larger one leaves no stale frames
+    os.remove(out / "clips" / "my_clip.txt")
+    from fourdrvo.cli import main
+    assert main(["synth", "--clips", "2", "--frames", "2", "--image-size", "160", "100", "--lidar-points", "0",
+                 "--no-progress", "--out", str(out), "--overwrite"]) == 0
+    assert _synth(["--out", str(out), "--overwrite"]) == 0
+    assert not (out / "radar/training/velodyne/00003.bin").exists()
+    assert VodReader(str(out)).sequences() == ["synth_000"]
