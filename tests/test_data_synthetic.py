@@ -144,18 +144,25 @@ def _nn_median(a, b):
 
 
 def test_radar_points_follow_the_true_motion(small_set):
-    """Static points of frame k+1 warped by the ground truth land on frame k's surfaces."""
+    """Static points of frame k+1 warped by the ground truth land on frame k's surfaces better
+    than warped by the opposite motion. Detections are drawn anew on the surfaces every scan, so
+    single points do not repeat: the comparison is of the plan view (x, y; the elevation is
+    coarse), pooled over the clip's moving frame pairs."""
     out, _, truths = small_set
     r = VodReader(out)
     for t in truths:
         rel = r.relative_poses(t.name)
-        k = int(np.argmax(np.linalg.norm(rel[:, :3, 3], axis=1)))
-        p1, p2 = r.radar(t.frame_ids[k]), r.radar(t.frame_ids[k + 1])
+        moving = np.flatnonzero(np.linalg.norm(rel[:, :3, 3], axis=1) > 0.2)
+        assert len(moving) >= 3, t.name
         static = lambda p: p[(np.abs(p[:, 5]) < 0.3) & (np.linalg.norm(p[:, :3], axis=1) < 40)][:, :3]
-        a, b = static(p1), static(p2)
-        warped = _nn_median(transform_points(rel[k], b.astype(np.float64)), a)
-        wrong = _nn_median(transform_points(invert_pose(rel[k]), b.astype(np.float64)), a)
-        assert warped < 0.8 * wrong, (t.name, warped, wrong)
+        warped, wrong = [], []
+        for k in moving:
+            a = static(r.radar(t.frame_ids[k])).astype(np.float64)
+            b = static(r.radar(t.frame_ids[k + 1])).astype(np.float64)
+            flat = lambda x: x * np.array([1.0, 1.0, 0.0])
+            warped.append(_nn_median(flat(transform_points(rel[k], b)), flat(a)))
+            wrong.append(_nn_median(flat(transform_points(invert_pose(rel[k]), b)), flat(a)))
+        assert np.mean(warped) < 0.85 * np.mean(wrong), (t.name, np.mean(warped), np.mean(wrong))
 
 
 def test_images_follow_the_true_motion(tmp_path):

@@ -57,10 +57,13 @@ class RadarProfile:
     range_res: float = 0.2             # m, one detection per range x azimuth cell
     az_res_deg: float = 1.5
     sigma_range: float = 0.10          # m
-    sigma_az_deg: float = 0.8
-    sigma_el_deg: float = 2.5          # the ZF FRGen21 elevation is coarse
-    el_outlier_frac: float = 0.12      # share of detections with a gross elevation error
-    el_outlier_deg: float = 7.0
+    # noise levels calibrated against VoD scan matching (docs/radar-realism.md): GICP collapses on
+    # this scene model once the elevation error exceeds ~0.5 deg, so the coarse elevation shows as
+    # a heavy tail rather than a large sigma; a large azimuth error is what makes ICP drift
+    sigma_az_deg: float = 1.5
+    sigma_el_deg: float = 0.35
+    el_outlier_frac: float = 0.03      # share of detections with a gross elevation error
+    el_outlier_deg: float = 2.0
     sigma_vr: float = 0.10             # m/s
     sigma_rcs: float = 3.0             # dB fluctuation per detection
     clutter_frac: float = 0.08
@@ -71,14 +74,14 @@ class RadarProfile:
     az_beam_db: float = 4.0            # ... and of the azimuth field
     score_temperature: float = 7.0     # dB scale of the Gumbel fading term
     density: float = 1.0               # scales the candidate density of every surface
-    edge_share: float = 0.5            # share of wall candidates on the walls' vertical edges
+    edge_share: float = 0.2            # share of wall candidates on the walls' vertical edges
     radar_height: float = 0.484        # m above ground (VoD's T_cam_radar and 1.30 m camera height)
 
 
 PROFILES: Dict[str, RadarProfile] = {
     "vod": RadarProfile(),
     # the paper's in-house radar returns about twice as many points (sampled to N = 512)
-    "dense": RadarProfile(name="dense", n_fov=(440, 580), max_range=100.0, sigma_az_deg=0.5,
+    "dense": RadarProfile(name="dense", n_fov=(470, 610), max_range=100.0, sigma_az_deg=0.5,
                           sigma_el_deg=1.2, sigma_range=0.08, az_res_deg=1.0, density=2.0),
 }
 
