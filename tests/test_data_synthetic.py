@@ -145,9 +145,13 @@ def _nn_median(a, b):
 
 def test_radar_points_follow_the_true_motion(small_set):
     """Static points of frame k+1 warped by the ground truth land on frame k's surfaces better
-    than warped by the opposite motion. Detections are drawn anew on the surfaces every scan, so
-    single points do not repeat: the comparison is of the plan view (x, y; the elevation is
+    than warped by a wrong motion (the truth composed with 3 deg of yaw and 0.5 m sideways).
+    Detections are drawn anew on the surfaces every scan, so single points do not repeat and
+    sliding along a wall costs little: the comparison is of the plan view (x, y; the elevation is
     coarse), pooled over the clip's moving frame pairs."""
+    from fourdrvo.geometry import euler_to_matrix, make_pose
+
+    err = make_pose(euler_to_matrix(np.array([0.0, 0.0, np.deg2rad(3.0)])), np.array([0.0, 0.5, 0.0]))
     out, _, truths = small_set
     r = VodReader(out)
     for t in truths:
@@ -161,7 +165,7 @@ def test_radar_points_follow_the_true_motion(small_set):
             b = static(r.radar(t.frame_ids[k + 1])).astype(np.float64)
             flat = lambda x: x * np.array([1.0, 1.0, 0.0])
             warped.append(_nn_median(flat(transform_points(rel[k], b)), flat(a)))
-            wrong.append(_nn_median(flat(transform_points(invert_pose(rel[k]), b)), flat(a)))
+            wrong.append(_nn_median(flat(transform_points(rel[k] @ err, b)), flat(a)))
         assert np.mean(warped) < 0.85 * np.mean(wrong), (t.name, np.mean(warped), np.mean(wrong))
 
 
