@@ -209,3 +209,19 @@ def test_synth_overwrite_removes_only_its_own_files(tmp_path, capsys):
     assert _synth(["--out", str(out), "--overwrite"]) == 0
     assert not (out / "radar/training/velodyne/00003.bin").exists()
     assert VodReader(str(out)).sequences() == ["synth_000"]
+
+
+def test_synth_writes_a_seeds_file_as_a_test_split(tmp_path):
+    spec = {"clips": [{"name": "held_out_a", "seed": TEST_SEED_BASE + 99, "frames": 3, "scene": "campus",
+                       "script": [{"kind": "turn", "angle_deg": -30, "radius": 10, "speed": 3.0}]}]}
+    path = tmp_path / "seeds.json"
+    path.write_text(json.dumps(spec))
+    out = tmp_path / "ds"
+    assert _synth(["--out", str(out), "--testset", str(path)]) == 0
+    r = VodReader(str(out))
+    assert r.sequences("test") == ["held_out_a"] and r.sequences("train") == []
+    assert json.load(open(out / "clips" / "held_out_a.rig.json"))["scene_type"] == "campus"
+    spec["clips"][0]["seed"] = 5                                  # a training-space seed: refused
+    path.write_text(json.dumps(spec))
+    with pytest.raises(ValueError, match="below TEST_SEED_BASE"):
+        load_clip_specs(str(path))
