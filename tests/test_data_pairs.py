@@ -10,7 +10,7 @@ from torch.utils.data import DataLoader
 
 from fourdrvo.data.pairs import NoPointsError, RadarPairDataset, collate_pairs
 from fourdrvo.data.synthetic import SynthConfig, generate_dataset
-from fourdrvo.data.vod import VOD_P2, VOD_T_CAM_RADAR, Calibration, VodReader, fov_mask
+from fourdrvo.data.vod import VOD_P2, VOD_T_CAM_RADAR, VodReader, fov_mask
 from fourdrvo.geometry import euler_t_from_pose, euler_to_matrix, invert_pose, make_pose, pose_from_euler_t, \
     transform_points
 from fourdrvo.data.synthetic.writer import format_calib, format_pose
@@ -50,7 +50,7 @@ def test_sample_keys_shapes_dtypes(synth_root):
     feats = raw[:, [0, 1, 2, 4, 3]]
     pc1 = s["pc1"].numpy()
     assert all(np.any(np.all(feats == p, axis=1)) for p in pc1)
-    cal = Calibration(P2=VodReader(synth_root).calib(6).P2, T_cam_radar=VOD_T_CAM_RADAR)
+    cal = VodReader(synth_root).calib(6)            # the clip's own (randomised) rig
     assert fov_mask(pc1, cal, (484, 304)).all()
     assert s["n1"].item() == fov_mask(raw, cal, (484, 304)).sum()
 
