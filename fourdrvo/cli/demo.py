@@ -24,8 +24,9 @@ from pathlib import Path
 
 BUNDLED = Path(__file__).resolve().parents[1] / "assets" / "weights" / "4drvo-net-synthetic.safetensors"
 DEFAULT_BASELINES = "gicp,kiss-icp"
-# Seed 1 made the training clips and seed 1000 the held-out evaluation clips of the bundled model.
-DEMO_SEED = 7
+# A dataset seed no training run uses (training data: seed 1; the test set has its own seed space):
+# its clip drives 24 m in the first 50 frames and turns, so even a short demo has a 20 m segment.
+DEMO_SEED = 4
 
 
 def add_arguments(parser) -> None:
