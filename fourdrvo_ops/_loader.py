@@ -2,34 +2,89 @@
 from __future__ import annotations
 
 import functools
-from typing import Dict
+import re
+from pathlib import Path
+from typing import Dict, Optional
 
 import torch
 
 
 class BuildMismatchError(ImportError):
-    """The compiled fourdrvo_ops._C does not fit the installed torch (rebuild it)."""
+    """The compiled fourdrvo_ops._C does not fit the installed torch (another wheel, torch or a rebuild)."""
 
 
 _REBUILD = "rebuild it against this torch: pip install --no-build-isolation --force-reinstall --no-deps ."
+_SOURCE_TREE = Path(__file__).resolve().parent.parent / "setup.py"
+
+
+def _minor(version: str) -> str:
+    """"2.13" of "2.13.0+cpu"."""
+    return ".".join(version.split("+")[0].split(".")[:2])
+
+
+def _variant(version: str) -> str:
+    """"CPU" / "CUDA 13.0" from a torch version's local part ("+cpu", "+cu130"); "" when it has none."""
+    local = version.partition("+")[2]
+    if local == "cpu":
+        return "CPU"
+    if local.startswith("cu") and local[2:].isdigit() and len(local) >= 4:
+        return f"CUDA {local[2:-1]}.{local[-1]}"
+    return ""
+
+
+def built_for_from_package_version(version: str) -> Optional[str]:
+    """The torch a wheel was built for, from its local version (``0.1.0+pt213cpu`` -> ``"2.13+cpu"``,
+    ``0.1.0+pt211cu130`` -> ``"2.11+cu130"``), or None for a version without that segment."""
+    m = re.fullmatch(r"[^+]+\+pt(\d)(\d+)(cpu|cu\d+)", version)
+    return f"{m.group(1)}.{m.group(2)}+{m.group(3)}" if m else None
+
+
+def mismatch_message(built: str, installed: str, from_source_tree: bool) -> Optional[str]:
+    """One sentence saying what to install or rebuild when ops built for torch ``built`` (e.g.
+    "2.13.0+cpu"; "unknown" when not even that can be read) meet torch ``installed``; None when
+    they fit (same major.minor: the C++ ABI the ops are compiled against).
+
+    ``from_source_tree``: the package runs from a checkout (in-place or editable build), so the
+    remedy is a rebuild; otherwise it is a wheel, and the remedy is the matching torch or wheel.
+    """
+    if built != "unknown" and _minor(built) == _minor(installed):
+        return None
+    what = f"torch {_minor(built)}" + (f" ({_variant(built)})" if _variant(built) else "")
+    head = (f"fourdrvo_ops was built for {what}; this is torch {installed}" if built != "unknown" else
+            f"fourdrvo_ops' compiled ops could not be loaded into torch {installed}")
+    if from_source_tree:
+        return f"{head}: {_REBUILD} (from the source tree {_SOURCE_TREE.parent})"
+    fix = f"pip install torch=={_minor(built)}.* or " if built != "unknown" else ""
+    return (f"{head}: {fix}install the fourdrvo wheel built for torch {_minor(installed)} "
+            f"(version ending +pt{_minor(installed).replace('.', '')}cpu or +pt{_minor(installed).replace('.', '')}cu<CUDA>), "
+            f"or build one from source with pip install --no-build-isolation <fourdrvo source>")
+
+
+def _installed_build() -> str:
+    """The torch the installed wheel names in its version, "unknown" where there is none."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+        return built_for_from_package_version(version("fourdrvo")) or "unknown"
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def load_extension() -> None:
+    from_source = _SOURCE_TREE.is_file()
     try:
         from . import _C  # noqa: F401  (runs the TORCH_LIBRARY registrations)
     except (ImportError, OSError) as exc:
         msg = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
-        raise BuildMismatchError(
-            f"fourdrvo_ops: the compiled ops (fourdrvo_ops._C) could not be loaded with the installed "
-            f"torch {torch.__version__}; they were built for another torch or not built at all; {_REBUILD} "
-            f"(loader said: {msg})") from exc
+        built = "unknown" if from_source else _installed_build()
+        sentence = (mismatch_message(built, torch.__version__, from_source) or
+                    f"fourdrvo_ops' compiled ops could not be loaded into torch {torch.__version__}; "
+                    + (_REBUILD if from_source else "reinstall the fourdrvo wheel"))
+        raise BuildMismatchError(f"{sentence} (loader said: {msg})") from exc
     global _HAS_CUDA_KERNELS
     _HAS_CUDA_KERNELS = bool(build_info()["cuda"])
-    built = build_info()["torch_built"]
-    if built != torch.__version__:
-        raise BuildMismatchError(
-            f"fourdrvo_ops: the compiled ops were built for torch {built} but torch {torch.__version__} "
-            f"is installed; {_REBUILD}")
+    sentence = mismatch_message(build_info()["torch_built"], torch.__version__, from_source)
+    if sentence is not None:
+        raise BuildMismatchError(sentence)
 
 
 @functools.lru_cache(maxsize=None)

@@ -1,25 +1,70 @@
 #!/usr/bin/env bash
-# Build a wheel exactly as documented and prove it works outside the source tree: a fresh venv gets
-# torch (the same version) and the wheel, then imports the ops and runs them.
+# Build a wheel exactly as documented and prove it works outside the source tree, as a user gets it:
+# a fresh venv installs the wheel WITH dependency resolution (under constraints.txt, torch pinned to
+# exactly the torch installed here, so it can never resolve to another build, e.g. a CUDA one), then
+# the op tests run there against the installed package. Checks on the way: the wheel's version
+# names this torch, its metadata pins this torch minor, its library is stripped (at most 3 MB for a
+# CPU build), the bundled model travels inside it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+src=$(pwd)
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-torch_version=$(python -c "import torch; print(torch.__version__.split('+')[0])")
+start=$(date +%s)
+torch_full=$(python -c "import torch; print(torch.__version__)")
+
 MAX_JOBS=${MAX_JOBS:-2} python -m pip wheel -q --no-build-isolation --no-deps -w "$tmp/dist" .
+wheel=$(ls "$tmp"/dist/fourdrvo-*.whl)
+echo "built $(basename "$wheel") in $(( $(date +%s) - start )) s"
+
+# the wheel's own claims: local version, torch pin, stripped library
+python - "$wheel" "$torch_full" <<'PY'
+import re, sys, zipfile
+wheel, torch_full = sys.argv[1], sys.argv[2]
+major, minor = torch_full.split(".")[:2]
+name = wheel.rsplit("/", 1)[-1]
+assert re.match(rf"fourdrvo-0\.1\.0\+pt{major}{minor}(cpu|cu\d+)-", name), f"no torch tag in {name}"
+with zipfile.ZipFile(wheel) as z:
+    meta = next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))
+    requires = [l for l in z.read(meta).decode().splitlines() if l.startswith("Requires-Dist: torch")]
+    pin = f"Requires-Dist: torch<{major}.{int(minor) + 1},>={major}.{minor}."
+    assert len(requires) == 1 and requires[0].startswith(pin), requires
+    (lib,) = [i for i in z.infolist() if re.match(r"fourdrvo_ops/_C.*\.so$", i.filename)]
+    print(f"{name}: {requires[0]}; {lib.filename} {lib.file_size / 1e6:.2f} MB")
+    if "cpu" in name:
+        assert lib.file_size <= 3e6, f"{lib.filename} is {lib.file_size / 1e6:.1f} MB: not stripped?"
+PY
+
+# constraints.txt with torch pinned to the exact build that is installed here (its local part too)
+grep -v '^torch==' constraints.txt > "$tmp/constraints.txt"
+echo "torch==$torch_full" >> "$tmp/constraints.txt"
 python -m venv "$tmp/venv"
-"$tmp/venv/bin/pip" install -q "torch==$torch_version" numpy
-"$tmp/venv/bin/pip" install -q --no-deps "$tmp"/dist/*.whl
+t0=$(date +%s)
+"$tmp/venv/bin/pip" install -q -c "$tmp/constraints.txt" "$wheel" pytest hypothesis
+echo "installed the wheel with its dependencies in $(( $(date +%s) - t0 )) s"
+"$tmp/venv/bin/python" -c "import torch; assert torch.__version__ == '$torch_full', torch.__version__"
+
+# the op tests: those that import fourdrvo_ops but not the application, with their helpers, copied
+# out of the source tree so that only the installed package can be imported
+mkdir "$tmp/tests"
+cp tests/conftest.py tests/helpers.py "$tmp/tests/"
+for f in tests/test_*.py; do
+  [ "$f" = tests/test_packaging.py ] && continue  # tests the source tree itself
+  if grep -qE '^(from|import) fourdrvo_ops' "$f" && ! grep -qE '^(from|import) fourdrvo([. ]|$)' "$f"; then
+    cp "$f" "$tmp/tests/"
+  fi
+done
+echo "op tests: $(cd "$tmp/tests" && ls test_*.py | tr '\n' ' ')"
 (cd "$tmp" && "$tmp/venv/bin/python" - <<'PY'
-import torch, fourdrvo_ops
+import fourdrvo_ops, torch
 info = fourdrvo_ops.build_info()
-assert info["torch_built"] == torch.__version__, info
-p = torch.randn(2, 100, 3)
-assert fourdrvo_ops.furthest_point_sample(p, 5).shape == (2, 5)
-assert fourdrvo_ops.knn(p, p, 4)[1].shape == (2, 100, 4)
+assert "site-packages" in fourdrvo_ops.__file__, fourdrvo_ops.__file__
 # the bundled model travels inside the wheel (fourdrvo demo needs it)
-from fourdrvo.demo import BUNDLED
-assert BUNDLED.is_file() and BUNDLED.with_suffix(".json").is_file() and "site-packages" in str(BUNDLED), BUNDLED
+from importlib.resources import files
+weights = sorted(p.name for p in (files("fourdrvo") / "assets" / "weights").iterdir())
+assert any(n.endswith(".safetensors") for n in weights) and any(n.endswith(".json") for n in weights), weights
 print("wheel OK:", fourdrvo_ops.__file__, info)
 PY
 )
+(cd "$tmp/tests" && "$tmp/venv/bin/python" -m pytest -q -p no:cacheprovider -x .)
+echo "tools/test_wheel.sh took $(( $(date +%s) - start )) s"

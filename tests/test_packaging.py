@@ -1,0 +1,183 @@
+"""Packaging: the wheel's torch pin and local version (setup.py), the mismatch sentence of
+fourdrvo_ops._loader, the dependency files, and the README's references and drop-in example."""
+import importlib.util
+import os
+import re
+import subprocess
+import sys
+import tomllib
+
+import pytest
+import torch
+from packaging.requirements import Requirement
+from packaging.specifiers import SpecifierSet
+from packaging.version import Version
+
+from fourdrvo_ops import _loader
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _setup_module():
+    spec = importlib.util.spec_from_file_location("fourdrvo_setup", os.path.join(ROOT, "setup.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)  # defines the helpers; main() runs only as a script
+    return mod
+
+
+def _read(name):
+    with open(os.path.join(ROOT, name)) as f:
+        return f.read()
+
+
+def _requirement_lines(text):
+    return [Requirement(line.split("#", 1)[0].strip()) for line in text.splitlines()
+            if line.strip() and not line.lstrip().startswith("#")]
+
+
+# ---- the torch pin and the local version ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("built, pin, tag_cpu, tag_cuda", [
+    ("2.13.0+cpu", "torch>=2.13.0,<2.14", "pt213cpu", "pt213cu130"),
+    ("2.11.0+cu130", "torch>=2.11.0,<2.12", "pt211cpu", "pt211cu130"),
+    ("2.14.1", "torch>=2.14.1,<2.15", "pt214cpu", "pt214cu130"),
+    ("2.10.0a0+git1234", "torch>=2.10.0,<2.11", "pt210cpu", "pt210cu130"),
+])
+def test_torch_pin_and_local_tag(built, pin, tag_cpu, tag_cuda):
+    setup = _setup_module()
+    assert setup.torch_pin(built) == pin
+    assert setup.local_tag(built, None) == tag_cpu and setup.local_tag(built, "13.0") == tag_cuda
+    # the loader reads back what the tag says
+    assert _loader.built_for_from_package_version(f"0.1.0+{tag_cuda}") == _loader._minor(built) + "+cu130"
+
+
+@pytest.mark.parametrize("installed", ["2.12.9", "2.13.0", "2.13.0+cpu", "2.13.4+cu130", "2.14.0", "2.14.0rc1", "3.13.0"])
+def test_pin_and_loader_accept_the_same_torch(installed):
+    """The wheel's metadata and the import-time check agree on which torch fits a build."""
+    built = "2.13.0+cpu"
+    pin = Requirement(_setup_module().torch_pin(built)).specifier
+    pin_ok = pin.contains(Version(installed).base_version if "rc" not in installed else installed, prereleases=True)
+    loader_ok = _loader.mismatch_message(built, installed, from_source_tree=False) is None
+    assert pin_ok == loader_ok, (installed, pin_ok, loader_ok)
+
+
+def test_setup_version_names_this_torch_unless_asked_not_to():
+    tag = _setup_module().local_tag(torch.__version__, None)
+    env = dict(os.environ, FOURDRVO_CPU_ONLY="1")
+    out = subprocess.run([sys.executable, "setup.py", "--version"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, check=True).stdout.strip().splitlines()[-1]
+    assert out == f"0.1.0+{tag}"
+    env["FOURDRVO_NO_LOCAL_VERSION"] = "1"
+    out = subprocess.run([sys.executable, "setup.py", "--version"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, check=True).stdout.strip().splitlines()[-1]
+    assert out == "0.1.0"
+
+
+# ---- the mismatch sentence ------------------------------------------------------------------------
+
+
+def test_wheel_user_is_told_which_torch_or_wheel_to_install():
+    msg = _loader.mismatch_message("2.13.0+cpu", "2.14.1", from_source_tree=False)
+    assert msg.startswith("fourdrvo_ops was built for torch 2.13 (CPU); this is torch 2.14.1:")
+    assert "pip install torch==2.13.*" in msg and "wheel built for torch 2.14" in msg and "+pt214" in msg
+    assert "--force-reinstall" not in msg  # a wheel user has no source tree to rebuild
+    cuda = _loader.mismatch_message("2.11.0+cu130", "2.13.0+cpu", from_source_tree=False)
+    assert cuda.startswith("fourdrvo_ops was built for torch 2.11 (CUDA 13.0); this is torch 2.13.0+cpu:")
+    assert "\n" not in msg and "\n" not in cuda
+
+
+def test_source_tree_user_is_told_how_to_rebuild():
+    msg = _loader.mismatch_message("2.13.0+cpu", "2.14.1", from_source_tree=True)
+    assert "rebuild it against this torch: pip install --no-build-isolation --force-reinstall --no-deps ." in msg
+    assert "pip install torch==" not in msg
+
+
+def test_same_minor_fits_and_unknown_build_does_not():
+    assert _loader.mismatch_message("2.13.0+cpu", "2.13.1+cu130", from_source_tree=False) is None
+    unknown = _loader.mismatch_message("unknown", "2.14.1", from_source_tree=False)
+    assert unknown.startswith("fourdrvo_ops' compiled ops could not be loaded into torch 2.14.1")
+    assert "wheel built for torch 2.14" in unknown
+
+
+def test_load_extension_raises_the_sentence_on_a_fake_mismatch(monkeypatch):
+    """The import-time path: a binary reporting another torch raises BuildMismatchError with the
+    sentence (simulated: build_info reports a fake build, no second torch needed)."""
+    fake = dict(_loader.build_info(), torch_built="2.11.0+cu130")
+    monkeypatch.setattr(_loader, "build_info", lambda: fake)
+    with pytest.raises(_loader.BuildMismatchError, match=r"built for torch 2\.11 \(CUDA 13\.0\); this is torch"):
+        _loader.load_extension()
+
+
+def test_package_version_parsing():
+    assert _loader.built_for_from_package_version("0.1.0+pt213cpu") == "2.13+cpu"
+    assert _loader.built_for_from_package_version("0.1.0+pt211cu130") == "2.11+cu130"
+    assert _loader.built_for_from_package_version("0.1.0") is None
+    assert _loader.built_for_from_package_version("0.1.0+local") is None
+
+
+# ---- dependency files -----------------------------------------------------------------------------
+
+
+def test_requirements_bounded_and_constraints_inside_them():
+    reqs = _requirement_lines(_read("requirements.txt"))
+    pins = {r.name.lower().replace("_", "-"): r for r in _requirement_lines(_read("constraints.txt"))}
+    assert reqs
+    for r in reqs:
+        assert any(s.operator == "<" for s in r.specifier), f"requirements.txt: {r} has no upper bound"
+        pin = pins.get(r.name.lower().replace("_", "-"))
+        assert pin is not None, f"constraints.txt: no pin for {r.name}"
+        (exact,) = [s.version for s in pin.specifier if s.operator == "=="]
+        assert r.specifier.contains(exact), f"constraints.txt pins {pin} outside requirements.txt's {r}"
+    for name in ("torch", "pytest", "hypothesis", "import-linter", "setuptools"):
+        assert name in pins, f"constraints.txt: no pin for {name}"
+    assert str(pins["torch"].specifier) == "==2.13.0"
+
+
+def test_pyproject_leaves_torch_and_version_to_the_build():
+    py = tomllib.loads(_read("pyproject.toml"))
+    project = py["project"]
+    assert "dependencies" not in project and "version" not in project
+    assert {"dependencies", "version", "optional-dependencies"} <= set(project["dynamic"])
+    assert project["license"] == "MIT" and os.path.isfile(os.path.join(ROOT, "LICENSE"))
+    assert "fourdrvo contributors" in _read("LICENSE")
+    (st,) = [Requirement(r) for r in py["build-system"]["requires"] if r.startswith("setuptools")]
+    # PEP 639's SPDX license string needs setuptools >= 77
+    assert not st.specifier.contains("76.9") and st.specifier.contains("77.0")
+    sections = _setup_module()._requirements()
+    assert not any(r.startswith("torch") for r in sections["runtime"])
+    assert "hypothesis" in " ".join(sections["test"])
+
+
+# ---- README ---------------------------------------------------------------------------------------
+
+
+def test_readme_paths_exist():
+    """Every repository path the README names exists (outputs under results/, data/, runs/ and
+    paths with placeholders are not repository files)."""
+    text = _read("README.md")
+    tops = {p for p in os.listdir(ROOT) if not p.startswith(".")} - {"results", "data", "runs"}
+    missing = []
+    for path in set(re.findall(r"`([^`\s]+)`|\(([^()\s]+\.md)\)", text)):
+        path = next(p for p in path if p)
+        path = path.rstrip(",.:;")
+        head = path.split("/", 1)[0]
+        if "/" not in path or head not in tops or re.search(r"[<>*{}]", path):
+            continue
+        if not os.path.exists(os.path.join(ROOT, path)):
+            missing.append(path)
+    assert not missing, f"README.md names paths that do not exist: {missing}"
+
+
+def test_readme_drop_in_example_runs():
+    text = _read("README.md")
+    m = re.search(r"<!-- readme-example: drop-in[^>]*-->\s*```python\n(.*?)```", text, re.S)
+    assert m, "README.md: the drop-in example block (marker 'readme-example: drop-in') is missing"
+    ns = {}
+    exec(compile(m.group(1), "README.md:drop-in", "exec"), ns)
+    nbr, lengths = ns["nbr"], ns["lengths"]
+    assert nbr.shape == (8, 128, 16)
+    for b in range(8):
+        n_centres = min(128, int(lengths[b]))
+        assert (nbr[b, :n_centres] >= 0).all() and (nbr[b, :n_centres] < lengths[b]).all()
+        assert (nbr[b, n_centres:] == -1).all()
