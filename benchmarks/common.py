@@ -19,7 +19,10 @@ from typing import Callable, Dict, List, Optional
 
 import torch
 
-RESULTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Fresh runs land in an untracked folder; benchmarks/results/ holds the results that were reviewed
+# and committed (copy a run there on purpose, never by default).
+RESULTS_DIR = os.path.join(REPO_ROOT, "runs", "benchmarks")
 
 
 def sync(device: str) -> None:
@@ -89,9 +92,9 @@ def _git_commit() -> str:
     """Short HEAD of the repository, "+dirty" when tracked files differ from it."""
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=os.path.dirname(RESULTS_DIR)).stdout.strip() or "unknown"
+                                cwd=REPO_ROOT).stdout.strip() or "unknown"
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, cwd=os.path.dirname(RESULTS_DIR)).stdout.strip()
+                               text=True, cwd=REPO_ROOT).stdout.strip()
         if dirty:
             commit += "+dirty"
     except OSError:
@@ -101,16 +104,16 @@ def _git_commit() -> str:
 
 def environment(device: str) -> Dict[str, object]:
     """Device, torch, CUDA, commit, host CPU and date of a benchmark run. ``FOURDRVO_COMMIT``
-    overrides the commit: the GPU machine's checkout carries the working tree but a ``.git`` from
-    the start of the session, so there HEAD names an older commit (pass the real one in)."""
+    overrides the commit: a copied checkout (e.g. on a GPU machine) can carry the working tree with
+    an older ``.git``, so there HEAD names an older commit (pass the real one in)."""
     commit = os.environ.get("FOURDRVO_COMMIT") or _git_commit()
     env = {
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "torch": torch.__version__,
         "cuda": torch.version.cuda,
         "commit": commit,
-        # the model name, not just the architecture: the eager GPU rows are bound by the host CPU
-        # (session 5: the same H100 model ran the eager forward in 12.0 ms and 17.9 ms on two hosts)
+        # the model name, not just the architecture: the eager GPU rows are bound by the host CPU,
+        # so the same GPU gives different eager times on different hosts
         "cpu": _cpu_model() or platform.processor() or platform.machine(),
         "cpu_threads": torch.get_num_threads(),
     }
@@ -130,9 +133,13 @@ def device_slug(env: Dict[str, object]) -> str:
 def write_atomic(path: str, text: str) -> None:
     os.makedirs(os.path.dirname(path), exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
 
 
 def markdown_table(rows: List[Dict[str, object]], columns: List[str]) -> str:
@@ -149,9 +156,11 @@ def _fmt(v) -> str:
 
 
 def save_results(name: str, env: Dict[str, object], rows: List[Dict[str, object]], columns: List[str],
-                 notes: str = "") -> str:
+                 notes: str = "", out_dir: Optional[str] = None) -> str:
+    """Write ``<out_dir>/<name>-<device>-<date>.{json,md}`` (default ``RESULTS_DIR``), each file
+    atomically (a temporary file renamed into place); returns the path without the suffix."""
     stem = f"{name}-{device_slug(env)}-{env['date'][:10]}"
-    base = os.path.join(RESULTS_DIR, stem)
+    base = os.path.join(out_dir or RESULTS_DIR, stem)
     write_atomic(base + ".json", json.dumps({"env": env, "rows": rows}, indent=1))
     md = [f"# {name} on {env['device']}", "",
           f"torch {env['torch']}, CUDA {env['cuda']}, commit {env['commit']}, {env['date']}", ""]

@@ -78,3 +78,59 @@ def test_environment_commit_override(monkeypatch):
     assert common.environment("cpu")["commit"] == "abc1234"
     monkeypatch.delenv("FOURDRVO_COMMIT")
     assert common.environment("cpu")["commit"] != "abc1234"
+
+
+@pytest.mark.parametrize("peer", ["torch_cluster", "fpsample"])
+def test_peer_rows_run_and_agree_with_ours(peer):
+    """The CPU peer rows of bench_ops (present only where the peer is installed) run and pick the
+    same points as ours: a peer row that measures something else would be a wrong comparison."""
+    pytest.importorskip(peer)
+    from benchmarks.op_cases import fps_knn
+    radar = [c for c in fps_knn.cases("cpu") if c.scale == "radar" and c.op in ("fps", "knn")]
+    rows = [c for c in radar if peer in c.impls]
+    assert rows, f"{peer} is installed but no radar case has a {peer} row"
+    for case in rows:
+        ours, theirs = case.impls["ours"](), case.impls[peer]()
+        if case.op == "fps":
+            ours_idx = ours
+            if peer == "torch_cluster":
+                B, k = ours.shape
+                n = int(case.size.split("N=")[1].split("->")[0])
+                theirs = theirs.view(B, k) - torch.arange(B)[:, None] * n
+            else:
+                theirs = torch.as_tensor(__import__("numpy").stack(theirs)).long()
+            assert torch.equal(ours_idx, theirs), case.size
+        else:  # torch_cluster knn: [2, E] edges, the same neighbour sets as ours
+            _, idx = ours
+            B, M, k = idx.shape
+            col = theirs[1].view(B, M, k) - (torch.arange(B) * idx.shape[1])[:, None, None]
+            assert torch.equal(col.sort(-1).values, idx.sort(-1).values), case.size
+
+
+def test_bench_ops_quick_writes_only_at_the_end(tmp_path, monkeypatch):
+    """--quick times radar-scale cases only, and the result files appear only once every row is
+    measured (no partial files from a run that is stopped)."""
+    from benchmarks import bench_ops
+    real = bench_ops.time_fn
+    scales = []
+
+    def spy(fn, device, **kw):
+        assert not any(tmp_path.iterdir()), "a result file was written before the run ended"
+        return real(fn, device, runs=2, warmup=1, min_runs=2, budget_s=0.05)
+
+    monkeypatch.setattr(bench_ops, "time_fn", spy)
+    orig_cases = bench_ops.all_cases
+    monkeypatch.setattr(bench_ops, "all_cases",
+                        lambda *a: (scales.append(c.scale) or c for c in orig_cases(*a)))
+    assert bench_ops.main(["--device", "cpu", "--quick", "--only", "gather", "--out", str(tmp_path)]) == 0
+    assert scales and set(scales) == {"radar"}
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert len(names) == 2 and names[0].endswith(".json") and names[1].endswith(".md"), names
+    assert not any(n.startswith(".tmp-") for n in names)
+
+
+def test_results_default_to_an_untracked_folder():
+    from benchmarks import common
+    assert common.RESULTS_DIR == os.path.join(ROOT, "runs", "benchmarks")
+    with open(os.path.join(ROOT, ".gitignore")) as f:
+        assert "/runs/" in f.read().split()

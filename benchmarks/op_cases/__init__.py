@@ -1,11 +1,14 @@
 """Benchmark cases of the ops, one module per op family; ``bench_ops.py`` runs them all.
 
-Each module defines ``cases(device) -> list[Case]``. A case has a name, a scale ("radar"/"large"),
+Each module defines ``cases(device, scales=SCALES) -> list[Case]``, building inputs only for the
+scales asked for (large inputs take seconds to build on a CPU). A case has a name, a scale ("radar"/"large"),
 an ``impls`` dict of zero-argument callables (ours first, then the baselines, e.g. "reference",
 "cdist+topk") and the name of the implementation the speed-up is measured against.
 """
 from dataclasses import dataclass, field
 from typing import Callable, Dict
+
+SCALES = ("radar", "large")
 
 
 @dataclass

@@ -16,7 +16,7 @@ from torch import nn
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from . import Case
+from . import SCALES, Case
 
 
 # The baseline is plain PyTorch throughout (as when the first H100 numbers were taken): the package's
@@ -58,8 +58,9 @@ def _fwd_bwd(fn, leaves, grad_out_box):
     return run
 
 
-def cases(device):
-    return _scale_cases(device, "radar", 8, 256, 16) + _scale_cases(device, "large", 8, 16384, 16)
+def cases(device, scales=SCALES):
+    sizes = {"radar": (8, 256, 16), "large": (8, 16384, 16)}
+    return [c for scale in SCALES if scale in scales for c in _scale_cases(device, scale, *sizes[scale])]
 
 
 def _scale_cases(device, scale, B, N, K):

@@ -11,7 +11,7 @@ import torch
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from . import Case
+from . import SCALES, Case
 
 SIZES = {
     "radar": dict(B=8, Q=256, H=4, shapes=[(100, 160)], P=4, D=16),
@@ -37,9 +37,11 @@ def _label(s):
     return f"B={s['B']} Q={s['Q']} H={s['H']} L={len(s['shapes'])} ({lv}) P={s['P']} D={s['D']}"
 
 
-def cases(device):
+def cases(device, scales=SCALES):
     out = []
     for scale, s in SIZES.items():
+        if scale not in scales:
+            continue
         on_cpu = scale == "radar"
         if device == "cpu" and not on_cpu:
             continue

@@ -6,7 +6,7 @@ import torch
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from . import Case
+from . import SCALES, Case
 
 SIZES = [("radar", 8, 256, 16, 64), ("large", 8, 16384, 16, 64)]
 
@@ -24,9 +24,11 @@ def _torch_index(feat, idx):
     return feat[b, idx]
 
 
-def cases(device):
+def cases(device, scales=SCALES):
     out = []
     for scale, B, N, K, C in SIZES:
+        if scale not in scales:
+            continue
         size = f"B={B} N={N} K={K} C={C}"
         feat, idx, w = _data(B, N, K, C, device, 0)
         fg = feat.clone().requires_grad_()
