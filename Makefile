@@ -2,16 +2,18 @@
 #   make demo   - generate a synthetic clip, run the bundled model and the baselines: table, plots, trajectories
 #   make test   - set up everything (torch, requirements, the compiled ops) and run the test suite
 PYTHON ?= python
-TORCH_VERSION ?= 2.13.0
 PYTEST_ARGS ?= -q
+# the exact versions the tests pass with (requirements.txt holds the allowed ranges)
+PIP_INSTALL = $(PYTHON) -m pip install -c constraints.txt
 
-.PHONY: setup build test test-cuda cuda-check bench demo wheel clean
+.PHONY: setup build test test-cuda cuda-check bench demo wheel test-wheel check-latest clean
 
-# torch first (the CPU wheel on a CPU machine; an existing CUDA torch is kept), then the requirements,
-# then the package built against that torch (no build isolation: torch is not a build requirement).
+# torch first (constraints.txt's version; an existing torch, e.g. a CUDA build, is kept), then the
+# requirements at the tested versions, then the package built against that torch (no build
+# isolation: torch is not a build requirement).
 setup:
-	@$(PYTHON) -c "import torch" 2>/dev/null || $(PYTHON) -m pip install "torch==$(TORCH_VERSION)"
-	$(PYTHON) -m pip install -r requirements.txt
+	@$(PYTHON) -c "import torch" 2>/dev/null || $(PIP_INSTALL) torch
+	$(PIP_INSTALL) -r requirements.txt
 	$(MAKE) build
 
 build:
@@ -34,8 +36,17 @@ demo: setup
 bench:
 	$(PYTHON) benchmarks/bench_ops.py
 
+# a wheel for this torch minor and CUDA (fourdrvo-0.1.0+pt213cpu-...): see README "Install"
 wheel:
 	$(PYTHON) -m pip wheel --no-build-isolation --no-deps -w dist .
+
+# the wheel installed with its dependencies in a fresh venv, op tests run there
+test-wheel:
+	tools/test_wheel.sh
+
+# newest releases within requirements.txt's ranges in a throw-away venv, whole suite (not CI)
+check-latest:
+	tools/check_latest.sh
 
 clean:
 	rm -rf build dist *.egg-info fourdrvo_ops/_C*.so
