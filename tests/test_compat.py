@@ -240,6 +240,19 @@ def test_cluster_face_bad_input_names_the_argument():
         tc.fps(x, ratio=0.0)
     with pytest.raises(ValueError, match="batch"):
         tc.fps(x, torch.zeros(3, dtype=torch.int64))
+    with pytest.raises(ValueError, match="batch_size"):
+        tc.fps(x, torch.tensor([0, 0, 1, 2]), batch_size=2)
+
+
+def test_cluster_batch_size_and_empty_examples():
+    x, bx = flat_batch([5, 0, 6], seed=19)  # example 1 has no points
+    y, by = flat_batch([2, 3, 1], seed=20)
+    bx = torch.tensor([0] * 5 + [2] * 6)
+    out = tc.knn(x, y, 2, bx, by, batch_size=3)
+    assert not (out[0][:, None] == torch.tensor([2, 3, 4])).any()  # example 1's queries: no references
+    assert torch.equal(out, brute_cluster_knn(x, y, 2, bx, by))
+    idx = tc.fps(x, bx, ratio=0.5, random_start=False, batch_size=3)
+    assert len(idx) == 3 + 3 and (idx[:3] < 5).all() and (idx[3:] >= 5).all()
 
 
 # ---- against torch_cluster itself (skipped where it is not installed) -------------------------------

@@ -46,7 +46,9 @@ def _batch_vector(name: str, batch: Optional[torch.Tensor], n: int, device) -> t
 def _pack(x: torch.Tensor, batch: torch.Tensor, num_examples: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Flat ``x [N, D]`` + sorted ``batch`` -> ``(padded [B, Nmax, D], lengths [B], ptr [B], pos [N])``:
     point i lands at ``padded[batch[i], pos[i]]``; ``ptr[b]`` is the flat index of example b's first point."""
-    lengths = torch.bincount(batch, minlength=num_examples)[:num_examples]
+    if batch.numel() and int(batch[-1]) >= num_examples:
+        raise ValueError(f"batch_size: {num_examples} examples, but the batch vector names example {int(batch[-1])}")
+    lengths = torch.bincount(batch, minlength=num_examples)
     ptr = torch.cumsum(lengths, 0) - lengths
     pos = torch.arange(x.shape[0], device=x.device) - ptr[batch]
     n_max = int(lengths.max()) if num_examples else 0
