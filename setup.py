@@ -18,7 +18,15 @@ import os
 import re
 import sys
 
+import setuptools
 from setuptools import setup
+
+# pip does not install build-system.requires under --no-build-isolation, and an older setuptools
+# (a fresh venv of Python 3.11 carries 65.x) fails on pyproject's SPDX license string with a schema
+# error that does not say what to do.
+if int(setuptools.__version__.split(".")[0]) < 77:
+    sys.exit(f"fourdrvo: building needs setuptools >= 77 (this is {setuptools.__version__}): "
+             "pip install -c constraints.txt setuptools")
 
 try:
     import torch

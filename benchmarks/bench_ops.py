@@ -42,7 +42,7 @@ def _budget(name: str, quick: bool):
     """(warm-up calls, minimum timed runs, time budget in s) of one implementation: ours gets the
     longer budget (it is what the numbers are about); --quick cuts both to a smoke run."""
     if quick:
-        return 2, 10, 1.0
+        return 1, 5, 0.5
     return (10, 100, 60.0) if name == "ours" else (3, 100, 20.0)
 
 
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
         print(f"\n## {env['device']} (torch {env['torch']}, CUDA {env['cuda']}, commit {env['commit']})")
         print("| " + " | ".join(COLUMNS) + " |")
         name = "ops" + ("-" + "-".join(only) if only else "") + ("-quick" if args.quick else "")
-        notes = (("Quick mode: radar-scale cases only, each implementation timed for about 1 s (>= 10 runs). "
+        notes = (("Quick mode: radar-scale cases only, each implementation timed for about 0.5 s (>= 5 runs). "
                   if args.quick else
                   "Median/p90 over >= 100 runs after warm-up for our ops; slow baselines stop after a time "
                   "budget (>= 10 runs). ")

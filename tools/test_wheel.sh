@@ -54,6 +54,7 @@ for f in tests/test_*.py; do
     cp "$f" "$tmp/tests/"
   fi
 done
+printf '[pytest]\nmarkers =\n    cuda: needs a CUDA device\n    slow: longer tests\n' > "$tmp/tests/pytest.ini"
 echo "op tests: $(cd "$tmp/tests" && ls test_*.py | tr '\n' ' ')"
 (cd "$tmp" && "$tmp/venv/bin/python" - <<'PY'
 import fourdrvo_ops, torch
