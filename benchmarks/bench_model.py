@@ -17,7 +17,7 @@ export yet; the fallback list is written into the results, so a number is never 
     python benchmarks/bench_model.py --device cpu --quick
     python benchmarks/bench_model.py --device cuda --runs 200
     python benchmarks/bench_model.py --device cuda --only-train      # the training-step rows only
-Results: JSON + Markdown under --out (default benchmarks/results/), named model-<device>-<date>,
+Results: JSON + Markdown under --out (default runs/benchmarks/, untracked), named model-<device>-<date>,
 with device, torch, CUDA, commit.
 """
 from __future__ import annotations
@@ -415,7 +415,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reference-runs", type=int, default=100,
                     help="timed runs of the (slow) reference-backend rows, at most --runs")
     ap.add_argument("--backend", default="custom,reference", help="comma list of op backends for the eager rows")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "runs", "benchmarks"))
     ap.add_argument("--quick", action="store_true", help="few runs with short time budgets (smoke test)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--num-points", type=int, default=256)

@@ -16,7 +16,7 @@ the remaining gap to a target is the L2, not the kernel.
     python benchmarks/l2_gather_ceiling.py [--device cuda] [--runs 50] [--scale 1.0]
 
 ``--scale`` shrinks the row count (the CPU smoke test uses a tiny one). Writes
-``benchmarks/results/l2-gather-ceiling-<device>-<date>.{md,json}`` unless ``--no-save``.
+``runs/benchmarks/l2-gather-ceiling-<device>-<date>.{md,json}`` unless ``--no-save``.
 """
 from __future__ import annotations
 
