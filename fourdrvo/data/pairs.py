@@ -194,3 +194,13 @@ def collate_pairs(batch: Sequence[PairBatch]) -> PairBatch:
         vals = [b[key] for b in batch]
         out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else vals
     return out
+
+
+def worker_init(worker_id: int) -> None:
+    """``DataLoader(worker_init_fn=worker_init)``: one thread per loader worker for torch and OpenCV
+    (the JPEG decode and the resize). The workers already run side by side; threads inside each
+    of them would only compete with the other workers and the training process for the cores."""
+    import cv2
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)

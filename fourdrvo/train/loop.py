@@ -63,7 +63,7 @@ def epoch_loader(ds, cfg: TrainConfig, info: DistInfo, epoch: int, device: torch
     from torch.utils.data import DataLoader
     from torch.utils.data.distributed import DistributedSampler
 
-    from fourdrvo.data.pairs import collate_pairs
+    from fourdrvo.data.pairs import collate_pairs, worker_init
 
     per_rank = cfg.batch_size // info.world
     g = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
@@ -73,7 +73,7 @@ def epoch_loader(ds, cfg: TrainConfig, info: DistInfo, epoch: int, device: torch
                                      drop_last=True)
         sampler.set_epoch(epoch)
     return DataLoader(ds, batch_size=per_rank, shuffle=sampler is None, sampler=sampler, generator=g,
-                      num_workers=cfg.workers, collate_fn=collate_pairs, drop_last=True,
+                      num_workers=cfg.workers, collate_fn=collate_pairs, drop_last=True, worker_init_fn=worker_init,
                       pin_memory=device.type == "cuda", persistent_workers=False)
 
 
@@ -90,14 +90,14 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
     """Per-frame errors and the paper's t_rel / r_rel over the validation clips (model.eval())."""
     from torch.utils.data import DataLoader
 
-    from fourdrvo.data.pairs import collate_pairs
+    from fourdrvo.data.pairs import collate_pairs, worker_init
     from fourdrvo.eval import metrics as M
     from fourdrvo.geometry import relative_to_absolute
 
     n = len(ds) if not cfg.max_val_pairs else min(len(ds), cfg.max_val_pairs)
     subset = torch.utils.data.Subset(ds, list(range(n)))
     loader = DataLoader(subset, batch_size=max(1, cfg.batch_size), shuffle=False, num_workers=cfg.workers,
-                        collate_fn=collate_pairs)
+                        collate_fn=collate_pairs, worker_init_fn=worker_init)
     was_training = model.training
     model.eval()
     pred: Dict[str, List[np.ndarray]] = {}
