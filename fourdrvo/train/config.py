@@ -7,8 +7,11 @@ N = 256.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
+import math
 import os
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Dict, Sequence
 
@@ -70,34 +73,98 @@ def load_config_file(path: str) -> Dict[str, Any]:
     return d
 
 
-def _parse_value(text: str) -> Any:
-    """``2`` -> int, ``5e-4`` -> float, ``true`` -> bool, ``[1, 2]`` -> list, else the string."""
-    import yaml
+def settable_fields() -> Dict[str, Any]:
+    """Every key ``--set`` accepts -> its type: the :class:`TrainConfig` fields and, as
+    ``model.<name>``, the :class:`~fourdrvo.model.config.ModelConfig` fields (the dataclass
+    annotations, resolved)."""
+    from fourdrvo.model.config import ModelConfig
 
+    keys = {k: v for k, v in typing.get_type_hints(TrainConfig).items() if k != "model"}
+    keys.update({f"model.{k}": v for k, v in typing.get_type_hints(ModelConfig).items()})
+    return keys
+
+
+_TRUE = ("true", "yes", "on", "1")
+_FALSE = ("false", "no", "off", "0")
+
+
+def _scalar(text: str, tp: Any) -> Any:
+    """``text`` as a value of the scalar type ``tp``; ValueError when it is not one."""
+    t = text.strip()
+    if tp is bool:
+        if t.lower() in _TRUE + _FALSE:
+            return t.lower() in _TRUE
+        raise ValueError
+    if tp is int:
+        return int(t)  # "2.5", "1e3", "two" are refused
+    if tp is float:
+        v = float(t)
+        if not math.isfinite(v):
+            raise ValueError
+        return v
+    return text
+
+
+_EXAMPLE = {bool: "true", int: 64, float: 0.5, str: "x"}
+
+
+def _type_words(tp: Any) -> str:
+    """What a value of ``tp`` is, for the error message: "an integer", "3 integers"..."""
+    one = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        many = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}[args[0]]
+        count = "a list of" if args[-1] is Ellipsis else str(len(args))
+        example = ",".join(str(_EXAMPLE[args[0]]) for _ in range(2 if args[-1] is Ellipsis else len(args)))
+        return f"{count} {many} (e.g. {example})"
+    return one[tp]
+
+
+def parse_setting(key: str, text: str, tp: Any) -> Any:
+    """The value of ``--set key=text`` for a field of type ``tp`` (int, float, bool, str, or a tuple
+    of one of them, given as ``a,b,c`` or ``[a, b, c]``; tuples come back as lists, as in JSON).
+    ValueError "--set key=text: key takes an integer" (etc.) when the text is not such a value."""
     try:
-        return json.loads(text)
+        if typing.get_origin(tp) is tuple:
+            args = typing.get_args(tp)
+            items = [x for x in text.strip().strip("[]()").split(",") if x.strip()]
+            if args[-1] is not Ellipsis and len(items) != len(args):
+                raise ValueError
+            return [_scalar(x, args[0]) for x in items]
+        return _scalar(text, tp)
     except ValueError:
-        pass
-    try:
-        return float(text)  # YAML 1.1 reads "5e-4" as a string
-    except ValueError:
-        return yaml.safe_load(text)
+        raise ValueError(f"--set {key}={text}: {key} takes {_type_words(tp)}") from None
+
+
+def unknown_key_message(key: str, known: Sequence[str]) -> str:
+    close = difflib.get_close_matches(key, known, n=3, cutoff=0.6)
+    hint = f"closest: {', '.join(close)}" if close else \
+        "the keys are the TrainConfig fields and model.<ModelConfig field> (fourdrvo.train.config.settable_fields)"
+    return f"--set {key}: unknown key {key}; {hint}"
 
 
 def apply_overrides(d: Dict[str, Any], overrides: Sequence[str]) -> Dict[str, Any]:
-    """``["epochs=2", "model.fusion=none"]`` applied to a nested dict (a copy)."""
+    """``["epochs=2", "model.fusion=none"]`` applied to a nested config dict (a copy).
+
+    Each value is parsed as the type of its field (:func:`settable_fields`, :func:`parse_setting`);
+    an unknown key is a ValueError naming it and the closest valid keys.
+    """
+    fields = settable_fields()
     out = json.loads(json.dumps(d))
     for item in overrides:
         key, sep, value = item.partition("=")
+        key = key.strip()
         if not sep or not key:
             raise ValueError(f"--set: expected key=value, got {item!r}")
-        node = out
-        parts = key.split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ValueError(f"--set {item!r}: {p!r} is not a section")
-        node[parts[-1]] = _parse_value(value)
+        if key not in fields:
+            raise ValueError(unknown_key_message(key, list(fields)))
+        parsed = parse_setting(key, value, fields[key])
+        if key.startswith("model."):
+            model = out.get("model")
+            out["model"] = model = dict(model) if isinstance(model, dict) else {}
+            model[key[len("model."):]] = parsed
+        else:
+            out[key] = parsed
     return out
 
 
