@@ -41,13 +41,13 @@ def test_demo_writes_table_trajectories_and_plots(demo_run):
     md = (run / "table.md").read_text()
     assert "| 4drvo-net |" in md and "| gicp |" in md
     for method in ("gt", "4drvo-net", "gicp"):
-        kitti = np.loadtxt(run / "trajectories" / method / "synth_000.kitti.txt")
-        tum = np.loadtxt(run / "trajectories" / method / "synth_000.tum.txt")
+        kitti = np.loadtxt(run / "trajectories" / "synth_000" / f"{method}.kitti")
+        tum = np.loadtxt(run / "trajectories" / "synth_000" / f"{method}.tum")
         assert kitti.shape == (50, 12) and tum.shape == (50, 8)
         assert np.isfinite(kitti).all() and np.isfinite(tum).all()
     # the model moves forward along the generated road, about as far as the ground truth
-    gt = np.loadtxt(run / "trajectories" / "gt" / "synth_000.kitti.txt")[:, [3, 7, 11]]
-    est = np.loadtxt(run / "trajectories" / "4drvo-net" / "synth_000.kitti.txt")[:, [3, 7, 11]]
+    gt = np.loadtxt(run / "trajectories" / "synth_000" / "gt.kitti")[:, [3, 7, 11]]
+    est = np.loadtxt(run / "trajectories" / "synth_000" / "4drvo-net.kitti")[:, [3, 7, 11]]
     length = np.linalg.norm(np.diff(gt, axis=0), axis=1).sum()
     assert length > 5.0
     assert np.linalg.norm(est[-1] - gt[-1]) < 0.5 * length
@@ -85,8 +85,8 @@ def test_demo_on_cuda_matches_cpu(demo_run, tmp_path):
     root, _ = demo_run
     assert main(["demo", "--data", str(root / "clip"), "--out", str(tmp_path / "gpu"), "--frames", "50",
                  "--baselines", "", "--device", "cuda", "--no-progress", "--no-plots"]) == 0
-    cpu = np.loadtxt(root / "out" / "latest" / "trajectories" / "4drvo-net" / "synth_000.kitti.txt")
-    gpu = np.loadtxt(tmp_path / "gpu" / "latest" / "trajectories" / "4drvo-net" / "synth_000.kitti.txt")
+    cpu = np.loadtxt(root / "out" / "latest" / "trajectories" / "synth_000" / "4drvo-net.kitti")
+    gpu = np.loadtxt(tmp_path / "gpu" / "latest" / "trajectories" / "synth_000" / "4drvo-net.kitti")
     # same weights, same seeded point sampling: the trajectories agree up to float32 kernel rounding
     # accumulated over 50 frames
     np.testing.assert_allclose(gpu, cpu, atol=2e-2)

@@ -26,7 +26,7 @@ def test_eval_checkpoint_end_to_end(tmp_path):
     table = json.loads((run / "table.json").read_text())
     text = json.dumps(table)
     assert "4drvo-net" in text
-    traj = [p for p in (run / "trajectories").rglob("*.kitti.txt")]
+    traj = [p for p in (run / "trajectories").rglob("*.kitti")]
     assert traj, "no KITTI trajectories written"
     P = np.loadtxt(traj[0]).reshape(-1, 3, 4)
     assert len(P) == 6 and np.isfinite(P).all()

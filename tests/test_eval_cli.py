@@ -65,8 +65,8 @@ def test_eval_files_mode_end_to_end(traj_dirs, capsys):
     assert f"| mine | {exp.t_rel:.3f} | {exp.r_rel:.3f} | n/a | n/a |" in md
     for name in ("trajectory_03.png", "trajectory_short.png", "errors_vs_length.png"):
         assert (run / "plots" / name).read_bytes()[:8] == PNG
-    assert np.array_equal(read_kitti(run / "trajectories" / "mine" / "03.kitti.txt"), seqs["03"][1])
-    assert np.allclose(read_tum(run / "trajectories" / "gt" / "03.tum.txt")[1], seqs["03"][0], atol=1e-12)
+    assert np.array_equal(read_kitti(run / "trajectories" / "03" / "mine.kitti"), seqs["03"][1])
+    assert np.allclose(read_tum(run / "trajectories" / "03" / "gt.tum")[1], seqs["03"][0], atol=1e-12)
     assert "results:" in capsys.readouterr().out
 
 
@@ -157,27 +157,26 @@ def test_baselines_cli_on_npz_clip(tmp_path, clip_seq, capsys):
     for m, d in t["methods"].items():
         assert d["runtime"]["mean_ms"] > 0 and "settings" in d
         assert d["per_sequence"]["s1"]["t_rel"] < 0.2, m
-        P = read_kitti(run / "trajectories" / m / "s1.kitti.txt")
+        P = read_kitti(run / "trajectories" / "s1" / f"{m}.kitti")
         assert P.shape == (len(clip_seq.frames), 4, 4)
     assert t["methods"]["gicp"]["settings"]["max_correspondence_distance"] == 1.0
     assert "## Runtime per frame [ms]" in (run / "table.md").read_text()
     assert "doppler" in capsys.readouterr().out
-    # The run's own folders (each trajectory as .kitti.txt and .tum.txt) feed files mode as they are:
-    # that is how models and baselines evaluated separately end up in one table.
-    tr = run / "trajectories"
+    # The run folder (each trajectory as .kitti and .tum) feeds files mode as it is, NAME picking
+    # the method: that is how models and baselines evaluated separately end up in one table.
     for fmt in ("auto", "kitti", "tum"):
-        rc = main(["eval", "--gt", str(tr / "gt"), "--pred", f"g={tr / 'gicp'}", "--pred", f"d={tr / 'doppler'}",
+        rc = main(["eval", "--gt", str(run), "--pred", f"gicp={run}", "--pred", f"doppler={run / 'trajectories'}",
                    "--format", fmt, "--lengths", "5,10", "--out", str(tmp_path / f"files-{fmt}"), "--no-plots"])
         assert rc == 0, fmt
         t2 = json.loads((tmp_path / f"files-{fmt}" / "latest" / "table.json").read_text())
-        assert t2["methods"]["g"]["per_sequence"]["s1"]["t_rel"] == pytest.approx(
+        assert t2["methods"]["gicp"]["per_sequence"]["s1"]["t_rel"] == pytest.approx(
             t["methods"]["gicp"]["per_sequence"]["s1"]["t_rel"], rel=1e-6)
 
 
 def test_frame_source_and_sequence_errors(tmp_path, clip_seq):
     with pytest.raises(ValueError, match="data: unknown frame-source kind 'vodx'"):
         open_frame_source("vodx:/nonexistent")
-    with pytest.raises(ValueError, match="no .npz clips"):
+    with pytest.raises(ValueError, match="neither a View-of-Delft folder"):
         open_frame_source(str(tmp_path))
     with pytest.raises(ValueError, match=r"gt_rel: sequence 's1' has 23 relative poses for 25 frames"):
         SequenceData("s1", clip_seq.frames, clip_seq.gt_rel[:-1]).validate()

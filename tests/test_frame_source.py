@@ -49,7 +49,7 @@ def test_baselines_run_end_to_end_on_a_generated_clip(tmp_path):
     for method in ("icp-po2po", "icp-po2pl", "gicp", "kiss-icp", "doppler"):
         assert method in table
     for method in ("gicp", "kiss-icp"):
-        P = np.loadtxt(out / "latest" / "trajectories" / method / "synth_000.kitti.txt").reshape(-1, 3, 4)
+        P = np.loadtxt(out / "latest" / "trajectories" / "synth_000" / f"{method}.kitti").reshape(-1, 3, 4)
         assert len(P) == 12 and np.isfinite(P).all()
 
 

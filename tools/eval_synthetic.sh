@@ -26,17 +26,19 @@ for entry in $RUNS; do
   stem=$(basename "$ckpt")
   $PY -m fourdrvo eval --data "vod:$HELD" --sequences "$SEQS" --checkpoint "$ckpt.safetensors" \
     --out "$OUT/models/$name" --no-plots --no-progress > /dev/null
-  preds+=(--pred "$name=$OUT/models/$name/latest/trajectories/4drvo-net")
+  preds+=(--pred "$name=$OUT/models/$name/latest")   # the run's one method (4drvo-net), named $name
   echo "evaluated $name ($stem)"
 done
 BASE=${BASELINES:-$OUT/baselines}
 if [ -z "${BASELINES:-}" ]; then
   $PY -m fourdrvo baselines --data "vod:$HELD" --sequences "$SEQS" --out "$BASE" --no-plots --no-progress > /dev/null
-elif [ ! -d "$BASE/latest/trajectories/gt" ]; then
-  echo "BASELINES=$BASE: no $BASE/latest/trajectories/gt" >&2; exit 2
+elif [ ! -d "$BASE/latest/trajectories" ]; then
+  echo "BASELINES=$BASE: no $BASE/latest/trajectories" >&2; exit 2
 fi
-for m in "$BASE"/latest/trajectories/*/; do
-  m=$(basename "$m"); [ "$m" = gt ] && continue
-  preds+=(--pred "$m=$BASE/latest/trajectories/$m")
+# trajectories/<seq>/<method>.kitti: the methods are the file stems of one sequence folder
+seq_dir=$(ls -d "$BASE"/latest/trajectories/*/ | head -n 1)
+for f in "$seq_dir"*.kitti; do
+  m=$(basename "$f" .kitti); [ "$m" = gt ] && continue
+  preds+=(--pred "$m=$BASE/latest")
 done
-$PY -m fourdrvo eval --gt "$BASE/latest/trajectories/gt" "${preds[@]}" --format kitti --out "$OUT/table" --no-progress
+$PY -m fourdrvo eval --gt "$BASE/latest" "${preds[@]}" --format kitti --out "$OUT/table" --no-progress

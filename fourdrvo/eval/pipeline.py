@@ -12,7 +12,7 @@ Plug-in points (how data readers and the model connect):
   ``loader(checkpoint_path: str, device: str) -> PairPredictor`` named by ``"module:callable"``.
 
 Outputs of one run go to ``<out>/<YYYYmmdd-HHMMSS>/`` (a ``latest`` symlink points at the newest):
-``trajectories/<method>/<seq>.kitti.txt`` and ``.tum.txt`` (``gt`` too), ``table.md`` /
+``trajectories/<seq>/<method>.kitti`` and ``.tum`` (``gt`` too; :mod:`fourdrvo.eval.trajectories`), ``table.md`` /
 ``table.json`` (Table I + details), ``plots/trajectory_<seq>.png`` (Fig. 6),
 ``plots/errors_vs_length.png`` (Fig. 7) and ``plots/confidence_<method>_<seq>_<k>.png`` (Fig. 11).
 """
@@ -30,7 +30,7 @@ from fourdrvo.baselines import Baseline, runtime_summary, split_frame
 from fourdrvo.data.sources import resolve_callable
 from fourdrvo.eval import metrics as M
 from fourdrvo.geometry import relative_to_absolute
-from fourdrvo.io import DEFAULT_DT, read_trajectory, write_kitti, write_tum
+from fourdrvo.eval.trajectories import load_trajectory_dir, write_trajectories
 from fourdrvo.records import FrameSource, PairPrediction, PairPredictor, SequenceData
 
 PathLike = Union[str, os.PathLike]
@@ -95,13 +95,6 @@ def make_run_dir(out_root: PathLike) -> Path:
 # ----------------------------------------------------------------------------------------------
 # evaluation core
 # ----------------------------------------------------------------------------------------------
-def write_trajectories(run_dir: Path, method: str, seq: str, P: np.ndarray,
-                       timestamps: Optional[np.ndarray] = None, dt: float = DEFAULT_DT) -> None:
-    d = run_dir / "trajectories" / method
-    write_kitti(d / f"{seq}.kitti.txt", P)
-    write_tum(d / f"{seq}.tum.txt", P, timestamps=timestamps, dt=dt)
-
-
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.\-]+", "_", name)
 
@@ -242,54 +235,19 @@ def evaluate_source(source: FrameSource, predictors: Sequence[PairPredictor], ou
 # ----------------------------------------------------------------------------------------------
 # predictions-directory mode
 # ----------------------------------------------------------------------------------------------
-_SUFFIXES = (".kitti.txt", ".tum.txt", ".txt", ".kitti", ".tum")
-
-
-def load_trajectory_dir(path: PathLike, fmt: str = "auto", name: str = "dir") -> Dict[str, np.ndarray]:
-    """``<path>/<sequence>{.txt,.kitti.txt,.tum.txt,.kitti,.tum}`` -> sequence -> ``[n, 4, 4]`` (sorted).
-
-    A folder this package wrote holds each trajectory twice (``.kitti.txt`` and ``.tum.txt``): the
-    file of the format asked for is read (``auto``: the KITTI one). Two files of one sequence that
-    say nothing about their format (``a.txt`` and ``a.kitti``... in auto mode) are an error.
-    """
-    root = Path(path)
-    if not root.is_dir():
-        raise ValueError(f"{name}: {root} is not a directory")
-    found: Dict[str, Dict[str, Path]] = {}
-    for f in sorted(root.iterdir()):
-        if not f.is_file() or f.name.startswith("."):
-            continue
-        suf = next((s for s in _SUFFIXES if f.name.endswith(s)), None)
-        if suf is None:
-            continue
-        found.setdefault(f.name[: -len(suf)], {})[suf] = f
-    out: Dict[str, np.ndarray] = {}
-    for seq, files in found.items():
-        if len(files) == 1:
-            f = next(iter(files.values()))
-        elif set(files) == {".kitti.txt", ".tum.txt"}:
-            f = files[".tum.txt" if fmt == "tum" else ".kitti.txt"]
-        else:
-            raise ValueError(f"{name}: two trajectory files for sequence {seq!r} in {root}: "
-                             f"{sorted(p.name for p in files.values())}")
-        out[seq] = read_trajectory(f, fmt)
-    if not out:
-        raise ValueError(f"{name}: no trajectory files (*.txt, *.kitti, *.tum) in {root}")
-    return out
-
-
 def evaluate_prediction_dirs(gt_dir: PathLike, pred_dirs: Mapping[str, PathLike], out_root: PathLike,
                              fmt: str = "auto", sequences: Optional[Sequence[str]] = None,
                              lengths: Sequence[float] = M.PAPER_LENGTHS, step: int = M.DEFAULT_STEP,
                              plots: bool = True, reference: Optional[dict] = None) -> Path:
-    """Evaluate trajectory files: ``gt_dir/<seq>.txt`` against each ``pred_dirs[method]/<seq>.txt``.
+    """Evaluate trajectory files: ``gt_dir``'s against each ``pred_dirs[method]``'s (folders as
+    :func:`fourdrvo.eval.trajectories.load_trajectory_dir` reads them).
 
     Sequences are those of ``gt_dir`` (or ``sequences``); every method must have all of them.
     Predicted and GT trajectories must have the same number of poses (frames are matched by index).
     """
     if not pred_dirs:
         raise ValueError("pred: no prediction directories given")
-    gt_all = load_trajectory_dir(gt_dir, fmt, "gt")
+    gt_all = load_trajectory_dir(gt_dir, fmt, "gt", method="gt")
     seqs = list(sequences) if sequences else list(gt_all)
     missing = [s for s in seqs if s not in gt_all]
     if missing:
@@ -297,7 +255,7 @@ def evaluate_prediction_dirs(gt_dir: PathLike, pred_dirs: Mapping[str, PathLike]
     gt = {s: gt_all[s] for s in seqs}
     preds = {}
     for m, d in pred_dirs.items():
-        have = load_trajectory_dir(d, fmt, f"pred[{m}]")
+        have = load_trajectory_dir(d, fmt, f"pred[{m}]", method=m)
         lacking = [s for s in seqs if s not in have]
         if lacking:
             raise ValueError(f"pred: {m!r} ({d}) lacks sequences {lacking}")
