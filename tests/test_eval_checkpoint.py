@@ -20,7 +20,7 @@ def test_eval_checkpoint_end_to_end(tmp_path):
     ckpt = tmp_path / "m.safetensors"
     save_checkpoint(build_model(cfg), str(ckpt))
     out = tmp_path / "ev"
-    assert main(["eval", "--data", f"vod:{data}", "--checkpoint", str(ckpt), "--out", str(out), "--no-progress",
+    assert main(["eval", "--data", str(data), "--checkpoint", str(ckpt), "--out", str(out), "--no-progress",
                  "--device", "cpu"]) == 0
     run = out / "latest"
     table = json.loads((run / "table.json").read_text())

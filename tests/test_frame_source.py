@@ -57,3 +57,19 @@ def test_synthetic_clips_are_selected_by_their_own_names(clip_dir):
     root, _ = clip_dir
     seqs = list(open_vod_source(root, ["synth_000"]))
     assert [s.name for s in seqs] == ["synth_000"]
+
+
+def test_a_bare_vod_folder_is_detected_everywhere(clip_dir, tmp_path):
+    from fourdrvo.cli.train import training_data_root
+    from fourdrvo.data.sources import detect_format, parse_data_spec, write_npz_clip
+
+    root, _ = clip_dir
+    assert detect_format(root) == "vod" and parse_data_spec(root) == ("vod", root)
+    bare, = open_frame_source(root)
+    tagged, = open_frame_source(f"vod:{root}")
+    np.testing.assert_array_equal(bare.gt_rel, tagged.gt_rel)
+    assert training_data_root(root) == root and training_data_root(f"vod:{root}") == root
+    write_npz_clip(tmp_path / "clips" / "s.npz", bare)
+    assert parse_data_spec(str(tmp_path / "clips")) == ("npz", str(tmp_path / "clips"))
+    with pytest.raises(ValueError, match="training reads the View-of-Delft layout"):
+        training_data_root(str(tmp_path / "clips"))

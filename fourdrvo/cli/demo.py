@@ -8,7 +8,7 @@ under ``--out/<timestamp>`` (``--out/latest`` points there):
     plots/trajectory_<clip>.png         bird's-eye trajectories (Fig. 6)
     plots/errors_vs_length.png          relative errors over segment length (Fig. 7)
     plots/confidence_4drvo-net_*.png    the predicted point confidences on the image (Fig. 11)
-    trajectories/<method>/<clip>.{kitti,tum}.txt
+    trajectories/<clip>/<method>.{kitti,tum}  (evo names each after its method)
 
 Uses the first CUDA device when there is one (``--device``). The clip is cached with the parameters
 that made it (``demo.json``): other parameters regenerate it.
@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from fourdrvo.cli.threads import add_threads_argument, apply_threads, available_cores
+
 BUNDLED = Path(__file__).resolve().parents[1] / "assets" / "weights" / "4drvo-net-synthetic.safetensors"
 DEFAULT_BASELINES = "gicp,kiss-icp"
 # Seed 1 made the training clips and seed 1000 the held-out evaluation clips of the bundled model.
@@ -29,7 +31,9 @@ DEMO_SEED = 7
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--data", default="data/demo-clip", help="cache folder of the generated clip (default data/demo-clip)")
+    parser.add_argument("--data", default="data/demo-clip",
+                        help="cache folder of the generated clip (default data/demo-clip); or a data set to run "
+                             "on instead: a View-of-Delft or .npz-clips folder, or KIND:PATH (vod:, npz:)")
     parser.add_argument("--out", default="runs/demo", help="results root (default runs/demo)")
     parser.add_argument("--checkpoint", default=str(BUNDLED), help="model checkpoint (default: the bundled model)")
     parser.add_argument("--baselines", default=DEFAULT_BASELINES,
@@ -39,6 +43,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda[:N]")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_threads_argument(parser)
 
 
 def resolve_device(name: str) -> str:
@@ -74,12 +79,29 @@ def ensure_clip(root: str, frames: int, seed: int, progress: bool) -> str:
     # The network's input size (the loader then does not resize), the bundled model's training size.
     cfg = SynthConfig(n_clips=1, n_frames=frames, seed=seed, image_size=(640, 400), lidar_points=0,
                       split=(1.0, 0.0, 0.0))
-    generate_dataset(tmp, cfg, workers=min(2, os.cpu_count() or 1), progress=progress)
+    generate_dataset(tmp, cfg, workers=min(2, available_cores()), progress=progress)
     with open(os.path.join(tmp, "demo.json"), "w") as f:
         json.dump(params, f)
     os.replace(tmp, root)  # a cache is complete or absent, never half-written
     print(f"generated a {frames}-frame synthetic clip (seed {seed}) in {time.perf_counter() - t0:.1f} s: {root}")
     return root
+
+
+def user_data(data: str):
+    """``--data`` when it names a data set to run on (``KIND:PATH``, or a folder of a detected
+    format that is not a demo cache), else None: the folder caches the generated clip."""
+    from fourdrvo.data.sources import FRAME_SOURCES, detect_format
+
+    kind, sep, _ = data.partition(":")
+    if sep and kind in FRAME_SOURCES and not os.path.exists(data):
+        return data
+    if not os.path.isdir(data) or os.path.isfile(os.path.join(data, "demo.json")) or not os.listdir(data):
+        return None
+    try:
+        detect_format(data)
+    except ValueError:
+        return None  # ensure_clip refuses to replace a folder that is no demo cache
+    return data
 
 
 def run(args) -> int:
@@ -88,24 +110,26 @@ def run(args) -> int:
     from fourdrvo.eval.pipeline import BaselinePredictor, evaluate_source
     from fourdrvo.inference import load_predictor
 
+    threads = apply_threads(args.threads)
     if not os.path.isfile(args.checkpoint):
         raise FileNotFoundError(f"--checkpoint: {args.checkpoint} does not exist")
     device = resolve_device(args.device)
     names = [m for m in args.baselines.split(",") if m]
     baselines = [BaselinePredictor(make_baseline(m)) for m in names]  # unknown names fail before any work
     t0 = time.perf_counter()
-    root = ensure_clip(args.data, args.frames, args.seed, not args.no_progress)
+    spec = user_data(args.data)
+    root = spec or ensure_clip(args.data, args.frames, args.seed, not args.no_progress)
     model = load_predictor(args.checkpoint, device)
-    run_dir = evaluate_source(open_frame_source(f"vod:{root}"), [model] + baselines, args.out,
+    run_dir = evaluate_source(open_frame_source(spec or f"vod:{root}"), [model] + baselines, args.out,
                                 plots=not args.no_plots, confidence_frames=(0, args.frames // 2),
                                 progress=not args.no_progress,
                                 reference={"command": " ".join(sys.argv), "checkpoint": args.checkpoint,
                                            "data": root, "device": device})
     print((run_dir / "table.md").read_text())
-    print(f"4DRVO-Net ({Path(args.checkpoint).name}) on {device}; {time.perf_counter() - t0:.0f} s in all")
+    print(f"4DRVO-Net ({Path(args.checkpoint).name}) on {device}, {threads} CPU thread(s); {time.perf_counter() - t0:.0f} s in all")
     print(f"results: {run_dir}")
     print(f"  table      {run_dir / 'table.md'}")
     if not args.no_plots:
         print(f"  plots      {run_dir / 'plots'}  (trajectories, errors vs length, point confidence)")
-    print(f"  trajectories {run_dir / 'trajectories'}  (KITTI and TUM, one folder per method)")
+    print(f"  trajectories {run_dir / 'trajectories'}  (<clip>/<method>.kitti and .tum)")
     return 0

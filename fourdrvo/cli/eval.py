@@ -2,10 +2,13 @@
 
 Two modes:
 
-* files: ``fourdrvo eval --gt GT_DIR --pred [NAME=]PRED_DIR [--pred ...]`` with one KITTI (12
-  numbers) or TUM (8 fields) file per sequence, ``<seq>.txt`` (also ``.kitti.txt``/``.tum.txt``);
-* model: ``fourdrvo eval --data KIND:PATH --checkpoint CKPT [--loader module:callable]`` runs the
-  predictor returned by the loader over every sequence of the frame source.
+* files: ``fourdrvo eval --gt GT_DIR --pred [NAME=]PRED_DIR [--pred ...]``: a folder of KITTI
+  (12 numbers) or TUM (8 fields) files per sequence (``<seq>.txt``, ``.kitti``, ``.tum``, kiss-icp's
+  ``<seq>_poses_kitti.txt``), or a fourdrvo run folder (``NAME`` picks its method);
+  :mod:`fourdrvo.eval.trajectories` reads them;
+* model: ``fourdrvo eval --data DATA --checkpoint CKPT [--loader module:callable]`` runs the
+  predictor returned by the loader over every sequence of the data (a folder, format detected,
+  or ``KIND:PATH``).
 
 Results go to ``<out>/<YYYYmmdd-HHMMSS>/`` with ``<out>/latest`` pointing at the newest run.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from fourdrvo.cli.threads import add_threads_argument, apply_threads
 from fourdrvo.eval import metrics as M
 
 DEFAULT_LOADER = "fourdrvo.inference.predictor:load_predictor"
@@ -30,7 +34,8 @@ def parse_lengths(text: str):
 
 
 def parse_pred(items):
-    """``["a=dir1", "dir2"]`` -> ``{"a": "dir1", "dir2-name": "dir2"}`` (name defaults to the dir name)."""
+    """``["a=dir1", "dir2"]`` -> ``{"a": "dir1", "dir2-name": "dir2"}`` (name defaults to the dir name;
+    in a run folder it is also the method read)."""
     out = {}
     for it in items:
         name, sep, path = it.partition("=")
@@ -50,14 +55,17 @@ def add_common_arguments(parser, default_out: str) -> None:
     parser.add_argument("--step", type=int, default=M.DEFAULT_STEP, help="start a segment every STEP frames (default 10)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_threads_argument(parser)
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--gt", help="directory of ground-truth trajectory files (files mode)")
+    parser.add_argument("--gt", help="folder of ground-truth trajectory files, or a run folder (files mode)")
     parser.add_argument("--pred", action="append", default=[], metavar="[NAME=]DIR",
-                        help="directory of predicted trajectory files; repeat for several methods")
+                        help="folder of predicted trajectory files (<seq>.txt/.kitti/.tum, kiss-icp's "
+                             "<seq>_poses_kitti.txt), or a run folder whose method NAME is read; "
+                             "repeat for several methods")
     parser.add_argument("--format", choices=["auto", "kitti", "tum"], default="auto", help="trajectory file format")
-    parser.add_argument("--data", help="frame source KIND:PATH (model mode), e.g. npz:clips/")
+    parser.add_argument("--data", help="data (model mode): a View-of-Delft or .npz-clips folder (detected), or KIND:PATH (vod:, npz:)")
     parser.add_argument("--checkpoint", help="model checkpoint (model mode)")
     parser.add_argument("--loader", default=DEFAULT_LOADER,
                         help=f"module:callable building a predictor from (checkpoint, device) (default {DEFAULT_LOADER})")
@@ -75,6 +83,7 @@ def run(args) -> int:
     from fourdrvo.data.sources import open_frame_source
     from fourdrvo.eval.pipeline import evaluate_prediction_dirs, evaluate_source, load_checkpoint_predictor
 
+    apply_threads(args.threads)
     lengths = parse_lengths(args.lengths)
     if args.pred:
         if not args.gt:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import time
 
+from fourdrvo.cli.threads import add_threads_argument, apply_threads
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output root (gets radar/, lidar/, clips/)")
@@ -18,9 +20,11 @@ def add_arguments(parser) -> None:
                         help="empty pose files at each clip start (reproduces a VoD quirk)")
     parser.add_argument("--lidar-points", type=int, default=4096, help="size of the LiDAR stand-in scans")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(parser)
 
 
 def run(args) -> int:
+    apply_threads(args.threads)
     from fourdrvo.data.synthetic import SynthConfig, generate_dataset
     from fourdrvo.data.vod import VOD_IMAGE_SIZE
 

@@ -12,6 +12,7 @@ import os
 
 import torch
 
+from fourdrvo.cli.threads import add_threads_argument, apply_threads
 from fourdrvo.train.config import TrainConfig, apply_overrides, load_config_file
 from fourdrvo.train.loop import train
 from fourdrvo.train.state import find_checkpoint
@@ -19,7 +20,7 @@ from fourdrvo.train.state import find_checkpoint
 
 def add_arguments(parser) -> None:
     parser.add_argument("--config", help="YAML or JSON file with TrainConfig fields (model: {...} for ModelConfig)")
-    parser.add_argument("--data", help="dataset root (View-of-Delft layout)")
+    parser.add_argument("--data", help="dataset: a View-of-Delft-layout folder (real or fourdrvo synth), or vod:PATH")
     parser.add_argument("--out", help="run directory (default runs/train)")
     parser.add_argument("--epochs", type=int)
     parser.add_argument("--batch-size", type=int, dest="batch_size")
@@ -35,6 +36,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--init", help="fine-tune from a checkpoint's weights (e.g. the bundled model), "
                                        "with a fresh optimizer and schedule")
     parser.add_argument("--no-progress", action="store_true")
+    add_threads_argument(parser)
 
 
 def config_from_args(args) -> TrainConfig:
@@ -55,10 +57,24 @@ def config_from_args(args) -> TrainConfig:
     if args.no_progress:
         d["progress"] = False
     d = apply_overrides(d, args.set)
+    if d.get("data"):
+        d["data"] = training_data_root(d["data"])
     return TrainConfig.from_dict(d)
 
 
+def training_data_root(spec: str) -> str:
+    """The dataset root of ``--data`` (a bare folder or ``vod:PATH``): training reads the
+    View-of-Delft layout only (the frame-pair dataset needs images and calibration per frame)."""
+    from fourdrvo.data.sources import parse_data_spec
+
+    kind, path = parse_data_spec(spec)
+    if kind != "vod":
+        raise ValueError(f"--data: training reads the View-of-Delft layout (a folder or vod:PATH); {spec} is {kind}")
+    return path
+
+
 def run(args) -> int:
+    apply_threads(args.threads)
     cfg = config_from_args(args)
     res = train(cfg, resume=args.resume)
     if res["history"]:

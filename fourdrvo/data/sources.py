@@ -2,7 +2,8 @@
 
 Readers are registered by kind in :data:`FRAME_SOURCES` as ``"module:callable"``; the callable is
 called as ``factory(path: str, sequences: Optional[List[str]]) -> Iterable[SequenceData]`` and
-``open_frame_source("kind:path")`` resolves it. Built in:
+``open_frame_source("kind:path")`` resolves it (a bare folder: its kind is detected,
+:func:`detect_format`). Built in:
 
 * ``npz``: :class:`NpzClipSource`, one ``<sequence>.npz`` per sequence (:func:`write_npz_clip`);
 * ``vod``: :func:`open_vod_source`, the View-of-Delft layout (real or synthetic), one sequence per
@@ -16,7 +17,7 @@ from __future__ import annotations
 import importlib
 import os
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Union
+from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -151,11 +152,40 @@ def resolve_callable(spec: str, what: str) -> Callable:
         raise ValueError(f"{what}: cannot load {spec!r}: {exc}") from exc
 
 
-def open_frame_source(spec: str, sequences: Optional[Sequence[str]] = None) -> FrameSource:
-    """``"kind:path"`` (kind in :data:`FRAME_SOURCES`) or a bare directory of ``.npz`` clips."""
+def detect_format(path: PathLike) -> str:
+    """The frame-source kind of a bare folder: ``vod`` for the View-of-Delft layout (``radar/``
+    next to ``clips/`` or ``lidar/``: real VoD and ``fourdrvo synth`` output), ``npz`` for a folder
+    of ``<sequence>.npz`` clips. ValueError naming the folder otherwise."""
+    root = Path(path)
+    if not root.exists():
+        raise ValueError(f"data: {root} does not exist")
+    if not root.is_dir():
+        raise ValueError(f"data: {root} is not a folder")
+    if (root / "radar").is_dir() and ((root / "clips").is_dir() or (root / "lidar").is_dir()):
+        return "vod"
+    if any(root.glob("*.npz")):
+        return "npz"
+    raise ValueError(f"data: {root} is neither a View-of-Delft folder (radar/ with clips/ or lidar/) "
+                     f"nor a folder of <sequence>.npz clips; or give KIND:PATH, KIND one of {sorted(FRAME_SOURCES)}")
+
+
+def parse_data_spec(spec: str) -> Tuple[str, str]:
+    """``--data`` -> ``(kind, path)``: ``KIND:PATH`` with a registered kind, or a bare folder whose
+    kind :func:`detect_format` finds. A path that exists is a bare folder even with a colon in it."""
+    if not spec:
+        raise ValueError("data: empty; give a folder or KIND:PATH")
     kind, sep, path = spec.partition(":")
-    if not sep or kind not in FRAME_SOURCES:
-        if sep and not os.path.exists(spec):
-            raise ValueError(f"data: unknown frame-source kind {kind!r}; registered: {sorted(FRAME_SOURCES)}")
-        kind, path = "npz", spec
+    if sep and kind in FRAME_SOURCES and not os.path.exists(spec):
+        if not path:
+            raise ValueError(f"data: {spec!r} names no path after {kind}:")
+        return kind, path
+    if sep and not os.path.exists(spec):
+        raise ValueError(f"data: unknown frame-source kind {kind!r}; registered: {sorted(FRAME_SOURCES)} "
+                         f"(or give a bare folder)")
+    return detect_format(spec), spec
+
+
+def open_frame_source(spec: str, sequences: Optional[Sequence[str]] = None) -> FrameSource:
+    """The frame source of ``--data`` (:func:`parse_data_spec`: ``KIND:PATH`` or a bare folder)."""
+    kind, path = parse_data_spec(spec)
     return resolve_callable(FRAME_SOURCES[kind], "data")(path, list(sequences) if sequences else None)
