@@ -144,3 +144,51 @@ def test_eval_reads_its_own_run_folder_and_kiss_icp_results(tmp_path, capsys):
     np.testing.assert_allclose(load_trajectory_dir(run, method="ours")["03"], ours, atol=1e-12)
     np.testing.assert_allclose(load_trajectory_dir(run, method="kiss-icp")["03"], drive(40, 0.55), atol=1e-12)
     assert "| kiss-icp |" in capsys.readouterr().out
+
+
+# ---- plots ---------------------------------------------------------------------------------------
+def test_trajectory_plot_fits_a_long_narrow_path():
+    """An 81 m x 12 m drive: equal scale, and the box has the path's shape (no forced square)."""
+    import matplotlib.pyplot as plt
+
+    from fourdrvo.eval.plots import trajectory_figure
+
+    s = np.linspace(0.0, 1.0, 150)
+    gt = np.tile(np.eye(4), (150, 1, 1))
+    gt[:, 0, 3], gt[:, 1, 3] = 81.0 * s, 12.0 * s ** 2
+    fig = trajectory_figure(gt, {"m": gt})
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    box = ax.get_window_extent()
+    assert (box.height / box.width) == pytest.approx((y1 - y0) / (x1 - x0), rel=0.02)   # equal scale
+    assert 81.0 * 12.0 / ((x1 - x0) * (y1 - y0)) > 0.5          # the path's extent fills the box
+    assert box.width > 3 * box.height
+    plt.close(fig)
+
+
+def test_errors_vs_length_on_short_clips_says_why_it_is_empty():
+    import matplotlib.pyplot as plt
+
+    from fourdrvo.eval import metrics as M
+    from fourdrvo.eval.plots import errors_vs_length_figure
+
+    short = M.pooled_relative_errors([(drive(20), drive(20, 0.55))])     # 9.5 m: no 20 m segment
+    fig = errors_vs_length_figure({"a": short, "b": short})
+    texts = [t.get_text() for a in fig.axes for t in a.texts]
+    assert texts and all("shorter than 20 m" in t for t in texts)
+    plt.close(fig)
+    long = M.pooled_relative_errors([(drive(200), drive(200, 0.55))])
+    fig = errors_vs_length_figure({"a": long})
+    assert not any(a.texts for a in fig.axes) and len(fig.axes[0].lines[0].get_xdata()) > 0
+    plt.close(fig)
+
+
+def test_confidence_overlay_uses_a_perceptually_uniform_colormap(tmp_path, monkeypatch):
+    from fourdrvo.eval import plots
+
+    seen = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: seen.append(fig.axes[0].collections[0].get_cmap().name))
+    plots.plot_confidence_overlay(np.zeros((40, 60, 3), np.uint8), np.array([[5.0, 5], [30, 20]]), [0.2, 0.9],
+                                  tmp_path / "c.png")
+    assert seen == ["viridis"]

@@ -42,6 +42,50 @@ def method_styles(names) -> Dict[str, Dict[str, object]]:
             for i, n in enumerate(names)}
 
 
+# Width of the trajectory axes; their height follows the path's extent at equal scale.
+TRAJECTORY_AXES_WIDTH_IN = 7.0
+# Box aspect limits (height / width): a straight drive would otherwise make a plot one line high
+# (or, driving sideways, one line wide); beyond these the extra room is empty at equal scale.
+TRAJECTORY_ASPECT_RANGE = (0.2, 3.0)
+CONFIDENCE_CMAP = "viridis"  # perceptually uniform: equal steps of confidence look equal
+
+
+def trajectory_figure(gt, preds: Mapping[str, np.ndarray], title: str = ""):
+    """The Fig.-6 figure (see :func:`plot_trajectories_xy`); returns the matplotlib figure.
+
+    x and y have the same scale, and the axes box has the shape of the paths' extent (height /
+    width within :data:`TRAJECTORY_ASPECT_RANGE`), so a long, narrow drive fills the plot instead
+    of a thin line in a square of empty space. The legend sits outside the box, on the right.
+    """
+    G = as_poses(gt, "gt")
+    paths = {name: as_poses(P, f"preds[{name!r}]") for name, P in preds.items()}
+    xy = np.concatenate([G[:, :2, 3]] + [P[:, :2, 3] for P in paths.values()])
+    pad = 0.05 * np.ptp(xy, axis=0) + 0.5  # m; a margin on each axis for the line width and the start marker
+    (x0, y0), (x1, y1) = xy.min(0) - pad, xy.max(0) + pad
+    lo, hi = TRAJECTORY_ASPECT_RANGE
+    aspect = min(max((y1 - y0) / (x1 - x0), lo), hi)
+    w = TRAJECTORY_AXES_WIDTH_IN if aspect <= 1.0 else TRAJECTORY_AXES_WIDTH_IN / aspect
+    fig = plt.figure(figsize=(w + 2.5, w * aspect + 1.0))
+    ax = fig.add_axes((0.8 / (w + 2.5), 0.7 / (w * aspect + 1.0), w / (w + 2.5), w * aspect / (w * aspect + 1.0)))
+    # drawn last-on-top (zorder) so a good estimate cannot hide the reference
+    ax.plot(G[:, 0, 3], G[:, 1, 3], "k--", lw=2, label="ground truth", zorder=5)
+    styles = method_styles(paths)
+    for name, P in paths.items():
+        ax.plot(P[:, 0, 3], P[:, 1, 3], lw=1.5, label=name, **styles[name])
+    ax.plot(G[0, 0, 3], G[0, 1, 3], "ko", ms=5)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    # equal scale; the limits (not the box) give way to keep it, the box already has the data's shape
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, borderaxespad=0.0)
+    if title:
+        ax.set_title(title)
+    return fig
+
+
 def plot_trajectories_xy(gt, preds: Mapping[str, np.ndarray], path: PathLike, title: str = "") -> Path:
     """Fig. 6: x-y projection of the ground truth and of each method's trajectory.
 
@@ -51,36 +95,21 @@ def plot_trajectories_xy(gt, preds: Mapping[str, np.ndarray], path: PathLike, ti
         preds: method name -> ``[n, 4, 4]`` predicted absolute poses.
         path: output PNG.
     """
-    G = as_poses(gt, "gt")
-    fig, ax = plt.subplots(figsize=(6, 6))
-    # drawn last-on-top (zorder) so a good estimate cannot hide the reference
-    ax.plot(G[:, 0, 3], G[:, 1, 3], "k--", lw=2, label="ground truth", zorder=5)
-    styles = method_styles(preds)
-    for name, P in preds.items():
-        P = as_poses(P, f"preds[{name!r}]")
-        ax.plot(P[:, 0, 3], P[:, 1, 3], lw=1.5, label=name, **styles[name])
-    ax.plot(G[0, 0, 3], G[0, 1, 3], "ko", ms=5)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    if title:
-        ax.set_title(title)
-    return save_figure(fig, path)
+    return save_figure(trajectory_figure(gt, preds, title), path)
 
 
-def plot_errors_vs_length(results: Mapping[str, RelativeErrors], path: PathLike, title: str = "") -> Path:
-    """Fig. 7: average translational (%) and rotational (deg/m) error per segment length.
+def errors_vs_length_figure(results: Mapping[str, RelativeErrors], title: str = ""):
+    """The Fig.-7 figure (see :func:`plot_errors_vs_length`); returns the matplotlib figure.
 
-    Args:
-        results: method name -> :class:`RelativeErrors` whose ``per_length`` holds the segment
-            means (use :func:`fourdrvo.eval.metrics.pooled_relative_errors` to pool a test set).
+    Only lengths with segments are drawn. When no method has any (every sequence is shorter than
+    the shortest length), the figure says so in place of two empty frames.
     """
     fig, (at, ar) = plt.subplots(1, 2, figsize=(10, 4))
     styles = method_styles(results)
+    drawn = 0
     for name, res in results.items():
-        Ls = sorted(res.per_length)
+        Ls = [L for L in sorted(res.per_length) if res.per_length[L][2] > 0]
+        drawn += len(Ls)
         t = [res.per_length[L][0] * 100.0 for L in Ls]
         r = [res.per_length[L][1] for L in Ls]
         at.plot(Ls, t, marker="o", label=name, **styles[name])
@@ -91,10 +120,30 @@ def plot_errors_vs_length(results: Mapping[str, RelativeErrors], path: PathLike,
     ar.set_ylabel("rotation error [deg/m]")
     for a in (at, ar):
         a.grid(True, alpha=0.3)
-        a.legend(fontsize=8)
+    if drawn:
+        for a in (at, ar):
+            a.legend(fontsize=8)
+    else:
+        lengths = next(iter(results.values())).lengths if results else ()
+        shortest = f"{min(lengths):g} m" if lengths else "the shortest segment length"
+        for a in (at, ar):
+            a.set_xticks([])
+            a.set_yticks([])
+            a.text(0.5, 0.5, f"no segment: every sequence is\nshorter than {shortest}",
+                   ha="center", va="center", transform=a.transAxes, fontsize=11)
     if title:
         fig.suptitle(title)
-    return save_figure(fig, path)
+    return fig
+
+
+def plot_errors_vs_length(results: Mapping[str, RelativeErrors], path: PathLike, title: str = "") -> Path:
+    """Fig. 7: average translational (%) and rotational (deg/m) error per segment length.
+
+    Args:
+        results: method name -> :class:`RelativeErrors` whose ``per_length`` holds the segment
+            means (use :func:`fourdrvo.eval.metrics.pooled_relative_errors` to pool a test set).
+    """
+    return save_figure(errors_vs_length_figure(results, title), path)
 
 
 def plot_confidence_overlay(image, uv, confidence, path: PathLike, depth=None, title: str = "",
@@ -127,7 +176,7 @@ def plot_confidence_overlay(image, uv, confidence, path: PathLike, depth=None, t
     keep &= (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
     fig, ax = plt.subplots(figsize=(10, 10 * H / max(W, 1)))
     ax.imshow(img if img.ndim == 3 else img, cmap=None if img.ndim == 3 else "gray")
-    sc = ax.scatter(uv[keep, 0], uv[keep, 1], c=c[keep], cmap="jet", vmin=0.0, vmax=1.0, s=point_size,
+    sc = ax.scatter(uv[keep, 0], uv[keep, 1], c=c[keep], cmap=CONFIDENCE_CMAP, vmin=0.0, vmax=1.0, s=point_size,
                     edgecolors="k", linewidths=0.3)
     fig.colorbar(sc, ax=ax, fraction=0.03, pad=0.01, label="point confidence")
     ax.set_xlim(0, W)
