@@ -73,8 +73,7 @@ def trajectory_figure(gt, preds: Mapping[str, np.ndarray], title: str = ""):
     for name, P in paths.items():
         ax.plot(P[:, 0, 3], P[:, 1, 3], lw=1.5, label=name, **styles[name])
     ax.plot(G[0, 0, 3], G[0, 1, 3], "ko", ms=5)
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
+    ax.margins(0.05)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     # equal scale; the limits (not the box) give way to keep it, the box already has the data's shape
