@@ -1,10 +1,10 @@
 """The CPU thread count of the commands that compute (``--threads N`` on demo, train, eval,
 baselines and synth), applied once when the command starts.
 
-Why a default at all: torch's own default is every core of the machine, whether or not this
-process may run on all of them (containers, ``taskset``) and whatever else runs there. On a busy
-machine more threads than free cores make every op wait for its slowest thread (issue #15 measured
-the demo at 302 ms per frame pair with 2 threads and 74 ms with one on a loaded 2-core machine).
+Why a default of our own: torch's counts cores, not what else runs on them. We count the cores the
+process may run on (its affinity mask: containers, ``taskset``) that are not busy. On a busy
+machine more threads than free cores make every op wait for its slowest thread: one thread per
+free core, and one at least, is faster there (measured: the README's command-line section).
 
 The count is, in order: ``--threads N``; else ``OMP_NUM_THREADS`` when the user set it (an explicit
 choice, honoured); else :func:`default_threads`. DataLoader workers run with one thread each
