@@ -20,13 +20,13 @@ def test_eval_checkpoint_end_to_end(tmp_path):
     ckpt = tmp_path / "m.safetensors"
     save_checkpoint(build_model(cfg), str(ckpt))
     out = tmp_path / "ev"
-    assert main(["eval", "--data", f"vod:{data}", "--checkpoint", str(ckpt), "--out", str(out), "--no-progress",
+    assert main(["eval", "--data", str(data), "--checkpoint", str(ckpt), "--out", str(out), "--no-progress",
                  "--device", "cpu"]) == 0
     run = out / "latest"
     table = json.loads((run / "table.json").read_text())
     text = json.dumps(table)
     assert "4drvo-net" in text
-    traj = [p for p in (run / "trajectories").rglob("*.kitti.txt")]
+    traj = [p for p in (run / "trajectories").rglob("*.kitti")]
     assert traj, "no KITTI trajectories written"
     P = np.loadtxt(traj[0]).reshape(-1, 3, 4)
     assert len(P) == 6 and np.isfinite(P).all()

@@ -6,8 +6,9 @@ test set from ``--testset configs/synthetic_testset.json``. The output folder mu
 """
 from __future__ import annotations
 
-import sys
 import time
+
+from fourdrvo.cli.threads import add_threads_argument, apply_threads
 
 
 def add_arguments(parser) -> None:
@@ -35,26 +36,25 @@ def add_arguments(parser) -> None:
                              "instead of --clips/--frames/--seed")
     parser.add_argument("--allow-test-seeds", action="store_true",
                         help="permit a --seed in the test-set seed space (never for training data)")
+    add_threads_argument(parser)
 
 
 def run(args) -> int:
+    apply_threads(args.threads)
     from fourdrvo.data.synthetic import SynthConfig, generate_dataset
     from fourdrvo.data.synthetic.generate import load_clip_specs
     from fourdrvo.data.vod import VOD_IMAGE_SIZE
 
-    try:
-        specs = load_clip_specs(args.testset) if args.testset else None
-        cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=args.seed, profile=args.profile,
-                          image_size=tuple(args.image_size) if args.image_size else VOD_IMAGE_SIZE,
-                          missing_start_poses=args.missing_start_poses, lidar_points=args.lidar_points,
-                          randomize=not args.no_randomize, clip_specs=specs,
-                          allow_test_seeds=args.allow_test_seeds)
-        t0 = time.perf_counter()
-        generate_dataset(args.out, cfg, workers=args.workers, progress=not args.no_progress,
-                         overwrite=args.overwrite)
-    except (ValueError, OSError) as exc:
-        print(f"fourdrvo synth: error: {exc}", file=sys.stderr)
-        return 2
+    # bad arguments and disk errors go to the one error handler of fourdrvo.cli (one line, exit 2)
+    specs = load_clip_specs(args.testset) if args.testset else None
+    cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=args.seed, profile=args.profile,
+                      image_size=tuple(args.image_size) if args.image_size else VOD_IMAGE_SIZE,
+                      missing_start_poses=args.missing_start_poses, lidar_points=args.lidar_points,
+                      randomize=not args.no_randomize, clip_specs=specs,
+                      allow_test_seeds=args.allow_test_seeds)
+    t0 = time.perf_counter()
+    generate_dataset(args.out, cfg, workers=args.workers, progress=not args.no_progress,
+                     overwrite=args.overwrite)
     dt = time.perf_counter() - t0
     n = cfg.total_frames()
     split = cfg.split_table()
