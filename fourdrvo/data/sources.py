@@ -112,7 +112,8 @@ def sequence_data(reader: VodReader, clip: str, images: bool = True, z_max: Opti
         name=paper_name(clip) or clip, frames=frames, gt_rel=rel,
         images=_LazyImages(reader, ids) if have_images else None,
         K=calib.K, T_cam_radar=calib.T_img_radar,
-        meta={"clip": clip, "frame_ids": [int(ids[0]), int(ids[-1])], "root": reader.root})
+        meta={"clip": clip, "frame_ids": [int(ids[0]), int(ids[-1])], "root": reader.root,
+              **({"rig": rig} if (rig := reader.rig(clip)) is not None else {})})
 
 
 def open_vod_source(path: str, sequences: Optional[List[str]] = None, split: str = "test",

@@ -433,6 +433,25 @@ class VodReader:
         self._pose_cache: Dict[str, np.ndarray] = {}
         self._missing_pose: Dict[str, List[int]] = {}
 
+
+    def rig(self, clip: str) -> Optional[dict]:
+        """The clip's rig record ``<clips_dir>/<clip>.rig.json`` (written by ``fourdrvo synth``:
+        ``lever_arm`` = radar ahead of the rear axle in m, mounting angles, ``T_body_radar``, ...),
+        or None where there is none (real View-of-Delft: the rig is fixed). VodFormatError naming
+        the file when it is not a JSON object."""
+        if not os.path.isdir(self.clip_source):
+            return None
+        path = os.path.join(self.clip_source, f"{clip}.rig.json")
+        if not os.path.isfile(path):
+            return None
+        try:
+            with open(path, encoding="utf-8") as f:
+                rec = json.load(f)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise VodFormatError(f"{path}: not a readable rig record: {exc}") from exc
+        if not isinstance(rec, dict):
+            raise VodFormatError(f"{path}: a rig record must be a JSON object")
+        return rec
     def _pick(self, sub: str) -> Tuple[Optional[str], Optional[str]]:
         for src in ("lidar", "radar"):
             d = os.path.join(self.root, src, "training", sub)

@@ -50,6 +50,8 @@ class BaselinePredictor:
         self.baseline.reset()
 
     def predict(self, seq: SequenceData, k: int, init: np.ndarray) -> PairPrediction:
+        if k == 0:  # a clip's own rig (e.g. the radar's lever arm for doppler-ackermann), or the default
+            self.baseline.configure_rig(seq.meta.get("rig"))
         xa, va = split_frame(seq.frames[k], f"frames[{k}]")
         xb, vb = split_frame(seq.frames[k + 1], f"frames[{k + 1}]")
         return PairPrediction(self.baseline.estimate(xa, xb, va, vb, float(seq.intervals()[k]), init))
