@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from fourdrvo.data import vod
+from fourdrvo.data.preprocess import fov_mask
 from fourdrvo.data.synthetic import ClipSimulator, SynthConfig, generate_dataset
 from fourdrvo.data.synthetic.generate import TEST_SEED_BASE, load_clip_specs
 from fourdrvo.data.synthetic.scene import MOVING_KINDS
@@ -21,7 +22,7 @@ TINY = (160, 100)
 
 
 def _crop(sim, pts):
-    return pts[vod.fov_mask(pts, sim.calib, vod.VOD_IMAGE_SIZE)]
+    return pts[fov_mask(pts, sim.calib, vod.VOD_IMAGE_SIZE)]
 
 
 def _nn_mean(a, b):
