@@ -32,24 +32,109 @@ DEFAULT_DT = 0.1  # s; VoD consecutive frames are treated as 10 Hz (notes sectio
 # ----------------------------------------------------------------------------------------------
 # atomic writes
 # ----------------------------------------------------------------------------------------------
-def atomic_write(path: PathLike, write: Callable[[str], Any]) -> Path:
-    """Create or replace ``path`` atomically: ``write(tmp)`` fills a temporary file in the same
-    directory (its name ends with ``path``'s suffix, for writers that append or check one, such as
-    ``np.savez``), which is fsync'ed and moved over ``path`` with ``os.replace``. The temporary file
-    is removed when ``write`` raises. Returns ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix or ".tmp", dir=path.parent)
-    os.close(fd)
+TEMP_PREFIX = ".tmp-"  # every temporary file of atomic_write starts with it (resume deletes them)
+
+FAULT_ENV = "FOURDRVO_FAULT"
+FAULT_EXIT = 86  # exit status of a process killed by an injected fault
+
+
+class InjectedFault(RuntimeError):
+    """Raised by :func:`fault_point` for ``FOURDRVO_FAULT=raise:<step>``."""
+
+
+def fault_point(step: str) -> None:
+    """A named step of a write protocol where a test can inject a crash.
+
+    ``FOURDRVO_FAULT=kill:<step>`` ends the process at once (``os._exit``, no cleanup, no flush:
+    what a SIGKILL or a power cut leaves); ``FOURDRVO_FAULT=raise:<step>`` raises
+    :class:`InjectedFault`. Unset (always, outside tests) it does nothing."""
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    action, _, name = spec.partition(":")
+    if name != step:
+        return
+    if action == "kill":
+        os._exit(FAULT_EXIT)
+    if action == "raise":
+        raise InjectedFault(f"injected fault at {step}")
+    raise ValueError(f"{FAULT_ENV}: expected kill:<step> or raise:<step>, got {spec!r}")
+
+
+def fsync_dir(path: PathLike) -> None:
+    """fsync the directory ``path``, so the names created or replaced in it survive a power cut."""
+    fd = os.open(os.fspath(path), os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _named(exc: OSError, path: Path) -> OSError:
+    """``exc`` with ``path`` as its file name (ENOSPC raised by a write names no file)."""
+    if exc.filename:
+        return exc
+    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
+
+
+def atomic_write(path: PathLike, write: Callable[[str], Any]) -> Path:
+    """Create or replace ``path`` atomically: ``write(tmp)`` fills a temporary file
+    ``.tmp-<name>.<random><suffix>`` in the same directory (it ends with ``path``'s suffix, for
+    writers that append or check one, such as ``np.savez``), which is fsync'ed and moved over
+    ``path`` with ``os.replace``; then the directory is fsync'ed, so the new name is durable
+    before the caller goes on (a pointer written after this file never points at a lost one).
+    The temporary file is removed when ``write`` raises. An OSError (ENOSPC, EROFS, EACCES)
+    names ``path``. Fault steps (:func:`fault_point`): ``write:<name>`` (temporary file written,
+    not yet moved) and ``replace:<name>`` (moved, directory not yet fsync'ed). Returns ``path``."""
+    path = Path(path)
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{path.name}.", suffix=path.suffix or ".tmp",
+                                   dir=path.parent)
+        os.close(fd)
         write(tmp)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        fault_point(f"write:{path.name}")
         os.replace(tmp, path)
+        tmp = None
+        fault_point(f"replace:{path.name}")
+        fsync_dir(path.parent)
+    except OSError as e:
+        raise _named(e, path) from e
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def remove_temp_files(directory: PathLike) -> List[str]:
+    """Delete the temporary files :func:`atomic_write` leaves in ``directory`` when its process is
+    killed mid-write (``.tmp-*``, and ``*.tmp`` of older versions); returns their names."""
+    removed = []
+    directory = Path(directory)
+    if not directory.is_dir():
+        return removed
+    for p in directory.iterdir():
+        if p.is_file() and (p.name.startswith(TEMP_PREFIX) or p.name.endswith(".tmp")):
+            p.unlink()
+            removed.append(p.name)
+    return sorted(removed)
+
+
+def read_json(path: PathLike, what: str = "JSON file") -> Any:
+    """The JSON value in ``path``; FileNotFoundError / ValueError naming the file (and ``what`` it
+    should be) when it is missing, not UTF-8 or not valid JSON."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {what} not found")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: {what} is not UTF-8 text") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: {what} is not valid JSON ({e})") from None
 
 
 def atomic_write_text(path: PathLike, text: str) -> Path:

@@ -14,7 +14,7 @@ import torch
 
 from fourdrvo.train.config import TrainConfig, apply_overrides, load_config_file
 from fourdrvo.train.loop import train
-from fourdrvo.train.state import find_checkpoint
+from fourdrvo.train.state import find_checkpoint, run_dir_of
 
 
 def add_arguments(parser) -> None:
@@ -44,10 +44,14 @@ def config_from_args(args) -> TrainConfig:
         model_over = file_d.pop("model", {}) or {}
         d.update(file_d)
         d["model"] = {**d["model"], **model_over}
-    if args.resume and not args.config:
-        run_cfg = os.path.join(os.path.dirname(os.path.dirname(find_checkpoint(args.resume))), "config.json")
-        if os.path.isfile(run_cfg):
-            d.update(load_config_file(run_cfg))
+    if args.resume:
+        run = run_dir_of(find_checkpoint(args.resume))
+        run_cfg = os.path.join(run, "config.json")
+        if not args.config and os.path.isfile(run_cfg):
+            # The stored out path is the directory the run was started in: a copied run continues in
+            # the copy.
+            d.update({k: v for k, v in load_config_file(run_cfg).items() if k != "out"})
+        d["out"] = run
     for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed", "init"):
         v = getattr(args, name, None)
         if v is not None:

@@ -6,7 +6,11 @@ Run directory ``<out>/``:
     config.json                 the resolved TrainConfig
     log.csv, log.jsonl          one row per epoch (train loss terms, lr, validation metrics, time)
     checkpoints/                one set of files per epoch and the last / best pointers
-                                (fourdrvo.train.state)
+                                (fourdrvo.train.state: the write order that survives a crash at
+                                any point)
+
+A resumed run writes into the run directory it resumes (``cfg.out`` must be that directory or
+empty), so a copied run (``cp -a run run2; --resume run2``) continues in its copy.
 
 Resuming (``--resume RUN_DIR`` or a checkpoint path) restores weights, optimizer, scheduler, the
 epoch counter and every RNG, and the data order is a pure function of (seed, epoch), so the loss
@@ -16,8 +20,6 @@ Multi-GPU / multi-node: see :mod:`fourdrvo.train.distributed`.
 """
 from __future__ import annotations
 
-import csv
-import json
 import math
 import os
 import random
@@ -31,8 +33,8 @@ import torch.distributed as dist
 from fourdrvo.records import PairBatch
 from fourdrvo.train.config import TrainConfig, model_config
 from fourdrvo.train.distributed import DistInfo, init_distributed, resolve_device
-from fourdrvo.train.state import (find_checkpoint, load_training_state, save_training_checkpoint, set_rng_state,
-                                  write_json)
+from fourdrvo.train.state import (find_checkpoint, load_training_state, reconcile, run_dir_of, save_epoch,
+                                  set_rng_state, write_json)
 
 
 def build_datasets(cfg: TrainConfig, mcfg):
@@ -137,42 +139,6 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
     return res
 
 
-class _Log:
-    def __init__(self, run_dir: str, start_fresh: bool):
-        self.csv = os.path.join(run_dir, "log.csv")
-        self.jsonl = os.path.join(run_dir, "log.jsonl")
-        if start_fresh:
-            for p in (self.csv, self.jsonl):
-                if os.path.exists(p):
-                    os.remove(p)
-
-    def write(self, row: Dict[str, Any]) -> None:
-        with open(self.jsonl, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        exists = os.path.exists(self.csv)
-        with open(self.csv, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if not exists:
-                w.writeheader()
-            w.writerow(row)
-
-
-def _truncate_log(run_dir: str, epoch: int) -> None:
-    """On resume from epoch E, drop log rows after E (a crashed run may have logged a later epoch)."""
-    p = os.path.join(run_dir, "log.jsonl")
-    if not os.path.exists(p):
-        return
-    rows = [json.loads(line) for line in open(p) if line.strip()]
-    rows = [r for r in rows if r.get("epoch", 0) <= epoch]
-    os.remove(p)
-    c = os.path.join(run_dir, "log.csv")
-    if os.path.exists(c):
-        os.remove(c)
-    log = _Log(run_dir, start_fresh=False)
-    for r in rows:
-        log.write(r)
-
-
 _READBACK_EVERY = 10
 
 
@@ -205,8 +171,9 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     mcfg = model_config(cfg)
     train_ds, val_ds = build_datasets(cfg, mcfg)
     model = build_model(mcfg, cfg.backend).to(device)
-    start_epoch, best = 0, {}
+    start_epoch = 0
     state = None
+    run_dir = cfg.out
     if cfg.init and resume:
         raise ValueError("init: give either init (fine-tune from weights) or --resume (continue a run), not both")
     if cfg.init:
@@ -220,7 +187,10 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
         load_checkpoint(stem + ".safetensors", model=model, device=device)
         state = load_training_state(stem)
         start_epoch = int(state["epoch"])
-        best = dict(state.get("best") or {})
+        run_dir = run_dir_of(stem)
+        if cfg.out and os.path.abspath(cfg.out) != run_dir:
+            raise ValueError(f"out: a resumed run continues in its own directory {run_dir}, not {cfg.out} "
+                             "(copy the run there first to branch it)")
     if cfg.sync_bn and device.type == "cuda" and info.world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     optimizer = make_optimizer(cfg, model)
@@ -233,13 +203,13 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
     if info.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
-    run_dir = cfg.out
+    rows: List[Dict[str, Any]] = []   # the log rows of epochs 1..current
     if info.main:
         os.makedirs(run_dir, exist_ok=True)
+        # A resume ignores the stored out path and takes the directory it resumes (a copied run too).
         write_json(os.path.join(run_dir, "config.json"), cfg.to_dict())
         if resume:
-            _truncate_log(run_dir, start_epoch)
-    log = _Log(run_dir, start_fresh=not resume) if info.main else None
+            rows = reconcile(run_dir, start_epoch)
     bf16 = cfg.bf16 and device.type == "cuda"
     history: List[Dict[str, Any]] = []
     t_run = time.perf_counter()
@@ -289,15 +259,8 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
         if val_ds is not None and info.main and (epoch % cfg.val_every == 0 or epoch == cfg.epochs):
             row.update(validate(model, val_ds, device, cfg, bf16))
         if info.main:
-            score = row.get("val_score")
-            is_best = score is not None and (not best or score < best["val_score"])
-            if is_best:
-                best = {"epoch": epoch, "val_score": score}
-            stem = save_training_checkpoint(run_dir, model, optimizer, scheduler, epoch, row, cfg, best)
-            if is_best:
-                write_json(os.path.join(run_dir, "checkpoints", "best.json"),
-                             {"epoch": epoch, "checkpoint": os.path.basename(stem), "val_score": score})
-            log.write(row)
+            rows.append(row)
+            save_epoch(run_dir, model, optimizer, scheduler, epoch, rows, cfg)
             history.append(row)
         if info.world > 1:
             dist.barrier()
