@@ -64,7 +64,10 @@ def load_config_file(path: str) -> Dict[str, Any]:
 
         d = yaml.safe_load(text) or {}
     else:
-        d = json.loads(text)
+        try:
+            d = json.loads(text)
+        except ValueError as e:
+            raise ValueError(f"config: {path} is not valid JSON ({e})") from None
     if not isinstance(d, dict):
         raise ValueError(f"config: {path} must hold a mapping, got {type(d).__name__}")
     return d
