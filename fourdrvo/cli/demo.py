@@ -10,17 +10,22 @@ under ``--out/<timestamp>`` (``--out/latest`` points there):
     plots/confidence_4drvo-net_*.png    the predicted point confidences on the image (Fig. 11)
     trajectories/<method>/<clip>.{kitti,tum}.txt
 
-Uses the first CUDA device when there is one (``--device``). The clip is cached with the parameters
-that made it (``demo.json``): other parameters regenerate it.
+Uses the first CUDA device when there is one (``--device``). The clip is cached with a manifest
+(``demo.json``: the parameters that made it and the size and SHA-256 of every file): other
+parameters or a changed, missing or truncated file regenerate it (removing only the files it
+lists); a file it did not write is an error naming that file.
 """
 from __future__ import annotations
 
-import json
+import hashlib
 import os
 import shutil
 import sys
 import time
 from pathlib import Path
+from typing import List, Optional
+
+from fourdrvo.io import atomic_write_json, read_json
 
 BUNDLED = Path(__file__).resolve().parents[1] / "assets" / "weights" / "4drvo-net-synthetic.safetensors"
 DEFAULT_BASELINES = "gicp,kiss-icp"
@@ -51,23 +56,97 @@ def resolve_device(name: str) -> str:
     return name
 
 
+MANIFEST = "demo.json"
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _files(root: str) -> List[str]:
+    """Every file under ``root`` but the manifest, as sorted '/'-separated relative paths."""
+    out = []
+    for d, _, names in os.walk(root):
+        for n in names:
+            rel = os.path.relpath(os.path.join(d, n), root).replace(os.sep, "/")
+            if rel != MANIFEST:
+                out.append(rel)
+    return sorted(out)
+
+
+def write_manifest(root: str, params: dict) -> None:
+    """``<root>/demo.json``: the parameters of the clip and the size and SHA-256 of every file."""
+    files = {rel: {"size": os.path.getsize(os.path.join(root, rel)), "sha256": _sha256(os.path.join(root, rel))}
+             for rel in _files(root)}
+    atomic_write_json(os.path.join(root, MANIFEST), {"params": params, "files": files}, indent=1, sort_keys=True)
+
+
+def cache_problem(root: str, manifest: dict) -> Optional[str]:
+    """Why the cache at ``root`` does not hold exactly the files of ``manifest`` (None: it does)."""
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        return f"{os.path.join(root, MANIFEST)} lists no files"
+    for rel, want in sorted(files.items()):
+        path = os.path.join(root, rel)
+        if not os.path.isfile(path) or os.path.islink(path):
+            return f"{path} is missing"
+        if os.path.getsize(path) != want.get("size") or _sha256(path) != want.get("sha256"):
+            return f"{path} differs from what was generated"
+    return None
+
+
+def _foreign_files(root: str, manifest: dict) -> List[str]:
+    return [rel for rel in _files(root) if rel not in (manifest.get("files") or {})]
+
+
+def _remove_cache(root: str, manifest: dict) -> None:
+    """Delete the files the manifest lists (and folders left empty), then the manifest: nothing else."""
+    for rel in manifest.get("files") or {}:
+        path = os.path.join(root, rel)
+        if os.path.lexists(path) and not os.path.isdir(path):
+            os.remove(path)
+    for d, _, _ in sorted(os.walk(root), key=lambda t: -len(t[0])):
+        if d != root and not os.listdir(d):
+            os.rmdir(d)
+    os.remove(os.path.join(root, MANIFEST))
+    os.rmdir(root)
+
+
 def ensure_clip(root: str, frames: int, seed: int, progress: bool) -> str:
-    """Generate the demo clip under ``root`` unless a clip with the same parameters is cached there."""
+    """Generate the demo clip under ``root`` unless a clip with the same parameters is cached there,
+    complete and unchanged (every file of its manifest ``demo.json`` with its size and SHA-256).
+
+    A changed or incomplete cache is regenerated; only the files the manifest lists are removed.
+    A file the cache did not write (it could add a clip) is an error naming it, and so is a
+    non-empty folder without a manifest."""
     from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset
 
     if frames < 20:
         raise ValueError(f"--frames: need at least 20 frames for a 20 m segment, got {frames}")
-    params = {"frames": frames, "seed": seed, "image_size": [640, 400], "clips": 1, "format": 1}
-    stamp = os.path.join(root, "demo.json")
+    params = {"frames": frames, "seed": seed, "image_size": [640, 400], "clips": 1, "format": 2}
+    stamp = os.path.join(root, MANIFEST)
     if os.path.isfile(stamp):
-        with open(stamp) as f:
-            if json.load(f) == params:
-                return root
-    if os.path.isdir(root):
-        # only a folder this command made (it has demo.json or is empty) is replaced
-        if os.listdir(root) and not os.path.isfile(stamp):
-            raise ValueError(f"--data: {root} exists and is not a demo clip cache; choose another folder")
-        shutil.rmtree(root)
+        manifest = read_json(stamp, "demo cache manifest")
+        if not isinstance(manifest, dict) or "files" not in manifest:
+            raise ValueError(f"--data: {stamp} is not a demo cache manifest (an older cache? remove {root})")
+        foreign = _foreign_files(root, manifest)
+        if foreign:
+            raise ValueError(f"--data: {os.path.join(root, foreign[0])} was not written by the demo cache "
+                             f"({len(foreign)} such file(s)); remove it or choose another folder")
+        problem = cache_problem(root, manifest)
+        if problem is None and manifest.get("params") == params:
+            return root
+        print(f"regenerating the demo clip: {problem or 'other parameters'}")
+        _remove_cache(root, manifest)
+    elif os.path.lexists(root):
+        if not os.path.isdir(root) or os.listdir(root):
+            raise ValueError(f"--data: {root} exists and is not a demo clip cache (no {MANIFEST}); "
+                             "choose another folder")
+        os.rmdir(root)
     tmp = root.rstrip("/") + ".tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     t0 = time.perf_counter()
@@ -75,8 +154,7 @@ def ensure_clip(root: str, frames: int, seed: int, progress: bool) -> str:
     cfg = SynthConfig(n_clips=1, n_frames=frames, seed=seed, image_size=(640, 400), lidar_points=0,
                       split=(1.0, 0.0, 0.0))
     generate_dataset(tmp, cfg, workers=min(2, os.cpu_count() or 1), progress=progress)
-    with open(os.path.join(tmp, "demo.json"), "w") as f:
-        json.dump(params, f)
+    write_manifest(tmp, params)
     os.replace(tmp, root)  # a cache is complete or absent, never half-written
     print(f"generated a {frames}-frame synthetic clip (seed {seed}) in {time.perf_counter() - t0:.1f} s: {root}")
     return root
