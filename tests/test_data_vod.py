@@ -205,6 +205,9 @@ def test_missing_pose_takes_next_frame_and_is_reported_once(tmp_path):
 
 def test_missing_pose_without_later_pose_is_an_error(tmp_path):
     root = write_fixture(str(tmp_path), frames=((0, RADAR1, ODOM1), (1, RADAR2, None)))
+    with pytest.raises(VodFormatError, match="00001.json: no pose information.*after the first posed frame"):
+        VodReader(root).odom_radar_poses("c0")
+    root = write_fixture(str(tmp_path / "none"), frames=((0, RADAR1, None), (1, RADAR2, None)))
     with pytest.raises(VodFormatError, match="00001.json.*no later"):
         VodReader(root).odom_radar_poses("c0")
 
@@ -350,3 +353,81 @@ def test_fov_mask():
                     [30.0, 0.0, -2.9]])
     assert fov_mask(pts, cal, vod.VOD_IMAGE_SIZE).tolist() == [True, False, False, False, True]
     assert fov_mask(pts, cal, vod.VOD_IMAGE_SIZE, z_max=None).tolist() == [True, False, False, True, True]
+
+
+# ------------------------------------------------------------------- strictness (issue: nothing silent)
+FOUR = [(0, RADAR1, ODOM1), (1, RADAR2, ODOM2), (2, RADAR1, ODOM1), (3, RADAR2, ODOM2)]
+
+
+def _pose(root, fid):
+    return os.path.join(root, "lidar", "training", "pose", f"{fid:05d}.json")
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty", "directory", "fifo", "symlink_loop", "dangling_link"])
+def test_a_bad_pose_in_the_middle_of_a_clip_is_an_error_naming_it(tmp_path, kind):
+    root = write_fixture(str(tmp_path), frames=FOUR)
+    p = _pose(root, 2)
+    os.remove(p)
+    if kind == "empty":
+        open(p, "w").close()
+    elif kind == "directory":
+        os.mkdir(p)
+    elif kind == "fifo":
+        os.mkfifo(p)
+    elif kind == "symlink_loop":
+        os.symlink(p, p)
+    elif kind == "dangling_link":
+        os.symlink(p + ".nowhere", p)
+    with pytest.raises(VodFormatError, match="00002.json"):
+        VodReader(root).odom_radar_poses("c0")
+
+
+def test_a_gap_in_a_clip_file_is_an_error(tmp_path):
+    root = write_fixture(str(tmp_path), frames=[(69, RADAR1, ODOM1), (75, RADAR2, ODOM2)])
+    with pytest.raises(VodFormatError, match=r"c0\.txt: frame 00075 follows 00069"):
+        VodReader(root).frame_ids("c0")
+
+
+def _real_jpeg(path, w=64, h=40):
+    import cv2
+
+    img = (np.arange(h * w * 3).reshape(h, w, 3) % 251).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    with open(path, "wb") as f:
+        f.write(buf.tobytes())
+    return buf.tobytes()
+
+
+def test_a_jpeg_cut_in_half_is_an_error(tmp_path):
+    from fourdrvo.data.vod import read_image
+
+    p = str(tmp_path / "a.jpg")
+    data = _real_jpeg(p)
+    assert read_image(p).shape == (40, 64, 3)
+    with open(p, "wb") as f:
+        f.write(data[: len(data) // 2])
+    with pytest.raises(VodFormatError, match=r"a\.jpg: JPEG is truncated"):
+        read_image(p)
+
+
+def test_a_binary_calib_file_is_an_error_naming_it(tmp_path):
+    root = write_fixture(str(tmp_path))
+    p = os.path.join(root, "radar", "training", "calib", "00001.txt")
+    with open(p, "wb") as f:
+        f.write(bytes(range(256)) * 4)
+    with pytest.raises(VodFormatError, match=r"00001\.txt: calibration file is not text"):
+        VodReader(root).calib(1)
+
+
+def test_eval_source_rejects_an_image_of_another_size_mid_clip(tmp_path):
+    from fourdrvo.data.sources import sequence_data
+
+    root = write_fixture(str(tmp_path), frames=FOUR)
+    d = os.path.join(root, "lidar", "training", "image_2")
+    for fid in range(4):
+        _real_jpeg(os.path.join(d, f"{fid:05d}.jpg"), *((64, 40) if fid != 2 else (80, 40)))
+    seq = sequence_data(VodReader(root), "c0")
+    assert seq.images[1].shape == (40, 64, 3)
+    with pytest.raises(ValueError, match=r"00002\.jpg: image is 80x40, but other frames of its clip are 64x40"):
+        seq.images[2]

@@ -21,14 +21,16 @@ Conventions (fourdrvo.geometry): ``T_a_b`` maps frame-b points into frame a. Per
 radar frame of frame k). Rotations read from files are SVD-orthonormalised after a sanity check.
 
 Every bad input raises :class:`VodFormatError` naming the file and the problem; nothing is
-silently repaired except the documented missing-pose rule (frames without pose information take
-the pose of the nearest later frame of the same sequence, counted and reported once per sequence).
+silently repaired except the documented missing-pose rule (frames without pose information at the
+start of a sequence take the pose of its first frame with one, counted and reported once per
+sequence; a missing pose later in the sequence is an error).
 """
 from __future__ import annotations
 
 import json
 import math
 import os
+import stat
 import warnings
 from dataclasses import dataclass
 from typing import Dict, Iterator, List, Optional, Sequence, Tuple
@@ -193,16 +195,33 @@ class Calibration:
         return off @ self.T_cam_radar
 
 
+def _read_text(path: str, what: str) -> str:
+    """The UTF-8 text of the regular file ``path``; VodFormatError naming it for anything else (a
+    directory, FIFO, dangling link, link loop, unreadable or binary file): never blocks on a FIFO."""
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise VodFormatError(f"{path}: {what} cannot be read ({e.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise VodFormatError(f"{path}: {what} is not a regular file")
+    try:
+        with open(path, "r", encoding="utf-8") as f:
+            return f.read()
+    except UnicodeDecodeError:
+        raise VodFormatError(f"{path}: {what} is not text (not UTF-8)") from None
+    except OSError as e:
+        raise VodFormatError(f"{path}: {what} cannot be read ({e.strerror})") from None
+
+
 def read_calib(path: str) -> Calibration:
     """KITTI-style calib file -> :class:`Calibration`. P2 is line 3, Tr_velo_to_cam line 6.
 
     The devkit parses by line index; we do the same but also check the keys, the number count,
     that the numbers are finite, that P2 is a pinhole matrix and that the rotation is orthonormal.
     """
-    if not os.path.isfile(path):
+    if not os.path.lexists(path):
         raise VodFormatError(f"{path}: calibration file missing")
-    with open(path, "r") as f:
-        lines = f.read().splitlines()
+    lines = _read_text(path, "calibration file").splitlines()
     if len(lines) < 6:
         raise VodFormatError(f"{path}: calibration has {len(lines)} lines, expected at least 6 "
                              f"(P0, P1, P2, P3, R0_rect, Tr_velo_to_cam)")
@@ -228,15 +247,15 @@ def read_calib(path: str) -> Calibration:
 def read_pose_file(path: str) -> Optional[Dict[str, np.ndarray]]:
     """Pose file -> ``{"odomToCamera": T, "mapToCamera": T, "UTMToCamera": T}`` (float64 [4,4],
     camera -> world, rotations orthonormalised), or ``None`` when the frame has no pose information
-    (missing or empty file: the known VoD gap at some sequence starts).
+    (no such file, or an empty one: the known VoD gap at some sequence starts). A directory,
+    FIFO, dangling link or link loop in its place, or non-UTF-8 bytes, raise naming the file.
 
     A file with content must hold exactly three JSON objects, one per line, with the keys in
     order and 16 finite numbers each forming a rigid transform; anything else raises.
     """
-    if not os.path.isfile(path):
+    if not os.path.lexists(path):
         return None
-    with open(path, "r") as f:
-        lines = [l for l in f.read().splitlines() if l.strip()]
+    lines = [l for l in _read_text(path, "pose file").splitlines() if l.strip()]
     if not lines:
         return None
     if len(lines) != len(POSE_KEYS):
@@ -299,12 +318,19 @@ def jpeg_size(path: str) -> Tuple[int, int]:
 
 
 def read_image(path: str) -> np.ndarray:
-    """Image -> uint8 ``[H, W, 3]`` RGB."""
+    """Image -> uint8 ``[H, W, 3]`` RGB; VodFormatError naming the file when it is missing, cannot
+    be decoded or is a JPEG cut short."""
     import cv2
 
     if not os.path.isfile(path):
         raise VodFormatError(f"{path}: image missing")
-    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    with open(path, "rb") as f:
+        data = f.read()
+    # OpenCV decodes a truncated JPEG into a partly grey image without an error: a complete JPEG
+    # ends with the EOI marker (FF D9; 0xFF never appears unstuffed in the entropy-coded data).
+    if data[:2] == b"\xff\xd8" and not data.rstrip(b"\x00\r\n\t ").endswith(b"\xff\xd9"):
+        raise VodFormatError(f"{path}: JPEG is truncated (no end-of-image marker)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise VodFormatError(f"{path}: image could not be decoded")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -315,7 +341,7 @@ def read_image(path: str) -> np.ndarray:
 
 
 def read_clip_file(path: str) -> List[int]:
-    """``clips/<name>.txt`` (one frame id per line, CMFlow format) -> strictly increasing ids."""
+    """``clips/<name>.txt`` (one frame id per line, CMFlow format) -> consecutive ids."""
     ids = []
     with open(path, "r") as f:
         for n, line in enumerate(f, 1):
@@ -329,6 +355,11 @@ def read_clip_file(path: str) -> List[int]:
         raise VodFormatError(f"{path}: clip file lists no frames")
     if any(b <= a for a, b in zip(ids, ids[1:])):
         raise VodFormatError(f"{path}: frame ids are not strictly increasing")
+    # Clips are contiguous (CMFlow's are): a gap would make two frames far apart one pair.
+    gap = next(((a, b) for a, b in zip(ids, ids[1:]) if b != a + 1), None)
+    if gap is not None:
+        raise VodFormatError(f"{path}: frame {gap[1]:05d} follows {gap[0]:05d}: a clip lists consecutive "
+                             "frames (split it into two clip files at the gap)")
     return ids
 
 
@@ -523,8 +554,9 @@ class VodReader:
     def odom_radar_poses(self, seq: str) -> np.ndarray:
         """float64 ``[F, 4, 4]``: ``T_odom_radar_k = T_odom_cam_k @ T_cam_radar_k`` per frame.
 
-        Frames without pose information take the pose of the nearest later frame of the sequence;
-        this is reported once per sequence (a warning) and listed by :meth:`missing_pose_frames`.
+        Frames without pose information at the start of the sequence take the pose of its first
+        frame with one; this is reported once per sequence (a warning) and listed by
+        :meth:`missing_pose_frames`. A frame without pose after that one is an error naming its file.
         """
         if seq in self._pose_cache:
             return self._pose_cache[seq].copy()
@@ -539,6 +571,12 @@ class VodReader:
             T[:3, :3] = orthonormalize(T[:3, :3])
             poses.append(T)
         missing = [fid for fid, T in zip(ids, poses) if T is None]
+        first = next((i for i, T in enumerate(poses) if T is not None), len(ids))
+        inner = next((i for i in range(first, len(ids)) if poses[i] is None), None)
+        if inner is not None:
+            raise VodFormatError(f"{self.pose_path(ids[inner])}: no pose information for frame {ids[inner]:05d}, "
+                                 f"after the first posed frame of sequence {seq} (only frames before it may take "
+                                 "a later frame's pose)")
         if missing:
             nxt = None
             for i in range(len(ids) - 1, -1, -1):
