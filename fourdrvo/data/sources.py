@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib
 import os
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Union
+from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -81,9 +81,10 @@ class NpzClipSource:
 class _LazyImages(Sequence):
     """``images[k]`` reads frame k's JPEG on access (uint8 ``[H, W, 3]`` RGB)."""
 
-    def __init__(self, reader: VodReader, frame_ids: List[int]):
+    def __init__(self, reader: VodReader, frame_ids: List[int], size: Tuple[int, int]):
         self._reader = reader
         self._ids = frame_ids
+        self._size = tuple(size)  # (width, height) of the clip's first image: every frame must have it
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -91,7 +92,12 @@ class _LazyImages(Sequence):
     def __getitem__(self, k):
         if isinstance(k, slice):
             return [self[i] for i in range(*k.indices(len(self)))]
-        return self._reader.image(self._ids[k])
+        img = self._reader.image(self._ids[k])
+        if (img.shape[1], img.shape[0]) != self._size:
+            # the intrinsics of the clip belong to one image size (training refuses this too)
+            raise ValueError(f"{self._reader.image_path(self._ids[k])}: image is {img.shape[1]}x{img.shape[0]}, "
+                             f"but other frames of its clip are {self._size[0]}x{self._size[1]}")
+        return img
 
 
 def sequence_data(reader: VodReader, clip: str, images: bool = True, z_max: Optional[float] = 3.0,
@@ -109,7 +115,7 @@ def sequence_data(reader: VodReader, clip: str, images: bool = True, z_max: Opti
     calib = reader.calib(ids[0])
     return SequenceData(
         name=paper_name(clip) or clip, frames=frames, gt_rel=rel,
-        images=_LazyImages(reader, ids) if have_images else None,
+        images=_LazyImages(reader, ids, size) if have_images else None,
         K=calib.K, T_cam_radar=calib.T_img_radar,
         meta={"clip": clip, "frame_ids": [int(ids[0]), int(ids[-1])], "root": reader.root})
 
