@@ -11,7 +11,7 @@ import pytest
 
 from fourdrvo.data.sources import open_frame_source, write_npz_clip
 from fourdrvo.eval import metrics as M
-from fourdrvo.eval.pipeline import evaluate_source, make_run_dir
+from fourdrvo.eval.pipeline import evaluate_source, make_run_dir, mark_latest
 from fourdrvo.cli import main
 from fourdrvo.geometry import euler_to_matrix, make_pose
 from fourdrvo.geometry import relative_to_absolute
@@ -202,6 +202,8 @@ def test_run_dirs_are_unique_and_latest_moves(tmp_path):
     a = make_run_dir(tmp_path)
     b = make_run_dir(tmp_path)
     assert a != b and a.is_dir() and b.is_dir()
+    assert not (tmp_path / "latest").exists()  # a run is marked only once complete
+    mark_latest(b)
     assert (tmp_path / "latest").resolve() == b.resolve()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 

@@ -11,7 +11,8 @@ Plug-in points (how data readers and the model connect):
   classical baselines; a checkpoint is turned into a predictor by a loader
   ``loader(checkpoint_path: str, device: str) -> PairPredictor`` named by ``"module:callable"``.
 
-Outputs of one run go to ``<out>/<YYYYmmdd-HHMMSS>/`` (a ``latest`` symlink points at the newest):
+Outputs of one run go to ``<out>/<YYYYmmdd-HHMMSS>/`` (a ``latest`` symlink points at the newest
+complete run; it moves only after the last output is written):
 ``trajectories/<method>/<seq>.kitti.txt`` and ``.tum.txt`` (``gt`` too), ``table.md`` /
 ``table.json`` (Table I + details), ``plots/trajectory_<seq>.png`` (Fig. 6),
 ``plots/errors_vs_length.png`` (Fig. 7) and ``plots/confidence_<method>_<seq>_<k>.png`` (Fig. 11).
@@ -30,7 +31,7 @@ from fourdrvo.baselines import Baseline, runtime_summary, split_frame
 from fourdrvo.data.sources import resolve_callable
 from fourdrvo.eval import metrics as M
 from fourdrvo.geometry import relative_to_absolute
-from fourdrvo.io import DEFAULT_DT, read_trajectory, write_kitti, write_tum
+from fourdrvo.io import DEFAULT_DT, TEMP_PREFIX, fsync_dir, read_trajectory, write_kitti, write_tum
 from fourdrvo.records import FrameSource, PairPrediction, PairPredictor, SequenceData
 
 PathLike = Union[str, os.PathLike]
@@ -59,7 +60,11 @@ class BaselinePredictor:
 
 
 def load_checkpoint_predictor(checkpoint: PathLike, loader: str, device: str = "cpu") -> PairPredictor:
-    """Build the model predictor with ``loader(checkpoint, device)`` (``loader`` = ``"module:callable"``)."""
+    """Build the model predictor with ``loader(checkpoint, device)`` (``loader`` = ``"module:callable"``);
+    a training run's ``last.json`` / ``best.json`` pointer stands for the weights it names."""
+    from fourdrvo.model.checkpoint import resolve_pointer
+
+    checkpoint = resolve_pointer(os.fspath(checkpoint))
     if not Path(checkpoint).is_file():
         raise ValueError(f"checkpoint: {checkpoint} is not a file")
     pred = resolve_callable(loader, "loader")(str(checkpoint), device)
@@ -73,7 +78,9 @@ def load_checkpoint_predictor(checkpoint: PathLike, loader: str, device: str = "
 # run directory
 # ----------------------------------------------------------------------------------------------
 def make_run_dir(out_root: PathLike) -> Path:
-    """Create ``<out_root>/<YYYYmmdd-HHMMSS>[-i]`` and point ``<out_root>/latest`` at it (atomically)."""
+    """Create ``<out_root>/<YYYYmmdd-HHMMSS>[-i]``. ``latest`` does not move yet: the caller calls
+    :func:`mark_latest` once every output of the run is written, so ``latest`` always names a
+    complete run (a run that fails midway leaves its directory, never the pointer, behind)."""
     root = Path(out_root)
     root.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -84,11 +91,25 @@ def make_run_dir(out_root: PathLike) -> Path:
             break
         except FileExistsError:
             run, i = root / f"{stamp}-{i}", i + 1
-    tmp = root / f".latest.{os.getpid()}.tmp"
-    if tmp.is_symlink() or tmp.exists():
-        tmp.unlink()
-    os.symlink(run.name, tmp)
-    os.replace(tmp, root / "latest")
+    return run
+
+
+def mark_latest(run_dir: PathLike) -> Path:
+    """Point ``<run_dir>/../latest`` at the complete run ``run_dir`` (a relative symlink, replaced
+    atomically; the directory fsync'ed); an OSError names the link."""
+    run = Path(run_dir)
+    link = run.parent / "latest"
+    tmp = run.parent / f"{TEMP_PREFIX}latest.{os.getpid()}"
+    try:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        os.symlink(run.name, tmp)
+        os.replace(tmp, link)
+        fsync_dir(run.parent)
+    except OSError as e:
+        if tmp.is_symlink():
+            tmp.unlink()
+        raise OSError(e.errno, e.strerror, str(link)) from None
     return run
 
 
@@ -164,7 +185,13 @@ def predict_sequence(predictor: PairPredictor, seq: SequenceData, progress: bool
         it = tqdm(it, desc=f"{predictor.name} {seq.name}", unit="frame", leave=False)
     for k in it:
         t0 = time.perf_counter()
-        out = predictor.predict(seq, k, init)
+        try:
+            out = predictor.predict(seq, k, init)
+        except (RuntimeError, ValueError, FloatingPointError, ArithmeticError) as e:
+            # e.g. torch.linalg's "SVD did not converge" for NaN weights: say where it happened.
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ValueError(f"predictor {predictor.name!r} failed on sequence {seq.name!r}, frame {k}: "
+                             f"{first}") from e
         times[k] = time.perf_counter() - t0
         T = np.asarray(out.T, np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
@@ -236,7 +263,7 @@ def evaluate_source(source: FrameSource, predictors: Sequence[PairPredictor], ou
     ref = dict(reference or {})
     ref["sequences"] = seq_meta
     report_trajectories(run_dir, gt, preds, lengths, step, plots, runtime, settings, ref)
-    return run_dir
+    return mark_latest(run_dir)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -312,4 +339,4 @@ def evaluate_prediction_dirs(gt_dir: PathLike, pred_dirs: Mapping[str, PathLike]
     ref = dict(reference or {})
     ref.update({"gt_dir": str(gt_dir), "pred_dirs": {m: str(d) for m, d in pred_dirs.items()}})
     report_trajectories(run_dir, gt, preds, lengths, step, plots, reference=ref)
-    return run_dir
+    return mark_latest(run_dir)
