@@ -109,6 +109,19 @@ def atomic_write(path: PathLike, write: Callable[[str], Any]) -> Path:
     return path
 
 
+def write_file(path: PathLike, data: Union[bytes, str]) -> Path:
+    """Write ``data`` to the new file ``path`` in a folder being built whole (a generated dataset,
+    made under a temporary name or from scratch, so no reader sees it half-written); an OSError
+    (ENOSPC, EROFS, EACCES) names ``path``."""
+    path = Path(path)
+    try:
+        with open(path, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+    except OSError as e:
+        raise _named(e, path) from e
+    return path
+
+
 def remove_temp_files(directory: PathLike) -> List[str]:
     """Delete the temporary files :func:`atomic_write` leaves in ``directory`` when its process is
     killed mid-write (``.tmp-*``, and ``*.tmp`` of older versions); returns their names."""

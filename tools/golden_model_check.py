@@ -90,7 +90,9 @@ def main(argv) -> int:
                     "outputs": _eval_outputs(model, batch), "loss": loss, "grads": grads}, path)
         print(f"saved {path}: {len(model.state_dict())} state_dict entries, {len(grads)} gradients")
         return 0
-    gold = torch.load(path)
+    # weights_only=True explicitly, never torch's default: TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 would
+    # otherwise turn this into a full pickle load that can run code from the file.
+    gold = torch.load(path, map_location="cpu", weights_only=True)
     model = build_model(cfg, "custom")
     model.load_state_dict(gold["state_dict"], strict=True)  # raises on any renamed / reshaped entry
     for k in ("batch", "batch2"):

@@ -20,7 +20,7 @@ from typing import Any, Dict, Optional, Tuple, Union
 import torch
 from safetensors.torch import load_file, save_file
 
-from ..io import atomic_write, atomic_write_json
+from ..io import atomic_write, atomic_write_json, read_json
 from .backend import OpBackend
 from .config import ModelConfig
 from .fold import is_folded
@@ -33,9 +33,29 @@ class CheckpointMismatchError(ValueError):
     """The checkpoint holds a network of another configuration than the one asked for."""
 
 
-def _paths(path: str) -> Tuple[str, str]:
+def resolve_pointer(path: str) -> str:
+    """A ``last.json`` / ``best.json`` pointer of a training run (``{"checkpoint": "epoch_NNN"}``)
+    -> the weights it names, next to it; any other path unchanged. ValueError naming the pointer
+    when it is not JSON, lacks the key or names a file outside its folder."""
     path = os.fspath(path)
-    stem = path[:-len(".safetensors")] if path.endswith(".safetensors") else path
+    if os.path.basename(path) not in ("last.json", "best.json") or not os.path.isfile(path):
+        return path
+    ptr = read_json(path, "checkpoint pointer")
+    name = ptr.get("checkpoint") if isinstance(ptr, dict) else None
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{path}: the pointer has no 'checkpoint' key")
+    if os.path.basename(name) != name or name in (".", ".."):
+        raise ValueError(f"{path}: 'checkpoint' is {name!r}, not a checkpoint next to the pointer")
+    return os.path.join(os.path.dirname(path), name + ".safetensors")
+
+
+def _paths(path: str) -> Tuple[str, str]:
+    path = resolve_pointer(os.fspath(path))
+    stem = path
+    for suffix in (".safetensors", ".json"):
+        if path.endswith(suffix):
+            stem = path[:-len(suffix)]
+            break
     return stem + ".safetensors", stem + ".json"
 
 
@@ -69,10 +89,13 @@ def read_checkpoint_meta(path: str) -> Dict[str, Any]:
     _, meta_path = _paths(path)
     if not os.path.exists(meta_path):
         raise FileNotFoundError(f"checkpoint sidecar {meta_path} not found (expected next to the weights)")
-    with open(meta_path) as f:
-        meta = json.load(f)
-    if meta.get("format") != FORMAT:
-        raise CheckpointMismatchError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    meta = read_json(meta_path, "checkpoint sidecar")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise CheckpointMismatchError(f"{meta_path}: format {got!r}, expected {FORMAT!r}")
+    for key in ("config", "weights_sha256"):
+        if key not in meta:
+            raise ValueError(f"checkpoint sidecar {meta_path} lacks the key {key!r} (damaged or hand-edited)")
     return meta
 
 
@@ -88,6 +111,8 @@ def load_checkpoint(path: str, model: Optional[torch.nn.Module] = None, device: 
 
     weights_path, meta_path = _paths(path)
     meta = read_checkpoint_meta(path)
+    if not os.path.isfile(weights_path):
+        raise FileNotFoundError(f"checkpoint weights {weights_path} not found (next to {meta_path})")
     if _sha256(weights_path) != meta["weights_sha256"]:
         raise ValueError(f"{weights_path} does not match its sidecar {meta_path} (SHA-256 differs): "
                          "the two files come from different saves")
@@ -102,7 +127,10 @@ def load_checkpoint(path: str, model: Optional[torch.nn.Module] = None, device: 
                 f"checkpoint {weights_path} was saved from another config: field {name!r} is {theirs!r} in the "
                 f"checkpoint but {mine!r} in the model" + (f" (and {len(diff) - 1} more field(s): "
                                                             f"{sorted(diff)[:8]})" if len(diff) > 1 else ""))
-    state = load_file(weights_path, device="cpu")
+    try:
+        state = load_file(weights_path, device="cpu")
+    except Exception as e:  # safetensors raises its own SafetensorError (no OSError / ValueError)
+        raise ValueError(f"{weights_path}: not a readable safetensors file ({e})") from None
     own = model.state_dict()
     for k, v in own.items():
         if k not in state:
@@ -117,4 +145,4 @@ def load_checkpoint(path: str, model: Optional[torch.nn.Module] = None, device: 
     return model.to(device), meta
 
 
-__all__ = ["save_checkpoint", "load_checkpoint", "read_checkpoint_meta", "CheckpointMismatchError"]
+__all__ = ["save_checkpoint", "load_checkpoint", "read_checkpoint_meta", "resolve_pointer", "CheckpointMismatchError"]

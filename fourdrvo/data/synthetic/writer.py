@@ -12,6 +12,7 @@ from typing import Dict, Iterable, List
 import numpy as np
 
 from fourdrvo.data.vod import frame_stem
+from fourdrvo.io import write_file
 
 
 def _fmt(x: float) -> str:
@@ -59,21 +60,15 @@ class VodWriter:
         radar = np.ascontiguousarray(radar, dtype="<f4")
         if radar.ndim != 2 or radar.shape[1] != 7:
             raise ValueError(f"radar must be [N, 7], got {radar.shape}")
-        radar.tofile(self._path("radar", "velodyne", frame_id, ".bin"))
-        np.ascontiguousarray(lidar, dtype="<f4").tofile(self._path("lidar", "velodyne", frame_id, ".bin"))
+        write_file(self._path("radar", "velodyne", frame_id, ".bin"), radar.tobytes())
+        write_file(self._path("lidar", "velodyne", frame_id, ".bin"), np.ascontiguousarray(lidar, dtype="<f4").tobytes())
         for sensor, calib in (("radar", radar_calib), ("lidar", lidar_calib)):
-            with open(self._path(sensor, "calib", frame_id, ".txt"), "w") as f:
-                f.write(calib)
-            with open(self._path(sensor, "pose", frame_id, ".json"), "w") as f:
-                f.write(pose)
-            with open(self._path(sensor, "image_2", frame_id, ".jpg"), "wb") as f:
-                f.write(jpeg)
+            write_file(self._path(sensor, "calib", frame_id, ".txt"), calib)
+            write_file(self._path(sensor, "pose", frame_id, ".json"), pose)
+            write_file(self._path(sensor, "image_2", frame_id, ".jpg"), jpeg)
 
     def write_clip(self, name: str, frame_ids: Iterable[int]) -> None:
-        with open(os.path.join(self.root, "clips", f"{name}.txt"), "w") as f:
-            f.write("".join(f"{frame_stem(i)}\n" for i in frame_ids))
+        write_file(os.path.join(self.root, "clips", f"{name}.txt"), "".join(f"{frame_stem(i)}\n" for i in frame_ids))
 
     def write_split(self, split: Dict[str, List[str]]) -> None:
-        with open(os.path.join(self.root, "clips", "split.json"), "w") as f:
-            json.dump(split, f, indent=1)
-            f.write("\n")
+        write_file(os.path.join(self.root, "clips", "split.json"), json.dumps(split, indent=1) + "\n")
