@@ -1,0 +1,61 @@
+"""fourdrvo train from the command line: a copied run resumes into its copy, the log header covers
+every column from epoch 1, a broken state file under --resume is one line."""
+import csv
+import json
+import os
+import shutil
+
+import pytest
+
+from fourdrvo.cli import main
+from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset
+from fourdrvo.train.state import LOG_COLUMNS
+
+from test_train import SMALL
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli_train")
+    data = root / "data"
+    generate_dataset(str(data), SynthConfig(n_clips=2, n_frames=8, seed=5, image_size=(64, 40), lidar_points=8),
+                     progress=False)
+    cfg = root / "cfg.json"
+    cfg.write_text(json.dumps({"model": SMALL, "batch_size": 2, "max_steps_per_epoch": 1, "max_val_pairs": 2,
+                               "val_split": "test", "device": "cpu", "seed": 3, "lr_step": 2}))
+    run = root / "run"
+    assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(run), "--epochs", "1",
+                 "--workers", "0", "--no-progress", "--set", "val_every=3"]) == 0
+    return root, run
+
+
+def test_a_copied_run_resumes_into_its_copy(trained):
+    root, run = trained
+    run2 = root / "run2"
+    shutil.copytree(run, run2, symlinks=True)
+    before = sorted(os.listdir(run / "checkpoints"))
+    assert main(["train", "--resume", str(run2), "--set", "epochs=3", "--no-progress"]) == 0
+    assert sorted(os.listdir(run / "checkpoints")) == before  # the original is untouched
+    assert "epoch_003.safetensors" in os.listdir(run2 / "checkpoints")
+    assert json.load(open(run2 / "checkpoints" / "last.json"))["epoch"] == 3
+    # val_every=3: epoch 2 has no validation, epochs 1 (the first run's last) and 3 have; one header
+    # for all from the start
+    with open(run2 / "log.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == list(LOG_COLUMNS) and len(rows) == 4
+    assert all(len(r) == len(LOG_COLUMNS) for r in rows)
+    v = LOG_COLUMNS.index("val_score")
+    assert rows[1][v] != "" and rows[2][v] == "" and rows[3][v] != ""
+    scores = {int(r[0]): float(r[v]) for r in rows[1:] if r[v]}
+    assert json.load(open(run2 / "checkpoints" / "best.json"))["epoch"] == min(scores, key=scores.get)
+
+
+def test_a_broken_state_under_resume_is_one_line(trained, tmp_path, capsys):
+    _, run = trained
+    run3 = tmp_path / "run3"
+    shutil.copytree(run, run3, symlinks=True)
+    p = run3 / "checkpoints" / "epoch_001.state.pt"
+    p.write_bytes(p.read_bytes()[:100])
+    assert main(["train", "--resume", str(run3), "--set", "epochs=2", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fourdrvo train: error: resume: ") and str(p) in err and "\n" not in err
