@@ -4,7 +4,12 @@
   to a temporary file in the target directory, is fsync'ed, and ``os.replace`` moves it over the
   target, so a crash leaves either the old file or the complete new one, never a truncated file.
   Every writer of the package (trajectories, tables, plots, npz clips, checkpoints, training
-  state, JSON pointers) goes through it.
+  state, JSON pointers) goes through it; it fsyncs the directory after the rename and names the
+  path in an OSError. :func:`write_file` writes a file of a folder being built whole (a generated
+  dataset); :func:`read_json` reads JSON naming the file in every error.
+* :func:`fault_point`: named steps of a write protocol where tests inject a kill or an error
+  (``FOURDRVO_FAULT=kill:<step>`` / ``raise:<step>``); :func:`remove_temp_files` deletes what a
+  killed writer left.
 * KITTI files: one pose per line, the top 3x4 block row-major (12 numbers), no timestamps.
 * TUM files: ``timestamp tx ty tz qx qy qz qw`` per line (seconds; quaternion in the TUM order),
   ``#`` lines are comments.
