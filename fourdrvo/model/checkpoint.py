@@ -43,9 +43,11 @@ def resolve_pointer(path: str) -> str:
     ptr = read_json(path, "checkpoint pointer")
     name = ptr.get("checkpoint") if isinstance(ptr, dict) else None
     if not isinstance(name, str) or not name:
-        raise ValueError(f"{path}: the pointer has no 'checkpoint' key")
+        raise ValueError(f"{path}: the pointer has no 'checkpoint' key (expected "
+                         '{"epoch": N, "checkpoint": "epoch_NNN"})')
     if os.path.basename(name) != name or name in (".", ".."):
-        raise ValueError(f"{path}: 'checkpoint' is {name!r}, not a checkpoint next to the pointer")
+        raise ValueError(f"{path}: 'checkpoint' is {name!r}, which is not a checkpoint of the run's "
+                         "checkpoints/ folder (a pointer names a file next to it)")
     return os.path.join(os.path.dirname(path), name + ".safetensors")
 
 

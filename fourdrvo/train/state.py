@@ -219,18 +219,12 @@ def find_checkpoint(path: str) -> str:
     if path.endswith(".json") and os.path.basename(path) in ("last.json", "best.json"):
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{path} not found (no completed epoch in that run?)")
-        ptr = read_json(path, "checkpoint pointer")
-        name = ptr.get("checkpoint") if isinstance(ptr, dict) else None
-        if not isinstance(name, str) or not name:
-            raise ValueError(f"{path}: the pointer has no 'checkpoint' key (expected "
-                             '{"epoch": N, "checkpoint": "epoch_NNN"})')
-        if os.path.basename(name) != name or name in (".", ".."):
-            raise ValueError(f"{path}: 'checkpoint' is {name!r}, which is not a checkpoint of the run's "
-                             "checkpoints/ folder (a pointer names a file next to it)")
-        stem = os.path.join(os.path.dirname(path), name)
-        if not os.path.isfile(stem + ".safetensors"):
-            raise FileNotFoundError(f"{path} points at {stem}.safetensors, which does not exist")
-        return stem
+        from fourdrvo.model.checkpoint import resolve_pointer
+
+        weights = resolve_pointer(path)
+        if not os.path.isfile(weights):
+            raise FileNotFoundError(f"{path} points at {weights}, which does not exist")
+        return weights[: -len(".safetensors")]
     for suffix in (".safetensors", ".state.pt", ".json"):
         if path.endswith(suffix):
             return path[: -len(suffix)]
