@@ -165,3 +165,14 @@ def test_manifest_lists_every_file_with_size_and_hash(pristine):
     assert sorted(m["files"]) == demo._files(pristine) and m["files"]
     for rel, v in m["files"].items():
         assert v["size"] == os.path.getsize(os.path.join(pristine, rel)) and len(v["sha256"]) == 64
+
+
+def test_a_cache_of_the_version_before_manifests_is_regenerated(pristine, tmp_path, small_gen):
+    root = str(tmp_path / "clip")
+    shutil.copytree(pristine, root, symlinks=True)
+    want = _snapshot(root)
+    old = {"frames": 20, "seed": 7, "image_size": [640, 400], "clips": 1, "format": 1}
+    open(os.path.join(root, demo.MANIFEST), "w").write(json.dumps(old))
+    demo.ensure_clip(root, 20, 7, False)
+    assert len(small_gen) == 1 and _snapshot(root) == want
+    assert "files" in json.load(open(os.path.join(root, demo.MANIFEST)))

@@ -131,8 +131,17 @@ def ensure_clip(root: str, frames: int, seed: int, progress: bool) -> str:
     stamp = os.path.join(root, MANIFEST)
     if os.path.isfile(stamp):
         manifest = read_json(stamp, "demo cache manifest")
-        if not isinstance(manifest, dict) or "files" not in manifest:
-            raise ValueError(f"--data: {stamp} is not a demo cache manifest (an older cache? remove {root})")
+        if isinstance(manifest, dict) and manifest.get("format") == 1 and "files" not in manifest:
+            # A cache of the version before manifests: its demo.json marked the whole folder as the
+            # cache, which that version replaced whole.
+            print(f"regenerating the demo clip: {stamp} is of an older cache without a manifest")
+            shutil.rmtree(root)
+            manifest = None
+        elif not isinstance(manifest, dict) or "files" not in manifest:
+            raise ValueError(f"--data: {stamp} is not a demo cache manifest; choose another folder")
+    else:
+        manifest = None
+    if manifest is not None:
         foreign = _foreign_files(root, manifest)
         if foreign:
             raise ValueError(f"--data: {os.path.join(root, foreign[0])} was not written by the demo cache "
