@@ -11,20 +11,40 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Dict, Iterable, List, Sequence
+from typing import Dict, Iterable, List, Sequence, Union
 
 import numpy as np
 
 from fourdrvo.data.vod import frame_stem
+from fourdrvo.io import TEMP_PREFIX, write_file
 
 MANIFEST = "synth_manifest.json"
 
 
-def _atomic_write(path: str, data: bytes) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+def _atomic_write(path: str, data: Union[bytes, str]) -> None:
+    # Per file write-then-rename, without the fsync of io.atomic_write: a dataset is thousands of
+    # files, and the manifest's "complete" flag (set last) tells whether all of them were written.
+    # io.write_file names the file in a disk error.
+    tmp = os.path.join(os.path.dirname(path), f"{TEMP_PREFIX}{os.path.basename(path)}.{os.getpid()}")
+    try:
+        write_file(tmp, data)
+    except OSError:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    try:
+        os.replace(tmp, path)
+    except OSError as exc:
+        os.remove(tmp)
+        raise OSError(exc.errno, f"{path}: {exc.strerror}") from exc
+
+
+def _written_name(rel: str) -> str:
+    """The file a temporary file of :func:`_atomic_write` was going to become (else ``rel``)."""
+    d, _, b = rel.rpartition("/")
+    if b.startswith(TEMP_PREFIX):
+        b = b[len(TEMP_PREFIX):].rpartition(".")[0]
+    return f"{d}/{b}" if d else b
 
 
 def _write_manifest(root: str, files: Sequence[str], complete: bool) -> None:
@@ -66,7 +86,7 @@ def prepare_output(root: str, files: Sequence[str], overwrite: bool) -> None:
         except (ValueError, KeyError, TypeError) as exc:
             raise FileExistsError(f"--out: {man} is unreadable ({exc!r}); nothing removed") from None
         # temporary files of an interrupted write of a listed file are ours too
-        foreign = [p for p in present if p not in listed and p.split(".tmp")[0] not in listed]
+        foreign = [p for p in present if p not in listed and _written_name(p) not in listed]
         if foreign:
             raise FileExistsError(f"--out: {root} holds {len(foreign)} file(s) fourdrvo synth did not write "
                                   f"(e.g. {foreign[0]}); nothing removed, move them away first")
