@@ -286,7 +286,7 @@ def test_train_switch_from_config_and_command_line(data_dir, tmp_path):  # noqa:
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     assert config_from_args(parser.parse_args(["--cuda-graph", "off"])).cuda_graph == "off"
-    assert config_from_args(parser.parse_args(["--set", "cuda_graph=on"])).cuda_graph is True  # YAML: on
+    assert config_from_args(parser.parse_args(["--set", "cuda_graph=on"])).cuda_graph == "on"  # typed --set: a string
     with pytest.raises(ValueError, match="cuda_graph=on: .*needs a CUDA device"):
         train(_cfg(data_dir, tmp_path / "on", device="cpu", cuda_graph="on"))
     with pytest.raises(ValueError, match="cuda_graph: expected"):
