@@ -19,6 +19,7 @@ Writers print every float with ``%.17g`` (round-trips float64 exactly) and times
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -139,6 +140,15 @@ def remove_temp_files(directory: PathLike) -> List[str]:
             p.unlink()
             removed.append(p.name)
     return sorted(removed)
+
+
+def sha256_file(path: PathLike) -> str:
+    """Hex SHA-256 of the file at ``path`` (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def read_json(path: PathLike, what: str = "JSON file") -> Any:

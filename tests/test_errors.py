@@ -83,7 +83,8 @@ def test_a_bad_last_json_is_a_sentence_naming_it(run, content, match):
 
 
 def test_a_sidecar_without_its_hash_or_with_bad_weights_names_the_file(run):
-    from fourdrvo.model.checkpoint import _sha256, load_checkpoint
+    from fourdrvo.io import sha256_file
+    from fourdrvo.model.checkpoint import load_checkpoint
 
     stem = str(run / "checkpoints" / "epoch_002")
     meta = json.load(open(stem + ".json"))
@@ -91,7 +92,7 @@ def test_a_sidecar_without_its_hash_or_with_bad_weights_names_the_file(run):
     with pytest.raises(ValueError, match=r"epoch_002\.json lacks the key 'weights_sha256'"):
         load_checkpoint(stem + ".safetensors")
     open(stem + ".safetensors", "wb").write(b"\xff" * 64)   # bad bytes, with a matching hash
-    json.dump({**meta, "weights_sha256": _sha256(stem + ".safetensors")}, open(stem + ".json", "w"))
+    json.dump({**meta, "weights_sha256": sha256_file(stem + ".safetensors")}, open(stem + ".json", "w"))
     with pytest.raises(ValueError, match=r"epoch_002\.safetensors: not a readable safetensors file"):
         load_checkpoint(stem + ".safetensors")
     open(stem + ".json", "w").write("{")

@@ -17,7 +17,6 @@ lists); a file it did not write is an error naming that file.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import sys
@@ -26,7 +25,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from fourdrvo.cli.threads import add_threads_argument, apply_threads, available_cores
-from fourdrvo.io import atomic_write_json, read_json
+from fourdrvo.io import atomic_write_json, read_json, sha256_file
 
 BUNDLED = Path(__file__).resolve().parents[1] / "assets" / "weights" / "4drvo-net-synthetic.safetensors"
 DEFAULT_BASELINES = "gicp,kiss-icp"
@@ -64,14 +63,6 @@ def resolve_device(name: str) -> str:
 MANIFEST = "demo.json"
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _files(root: str) -> List[str]:
     """Every file under ``root`` but the manifest, as sorted '/'-separated relative paths."""
     out = []
@@ -85,7 +76,7 @@ def _files(root: str) -> List[str]:
 
 def write_manifest(root: str, params: dict) -> None:
     """``<root>/demo.json``: the parameters of the clip and the size and SHA-256 of every file."""
-    files = {rel: {"size": os.path.getsize(os.path.join(root, rel)), "sha256": _sha256(os.path.join(root, rel))}
+    files = {rel: {"size": os.path.getsize(os.path.join(root, rel)), "sha256": sha256_file(os.path.join(root, rel))}
              for rel in _files(root)}
     atomic_write_json(os.path.join(root, MANIFEST), {"params": params, "files": files}, indent=1, sort_keys=True)
 
@@ -99,7 +90,7 @@ def cache_problem(root: str, manifest: dict) -> Optional[str]:
         path = os.path.join(root, rel)
         if not os.path.isfile(path) or os.path.islink(path):
             return f"{path} is missing"
-        if os.path.getsize(path) != want.get("size") or _sha256(path) != want.get("sha256"):
+        if os.path.getsize(path) != want.get("size") or sha256_file(path) != want.get("sha256"):
             return f"{path} differs from what was generated"
     return None
 

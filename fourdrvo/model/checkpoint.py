@@ -12,7 +12,6 @@ mismatching config field or parameter.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from typing import Any, Dict, Optional, Tuple, Union
@@ -20,7 +19,7 @@ from typing import Any, Dict, Optional, Tuple, Union
 import torch
 from safetensors.torch import load_file, save_file
 
-from ..io import atomic_write, atomic_write_json, read_json
+from ..io import atomic_write, atomic_write_json, read_json, sha256_file
 from .backend import OpBackend
 from .config import ModelConfig
 from .fold import is_folded
@@ -61,14 +60,6 @@ def _paths(path: str) -> Tuple[str, str]:
     return stem + ".safetensors", stem + ".json"
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_checkpoint(model: torch.nn.Module, path: str, extra: Optional[Dict[str, Any]] = None) -> Tuple[str, str]:
     """Write weights and config of ``model`` (a ``FourDRVONet``); returns (weights_path, sidecar_path)."""
     if is_folded(model):
@@ -81,7 +72,7 @@ def save_checkpoint(model: torch.nn.Module, path: str, extra: Optional[Dict[str,
     # hashes disagree, which load_checkpoint refuses.
     atomic_write(weights_path, lambda tmp: save_file(state, tmp, metadata={"format": FORMAT, "config": cfg_json}))
     meta = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(), "extra": extra or {},
-            "weights_sha256": _sha256(weights_path), "torch": torch.__version__}
+            "weights_sha256": sha256_file(weights_path), "torch": torch.__version__}
     atomic_write_json(meta_path, meta, indent=2, sort_keys=True)
     return weights_path, meta_path
 
@@ -115,7 +106,7 @@ def load_checkpoint(path: str, model: Optional[torch.nn.Module] = None, device: 
     meta = read_checkpoint_meta(path)
     if not os.path.isfile(weights_path):
         raise FileNotFoundError(f"checkpoint weights {weights_path} not found (next to {meta_path})")
-    if _sha256(weights_path) != meta["weights_sha256"]:
+    if sha256_file(weights_path) != meta["weights_sha256"]:
         raise ValueError(f"{weights_path} does not match its sidecar {meta_path} (SHA-256 differs): "
                          "the two files come from different saves")
     ckpt_cfg = ModelConfig.from_dict(meta["config"])
