@@ -32,15 +32,16 @@ def test_demo_writes_table_trajectories_and_plots(demo_run):
     root, _ = demo_run
     run = root / "out" / "latest"
     table = json.loads((run / "table.json").read_text())
-    assert set(table["methods"]) == {"4drvo-net", "gicp"}
+    # the default --refine both: the network, the network refined against KISS-ICP's local map, GICP
+    assert set(table["methods"]) == {"4drvo-net", "4drvo-net+map", "gicp"}
     for name, m in table["methods"].items():
         for seq in m["per_sequence"].values():
             # 50 frames drive > 20 m: the paper's shortest segment exists, so t_rel / r_rel are numbers
             assert seq["t_rel"] is not None and math.isfinite(seq["t_rel"]) and math.isfinite(seq["r_rel"]), name
             assert seq["n_frames"] == 50
     md = (run / "table.md").read_text()
-    assert "| 4drvo-net |" in md and "| gicp |" in md
-    for method in ("gt", "4drvo-net", "gicp"):
+    assert "| 4drvo-net |" in md and "| 4drvo-net+map |" in md and "| gicp |" in md
+    for method in ("gt", "4drvo-net", "4drvo-net+map", "gicp"):
         kitti = np.loadtxt(run / "trajectories" / "synth_000" / f"{method}.kitti")
         tum = np.loadtxt(run / "trajectories" / "synth_000" / f"{method}.tum")
         assert kitti.shape == (50, 12) and tum.shape == (50, 8)

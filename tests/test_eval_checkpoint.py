@@ -21,11 +21,11 @@ def test_eval_checkpoint_end_to_end(tmp_path):
     save_checkpoint(build_model(cfg), str(ckpt))
     out = tmp_path / "ev"
     assert main(["eval", "--data", str(data), "--checkpoint", str(ckpt), "--out", str(out), "--no-progress",
-                 "--device", "cpu"]) == 0
+                 "--device", "cpu", "--refine", "both"]) == 0
     run = out / "latest"
     table = json.loads((run / "table.json").read_text())
-    text = json.dumps(table)
-    assert "4drvo-net" in text
+    assert set(table["methods"]) == {"4drvo-net", "4drvo-net+map"}
+    assert table["reference"]["refine"] == "both"
     traj = [p for p in (run / "trajectories").rglob("*.kitti")]
     assert traj, "no KITTI trajectories written"
     P = np.loadtxt(traj[0]).reshape(-1, 3, 4)

@@ -1,6 +1,7 @@
 """Scan-to-local-map refinement of noisy initial poses on a clip with a known map."""
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -106,3 +107,39 @@ def test_bad_input(clip):
         B.refine_sequence(bad, gt)
     with pytest.raises(ValueError, match="initial: expected a finite 4x4 pose, got None"):
         B.MapRefiner().refine(frames[0], frames[1], None)
+
+
+def test_refine_modes_in_the_evaluation_pipeline(clip, tmp_path):
+    """``--refine both`` reports the network and the refined network from ONE network run per pair;
+    the refined entry equals refine_sequence of the network's poses."""
+    from fourdrvo.eval.pipeline import evaluate_source, with_refinement
+
+    frames, gt = clip
+    init = noisy(gt, seed=2)
+    calls = []
+
+    class Replay:
+        name = "net"
+
+        def reset(self):
+            pass
+
+        def predict(self, seq, k, init_):
+            calls.append(k)
+            return PairPrediction(init[k])
+
+    seq = SequenceData("clip", frames, gt).validate()
+    assert [p.name for p in with_refinement(Replay(), "none")] == ["net"]
+    assert [p.name for p in with_refinement(Replay(), "map")] == ["net+map"]
+    with pytest.raises(ValueError, match="refine: expected one of none, map, both, got 'icp'"):
+        with_refinement(Replay(), "icp")
+    run = evaluate_source([seq], with_refinement(Replay(), "both"), tmp_path, plots=False, progress=False)
+    assert sorted(calls) == sorted(list(range(len(gt))))          # the network ran once per pair
+    table = json.loads((run / "table.json").read_text())
+    assert set(table["methods"]) == {"net", "net+map"}
+    P = np.loadtxt(run / "trajectories" / "clip" / "net+map.kitti").reshape(-1, 3, 4)
+    rel_ref = B.refine_sequence(frames, init)
+    P_ref = np.eye(4)
+    for T in rel_ref:
+        P_ref = P_ref @ T
+    assert np.allclose(P[-1], P_ref[:3], atol=1e-6)

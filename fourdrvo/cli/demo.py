@@ -45,6 +45,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frames", type=int, default=150, help="frames of the clip (default 150, 15 s at 10 Hz)")
     parser.add_argument("--seed", type=int, default=DEMO_SEED, help=f"clip seed (default {DEMO_SEED})")
     parser.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda[:N]")
+    parser.add_argument("--refine", choices=["none", "map", "both"], default="both",
+                        help="also report the network's poses refined by scan-to-local-map registration "
+                             "(KISS-ICP's voxel map; method '4drvo-net+map'): both (default) | map | none")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_threads_argument(parser)
@@ -185,7 +188,7 @@ def user_data(data: str):
 def run(args) -> int:
     from fourdrvo.baselines import make_baseline
     from fourdrvo.data.sources import open_frame_source
-    from fourdrvo.eval.pipeline import BaselinePredictor, evaluate_source
+    from fourdrvo.eval.pipeline import BaselinePredictor, evaluate_source, with_refinement
     from fourdrvo.inference import load_predictor
 
     threads = apply_threads(args.threads)
@@ -198,11 +201,12 @@ def run(args) -> int:
     spec = user_data(args.data)
     root = spec or ensure_clip(args.data, args.frames, args.seed, not args.no_progress)
     model = load_predictor(args.checkpoint, device)
-    run_dir = evaluate_source(open_frame_source(spec or f"vod:{root}"), [model] + baselines, args.out,
+    run_dir = evaluate_source(open_frame_source(spec or f"vod:{root}"), with_refinement(model, args.refine) + baselines,
+                                args.out,
                                 plots=not args.no_plots, confidence_frames=(0, args.frames // 2),
                                 progress=not args.no_progress,
                                 reference={"command": " ".join(sys.argv), "checkpoint": args.checkpoint,
-                                           "data": root, "device": device})
+                                           "data": root, "device": device, "refine": args.refine})
     print((run_dir / "table.md").read_text())
     print(f"4DRVO-Net ({Path(args.checkpoint).name}) on {device}, {threads} CPU thread(s); {time.perf_counter() - t0:.0f} s in all")
     print(f"results: {run_dir}")

@@ -70,6 +70,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--loader", default=DEFAULT_LOADER,
                         help=f"module:callable building a predictor from (checkpoint, device) (default {DEFAULT_LOADER})")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--refine", choices=["none", "map", "both"], default="none",
+                        help="model mode: 'map' refines each network pose by scan-to-local-map registration "
+                             "(KISS-ICP's voxel map, the kiss-icp baseline's settings; method '<name>+map'); "
+                             "'both' reports the network and the refined network (default none)")
     parser.add_argument("--confidence-frames", default="0",
                         help="comma-separated frame indices for the point-confidence overlay (model mode)")
     add_common_arguments(parser, "runs/eval")
@@ -81,7 +85,8 @@ def sequences_arg(args):
 
 def run(args) -> int:
     from fourdrvo.data.sources import open_frame_source
-    from fourdrvo.eval.pipeline import evaluate_prediction_dirs, evaluate_source, load_checkpoint_predictor
+    from fourdrvo.eval.pipeline import (evaluate_prediction_dirs, evaluate_source, load_checkpoint_predictor,
+                                        with_refinement)
 
     apply_threads(args.threads)
     lengths = parse_lengths(args.lengths)
@@ -98,10 +103,11 @@ def run(args) -> int:
             raise ValueError("--data: required with --checkpoint")
         predictor = load_checkpoint_predictor(args.checkpoint, args.loader, args.device)
         frames = [int(x) for x in args.confidence_frames.split(",") if x.strip()]
-        run_dir = evaluate_source(open_frame_source(args.data, sequences_arg(args)), [predictor], args.out,
+        run_dir = evaluate_source(open_frame_source(args.data, sequences_arg(args)),
+                                  with_refinement(predictor, args.refine), args.out,
                                   lengths, args.step, not args.no_plots, frames, not args.no_progress,
                                   reference={"command": " ".join(sys.argv), "checkpoint": str(args.checkpoint),
-                                             "data": args.data})
+                                             "data": args.data, "refine": args.refine})
     else:
         raise ValueError("nothing to evaluate: give --gt DIR --pred DIR, or --data SPEC --checkpoint CKPT")
     print((run_dir / "table.md").read_text())

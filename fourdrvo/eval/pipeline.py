@@ -62,6 +62,59 @@ class BaselinePredictor:
         return self.baseline.settings()
 
 
+class _SharedPredictions:
+    """A predictor whose predictions of the sequence in hand are kept, so that a second consumer
+    (the map-refined entry of ``refine="both"``) reuses them instead of running the network again.
+
+    Only for predictors that ignore ``init`` (the network): the refined chain passes its own
+    refined poses as ``init``, which would change a baseline's answer but not the network's.
+    """
+
+    def __init__(self, predictor: PairPredictor):
+        self.predictor = predictor
+        self.name = predictor.name
+        self._seq: Optional[str] = None
+        self._kept: Dict[int, PairPrediction] = {}
+
+    def reset(self) -> None:
+        self.predictor.reset()
+
+    def predict(self, seq: SequenceData, k: int, init: np.ndarray) -> PairPrediction:
+        if seq.name != self._seq:
+            self._seq, self._kept = seq.name, {}
+        if k not in self._kept:
+            self._kept[k] = self.predictor.predict(seq, k, init)
+        return self._kept[k]
+
+    def settings(self) -> dict:
+        inner = getattr(self.predictor, "settings", None)
+        return inner() if callable(inner) else {}
+
+
+REFINE_MODES = ("none", "map", "both")
+
+
+def with_refinement(predictor: PairPredictor, refine: str = "none") -> List[PairPredictor]:
+    """The predictors to evaluate for ``predictor`` under ``refine``:
+
+    * ``"none"``: ``[predictor]``;
+    * ``"map"``: ``[predictor + map]``: its pose seeds KISS-ICP's scan-to-local-map registration
+      (:class:`fourdrvo.baselines.map_refine.MapRefinedPredictor`, the ``kiss-icp`` baseline's
+      settings), named ``"<name>+map"``;
+    * ``"both"``: both entries, the network run once per pair (its predictions are shared).
+    """
+    from fourdrvo.baselines.map_refine import MapRefinedPredictor
+
+    if refine not in REFINE_MODES:
+        raise ValueError(f"refine: expected one of {', '.join(REFINE_MODES)}, got {refine!r}")
+    if refine == "none":
+        return [predictor]
+    if refine == "map":
+        return [MapRefinedPredictor(predictor)]
+    shared = _SharedPredictions(predictor)
+    return [shared, MapRefinedPredictor(shared)]
+
+
 def load_checkpoint_predictor(checkpoint: PathLike, loader: str, device: str = "cpu") -> PairPredictor:
     """Build the model predictor with ``loader(checkpoint, device)`` (``loader`` = ``"module:callable"``);
     a training run's ``last.json`` / ``best.json`` pointer stands for the weights it names."""
