@@ -6,7 +6,7 @@ PYTEST_ARGS ?= -q
 # the exact versions the tests pass with (requirements.txt holds the allowed ranges)
 PIP_INSTALL = $(PYTHON) -m pip install -c constraints.txt
 
-.PHONY: setup build test lint test-cuda cuda-check bench demo wheel test-wheel check-latest clean
+.PHONY: setup build rebuild test lint test-cuda cuda-check bench demo wheel test-wheel check-latest clean
 
 # torch first (constraints.txt's version; an existing torch, e.g. a CUDA build, is kept), then the
 # requirements at the tested versions, then the package built against that torch (no build
@@ -16,7 +16,12 @@ setup:
 	$(PIP_INSTALL) -r requirements.txt
 	$(MAKE) build
 
+# Compiles only when needed (tools/ext_is_current.py: installed from this checkout, the library newer
+# than csrc/ and setup.py, and loading into this torch); `make rebuild` always compiles.
 build:
+	@$(PYTHON) tools/ext_is_current.py -v || $(MAKE) rebuild
+
+rebuild:
 	$(PYTHON) -m pip install --no-build-isolation --no-deps -e .
 
 test: setup

@@ -181,3 +181,36 @@ def test_readme_drop_in_example_runs():
         n_centres = min(128, int(lengths[b]))
         assert (nbr[b, :n_centres] >= 0).all() and (nbr[b, :n_centres] < lengths[b]).all()
         assert (nbr[b, n_centres:] == -1).all()
+
+
+def _ext_check(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("ext_is_current", os.path.join(os.path.dirname(__file__), "..",
+                                                                                  "tools", "ext_is_current.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    (tmp_path / "csrc").mkdir()
+    (tmp_path / "fourdrvo_ops").mkdir()
+    (tmp_path / "setup.py").write_text("")
+    (tmp_path / "csrc" / "knn.cpp").write_text("")
+    monkeypatch.setattr(mod, "ROOT", tmp_path)
+    return mod
+
+
+def test_make_build_skips_the_compile_only_when_the_library_is_current(tmp_path, monkeypatch):
+    """`make build` (tools/ext_is_current.py) compiles when the library is missing, older than a
+    source, or not this checkout's; the real checkout's verdict is whatever it is, but never a crash."""
+    mod = _ext_check(tmp_path, monkeypatch)
+    assert mod.reason_stale() == "no compiled library in fourdrvo_ops/"
+    lib = tmp_path / "fourdrvo_ops" / "_C.cpython-311-x86_64-linux-gnu.so"
+    lib.write_text("")
+    os.utime(lib, (1_000_000, 1_000_000))
+    assert "newer than the compiled library" in mod.reason_stale()
+    os.utime(lib, None)
+    for p in [tmp_path / "setup.py", tmp_path / "csrc" / "knn.cpp"]:
+        os.utime(p, (1_000_000, 1_000_000))
+    # sources older than the library, but the installed fourdrvo is not this (temporary) checkout
+    assert mod.reason_stale() == "fourdrvo is not installed from this checkout"
+    assert subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "..", "tools", "ext_is_current.py")],
+                          capture_output=True).returncode in (0, 1)
+    makefile = open(os.path.join(os.path.dirname(__file__), "..", "Makefile")).read()
+    assert "tools/ext_is_current.py -v || $(MAKE) rebuild" in makefile
