@@ -144,6 +144,13 @@ def test_eval_reads_its_own_run_folder_and_kiss_icp_results(tmp_path, capsys):
     np.testing.assert_allclose(load_trajectory_dir(run, method="ours")["03"], ours, atol=1e-12)
     np.testing.assert_allclose(load_trajectory_dir(run, method="kiss-icp")["03"], drive(40, 0.55), atol=1e-12)
     assert "| kiss-icp |" in capsys.readouterr().out
+    # #METHOD: another method of a run folder, under a new name
+    out2 = tmp_path / "res2"
+    assert main(["eval", "--gt", str(tmp_path / "run"), "--pred", f"second={tmp_path / 'run'}#other",
+                 "--pred", f"ours={tmp_path / 'run'}", "--lengths", "5,10", "--out", str(out2), "--no-plots"]) == 0
+    np.testing.assert_allclose(load_trajectory_dir(out2 / "latest", method="second")["03"], drive(40, 0.6), atol=1e-12)
+    assert main(["eval", "--gt", str(tmp_path / "run"), "--pred", f"x={tmp_path / 'run'}#", "--out", str(out2)]) == 2
+    assert "--pred: expected [NAME=]DIR[#METHOD]" in capsys.readouterr().err
 
 
 # ---- plots ---------------------------------------------------------------------------------------

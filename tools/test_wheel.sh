@@ -13,6 +13,16 @@ trap 'rm -rf "$tmp"' EXIT
 start=$(date +%s)
 torch_full=$(python -c "import torch; print(torch.__version__)")
 
+# A current in-place library (tools/ext_is_current.py: an editable install of this checkout, newer
+# than every source, loading into this torch) is the same compile of the same sources with the same
+# flags: seeded into setuptools' build folder, the wheel build finds the extension up to date and
+# packs it instead of compiling it again. FOURDRVO_WHEEL_REBUILD=1 always compiles.
+if [ "${FOURDRVO_WHEEL_REBUILD:-0}" != 1 ] && python tools/ext_is_current.py; then
+  build_lib=$(python -c "import sys, sysconfig; print(f'build/lib.{sysconfig.get_platform()}-{sys.implementation.cache_tag}')")
+  mkdir -p "$build_lib/fourdrvo_ops"
+  for lib in fourdrvo_ops/_C*.so; do cp "$lib" "$build_lib/fourdrvo_ops/"; done
+  echo "packing the current in-place library $(ls fourdrvo_ops/_C*.so) (FOURDRVO_WHEEL_REBUILD=1 compiles)"
+fi
 MAX_JOBS=${MAX_JOBS:-2} python -m pip wheel -q --no-build-isolation --no-deps -w "$tmp/dist" .
 wheel=$(ls "$tmp"/dist/fourdrvo-*.whl)
 echo "built $(basename "$wheel") in $(( $(date +%s) - start )) s"

@@ -34,8 +34,10 @@ def parse_lengths(text: str):
 
 
 def parse_pred(items):
-    """``["a=dir1", "dir2"]`` -> ``{"a": "dir1", "dir2-name": "dir2"}`` (name defaults to the dir name;
-    in a run folder it is also the method read)."""
+    """``["a=dir1", "dir2", "b=run#4drvo-net+map"]`` -> ``{"a": "dir1", "dir2": "dir2",
+    "b": ("run", "4drvo-net+map")}``: the name defaults to the dir name; in a run folder it is also
+    the method read, unless ``#METHOD`` after the folder names another (a run of several methods,
+    e.g. ``eval --refine both``, shown under a new name)."""
     out = {}
     for it in items:
         name, sep, path = it.partition("=")
@@ -43,7 +45,13 @@ def parse_pred(items):
             name, path = Path(it.rstrip("/")).name or "pred", it
         if not name or name == "gt" or name in out:
             raise ValueError(f"--pred: method names must be unique, non-empty and not 'gt' ({it!r})")
-        out[name] = path
+        folder, hash_, method = path.rpartition("#")
+        if hash_:
+            if not folder or not method:
+                raise ValueError(f"--pred: expected [NAME=]DIR[#METHOD], got {it!r}")
+            out[name] = (folder, method)
+        else:
+            out[name] = path
     return out
 
 
@@ -60,9 +68,9 @@ def add_common_arguments(parser, default_out: str) -> None:
 
 def add_arguments(parser) -> None:
     parser.add_argument("--gt", help="folder of ground-truth trajectory files, or a run folder (files mode)")
-    parser.add_argument("--pred", action="append", default=[], metavar="[NAME=]DIR",
+    parser.add_argument("--pred", action="append", default=[], metavar="[NAME=]DIR[#METHOD]",
                         help="folder of predicted trajectory files (<seq>.txt/.kitti/.tum, kiss-icp's "
-                             "<seq>_poses_kitti.txt), or a run folder whose method NAME is read; "
+                             "<seq>_poses_kitti.txt), or a run folder whose method NAME (or #METHOD) is read; "
                              "repeat for several methods")
     parser.add_argument("--format", choices=["auto", "kitti", "tum"], default="auto", help="trajectory file format")
     parser.add_argument("--data", help="data (model mode): a View-of-Delft or .npz-clips folder (detected), or KIND:PATH (vod:, npz:)")

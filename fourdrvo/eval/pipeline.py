@@ -322,8 +322,9 @@ def evaluate_prediction_dirs(gt_dir: PathLike, pred_dirs: Mapping[str, PathLike]
                              fmt: str = "auto", sequences: Optional[Sequence[str]] = None,
                              lengths: Sequence[float] = M.PAPER_LENGTHS, step: int = M.DEFAULT_STEP,
                              plots: bool = True, reference: Optional[dict] = None) -> Path:
-    """Evaluate trajectory files: ``gt_dir``'s against each ``pred_dirs[method]``'s (folders as
-    :func:`fourdrvo.eval.trajectories.load_trajectory_dir` reads them).
+    """Evaluate trajectory files: ``gt_dir``'s against each ``pred_dirs[name]``'s (folders as
+    :func:`fourdrvo.eval.trajectories.load_trajectory_dir` reads them; a ``(folder, method)`` pair
+    reads that method of a run folder and shows it as ``name``).
 
     Sequences are those of ``gt_dir`` (or ``sequences``); every method must have all of them.
     Predicted and GT trajectories must have the same number of poses (frames are matched by index).
@@ -338,7 +339,8 @@ def evaluate_prediction_dirs(gt_dir: PathLike, pred_dirs: Mapping[str, PathLike]
     gt = {s: gt_all[s] for s in seqs}
     preds = {}
     for m, d in pred_dirs.items():
-        have = load_trajectory_dir(d, fmt, f"pred[{m}]", method=m)
+        d, method = d if isinstance(d, tuple) else (d, m)
+        have = load_trajectory_dir(d, fmt, f"pred[{m}]", method=method)
         lacking = [s for s in seqs if s not in have]
         if lacking:
             raise ValueError(f"pred: {m!r} ({d}) lacks sequences {lacking}")
@@ -351,6 +353,7 @@ def evaluate_prediction_dirs(gt_dir: PathLike, pred_dirs: Mapping[str, PathLike]
         for m in preds:
             write_trajectories(run_dir, m, s, preds[m][s])
     ref = dict(reference or {})
-    ref.update({"gt_dir": str(gt_dir), "pred_dirs": {m: str(d) for m, d in pred_dirs.items()}})
+    ref.update({"gt_dir": str(gt_dir),
+                "pred_dirs": {m: "#".join(map(str, d)) if isinstance(d, tuple) else str(d) for m, d in pred_dirs.items()}})
     report_trajectories(run_dir, gt, preds, lengths, step, plots, reference=ref)
     return mark_latest(run_dir)
