@@ -110,6 +110,8 @@ class Bench:
         rec: Dict[str, object] = {"row": row, "backend": backend, "batch": batch}
         try:
             runs = self.args.runs if backend != "reference" else min(self.args.runs, self.args.reference_runs)
+            if self.args.quick:  # a smoke run: one warm-up call (lazy initialisation), not a steady state
+                warmup = min(warmup, 1)
             t = time_fn(fn, self.device, runs=runs, warmup=warmup, min_runs=runs, budget_s=budget)
             rec.update(t)
             if pairs:

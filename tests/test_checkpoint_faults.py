@@ -3,8 +3,6 @@ step of writing epoch 2, then resumed; the run must end complete and right (last
 best.json is the best epoch, the log has every row once, no temporary file is left)."""
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -51,13 +49,14 @@ def run_epochs(run_dir, first, rows):
         save_epoch(str(run_dir), model, opt, sched, e, rows, cfg)
 
 
-CHILD = """
-import sys
-sys.path.insert(0, {root!r})
-sys.path.insert(0, {tests!r})
-import test_checkpoint_faults as t
-t.run_epochs({run!r}, 1, [])
-"""
+def kill_child(run_dir, step, log):
+    """One run of epochs 1-3 killed at ``step`` of epoch 2 (os._exit, no cleanup)."""
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    os.dup2(fd, 2)
+    os.environ.update(FAULT_AT_EPOCH_2=f"kill:{step}", OMP_NUM_THREADS="1")
+    torch.set_num_threads(1)
+    run_epochs(run_dir, 1, [])
+
 
 FILES = ["epoch_002.safetensors", "epoch_002.json", "epoch_002.state.pt", "log.jsonl", "log.csv", "best.json",
          "last.json"]
@@ -67,18 +66,24 @@ STEPS = ([f"write:{f}" for f in FILES] + [f"replace:{f}" for f in FILES]
 
 @pytest.fixture(scope="module")
 def killed_runs(tmp_path_factory):
-    """One child per step, all started at once (the cost is the import of torch), each killed there."""
+    """One child per step, all started at once and each killed there. The children are forked from
+    a forkserver that imported torch and this module once (18 imports of torch cost more than
+    every kill together)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__])
     base = tmp_path_factory.mktemp("kills")
     procs = {}
     for i, step in enumerate(STEPS):
-        run = base / f"run{i}"
-        env = dict(os.environ, FAULT_AT_EPOCH_2=f"kill:{step}", OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
-        code = CHILD.format(root=ROOT, tests=os.path.dirname(os.path.abspath(__file__)), run=str(run))
-        procs[step] = (run, subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE))
+        run, log = base / f"run{i}", base / f"run{i}.stderr"
+        p = ctx.Process(target=kill_child, args=(str(run), step, str(log)))
+        p.start()
+        procs[step] = (run, log, p)
     out = {}
-    for step, (run, p) in procs.items():
-        _, err = p.communicate(timeout=600)
-        out[step] = (run, p.returncode, err.decode()[-2000:])
+    for step, (run, log, p) in procs.items():
+        p.join(timeout=600)
+        out[step] = (run, p.exitcode, log.read_text()[-2000:] if log.exists() else "")
     return out
 
 
