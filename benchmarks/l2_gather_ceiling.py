@@ -1,6 +1,6 @@
 """How fast can any kernel gather deform_sample's corner rows? A ceiling for issue #3's 10x target.
 
-At Deformable-DETR size with uniform sampling locations (benchmarks/op_cases/deform.py: B=8,
+At Deformable-DETR size with uniform sampling locations (benchmarks/op_cases/deform_sample.py: B=8,
 Q=10000, 8 heads, 4 levels 100x150..13x19, 4 points, D=32, float32) the forward reads
 B*Q*H*L*P*4 = 40.96 M corner rows of D*4 = 128 bytes (5.24 GB, one cache line each) from a value
 tensor of 20.4 MB per batch element, which stays in L2 (50 MB), and writes 82 MB. Uniform locations

@@ -7,9 +7,9 @@ from typing import Optional, Tuple
 import torch
 
 from . import _validate as V
-from .grouping import gather, weighted_gather_sum
-from .neighbors import knn
-from .sampling import furthest_point_sample
+from .fps import furthest_point_sample
+from .gather import gather, weighted_gather_sum
+from .knn import knn
 
 __all__ = ["knn_interpolate", "sample_and_group", "idw_weights"]
 

@@ -204,7 +204,7 @@ def _save_nothing(ctx, inputs, output):
 
 
 # The autograd of cost_volume_preact and softmax_aggregate themselves is registered in C++
-# (csrc/autograd_cost_volume.cpp: the Python autograd path costs more host time than the kernels
+# (csrc/cost_volume_autograd.cpp: the Python autograd path costs more host time than the kernels
 # at radar scale); _cv_backward / _sa_backward above are the same formulas, kept for reference and
 # as the registration to fall back to if the C++ one is absent (a build without it).
 if not torch._C._dispatch_has_kernel_for_dispatch_key("fourdrvo::cost_volume_preact", "Autograd"):
@@ -228,7 +228,7 @@ def geometric_code(xyz1: torch.Tensor, xyz2: torch.Tensor, idx: torch.Tensor) ->
     a zero row). ``|q - p| = sqrt(max(|q - p|^2, 1e-20))`` like ``cost_volume_preact``. Built on the
     ``gather`` op (differentiable, no host synchronisation); the same contract as ``reference.geometric_code``.
     """
-    from .grouping import gather
+    from .gather import gather
 
     q = gather(xyz2, idx)
     p = xyz1[:, :, None, :].expand_as(q)

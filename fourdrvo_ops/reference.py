@@ -1,9 +1,9 @@
 """Pure-PyTorch reference of every fourdrvo op: the oracle of the tests and a CPU/GPU fallback.
 
 Each function has exactly the signature, semantics, padding and tie rules of the custom op of the
-same name (see the docstrings in ``fourdrvo_ops.sampling`` / ``neighbors`` / ``deform`` /
-``cost_volume``). They are written for clarity, not speed: O(N*M) memory for KNN, a Python loop
-over FPS iterations. Gradients come from autograd through these plain torch expressions, so the
+same name (see the docstrings in ``fourdrvo_ops.fps`` / ``knn`` / ``gather`` / ``deform_sample`` /
+``cost_volume`` / ``composites``). They are written for clarity, not speed: O(N*M) memory for
+KNN, a Python loop over FPS iterations. Gradients come from autograd through these plain torch expressions, so the
 reference is also the oracle for the kernels' backward passes.
 
 Arithmetic rules mirrored from the kernels so that indices agree bit for bit:

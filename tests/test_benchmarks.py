@@ -10,7 +10,15 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-MODULES = ["fps_knn", "grouping", "deform", "cost_volume"]
+MODULES = ["fps", "knn", "gather", "deform_sample", "cost_volume"]
+
+
+def test_every_op_case_module_is_listed():
+    """bench_ops runs every module of op_cases: MODULES (the ones smoke-run below) must be all of them."""
+    import pkgutil
+
+    from benchmarks import op_cases
+    assert sorted(m.name for m in pkgutil.iter_modules(op_cases.__path__)) == sorted(MODULES)
 
 
 @pytest.mark.parametrize("name", MODULES)
@@ -114,8 +122,8 @@ def test_peer_rows_run_and_agree_with_ours(peer):
     """The CPU peer rows of bench_ops (present only where the peer is installed) run and pick the
     same points as ours: a peer row that measures something else would be a wrong comparison."""
     pytest.importorskip(peer)
-    from benchmarks.op_cases import fps_knn
-    radar = [c for c in fps_knn.cases("cpu") if c.scale == "radar" and c.op in ("fps", "knn")]
+    from benchmarks.op_cases import fps, knn
+    radar = [c for c in fps.cases("cpu") + knn.cases("cpu") if c.scale == "radar" and c.op in ("fps", "knn")]
     rows = [c for c in radar if peer in c.impls]
     assert rows, f"{peer} is installed but no radar case has a {peer} row"
     for case in rows:

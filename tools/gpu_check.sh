@@ -30,7 +30,7 @@
 # a progress line per stage goes to stdout and $OUT/summary.log; a stage that fails is reported
 # and the next one still runs (except after a failed build). Examples:
 #   OUT=/tmp/out tools/gpu_check.sh
-#   STAGES="build sanitizers" SAN_TESTS="tests/test_cost_volume.py" tools/gpu_check.sh
+#   STAGES="build sanitizers" SAN_TESTS="tests/ops/test_cost_volume.py" tools/gpu_check.sh
 #   STAGES="build train" TRAIN_DIR=/tmp/runs TRAIN_MINUTES=8 tools/gpu_check.sh
 #   STAGES="build train" TRAIN_MINUTES=6.4 TRAIN_SETS="epochs=60,lr_step=20" \
 #     TRAIN_VARIANTS="4drvo-net: radar-only:model.fusion=none" tools/gpu_check.sh
@@ -52,7 +52,7 @@ t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$OUT/summary.log"; }
 has() { [[ " $STAGES " == *" $1 "* ]]; }
 
-OPS_TESTS=$(ls tests/test_{fps,knn,gather,weighted_gather_sum,composites,deform_sample,cost_volume,cost_volume_first_layer}.py 2>/dev/null | tr '\n' ' ')
+OPS_TESTS=$(ls tests/ops/test_*.py 2>/dev/null | tr '\n' ' ')
 
 if has build; then
   { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv

@@ -44,10 +44,13 @@ t0=$(date +%s)
 echo "installed the wheel with its dependencies in $(( $(date +%s) - t0 )) s"
 "$tmp/venv/bin/python" -c "import torch; assert torch.__version__ == '$torch_full', torch.__version__"
 
-# the op tests: those that import fourdrvo_ops but not the application, with their helpers, copied
-# out of the source tree so that only the installed package can be imported
+# the op tests: tests/ops/ (every op's suite and its shared base class) and the top-level tests that
+# import fourdrvo_ops but not the application, with their helpers, copied out of the source tree so
+# that only the installed package can be imported
 mkdir "$tmp/tests"
 cp tests/conftest.py tests/helpers.py "$tmp/tests/"
+cp -r tests/ops "$tmp/tests/ops"
+find "$tmp/tests/ops" -name __pycache__ -prune -exec rm -rf {} +
 for f in tests/test_*.py; do
   [ "$f" = tests/test_packaging.py ] && continue  # tests the source tree itself
   if grep -qE '^(from|import) fourdrvo_ops' "$f" && ! grep -qE '^(from|import) fourdrvo([. ]|$)' "$f"; then
@@ -55,7 +58,7 @@ for f in tests/test_*.py; do
   fi
 done
 printf '[pytest]\nmarkers =\n    cuda: needs a CUDA device\n    slow: longer tests\n' > "$tmp/tests/pytest.ini"
-echo "op tests: $(cd "$tmp/tests" && ls test_*.py | tr '\n' ' ')"
+echo "op tests: $(cd "$tmp/tests" && ls test_*.py ops/test_*.py | tr '\n' ' ')"
 (cd "$tmp" && "$tmp/venv/bin/python" - <<'PY'
 import fourdrvo_ops, torch
 info = fourdrvo_ops.build_info()

@@ -1,5 +1,5 @@
 // Calls of cost_volume_preact and its backward through the dispatcher, for C++ code that sits above
-// the device kernels: the autograd of cost_volume_preact (autograd_cost_volume.cpp) and the
+// the device kernels: the autograd of cost_volume_preact (cost_volume_autograd.cpp) and the
 // cost_volume_first_layer op (cost_volume_first_layer.cpp). The typed handles are looked up once.
 #pragma once
 

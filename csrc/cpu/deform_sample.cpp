@@ -20,7 +20,7 @@
 #include <vector>
 
 #include "common/bilinear.h"
-#include "common/deform_checks.h"
+#include "common/deform_sample_checks.h"
 
 namespace fourdrvo {
 namespace {

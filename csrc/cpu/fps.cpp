@@ -14,7 +14,7 @@
 #include <vector>
 
 #include "common/distance.h"
-#include "common/fps_knn_checks.h"
+#include "common/fps_checks.h"
 
 namespace fourdrvo {
 namespace {

@@ -21,7 +21,7 @@
 #include <type_traits>
 #include <vector>
 
-#include "common/grouping_checks.h"
+#include "common/gather_checks.h"
 
 namespace fourdrvo {
 namespace {

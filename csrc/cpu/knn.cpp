@@ -17,7 +17,7 @@
 #include <vector>
 
 #include "common/distance.h"
-#include "common/fps_knn_checks.h"
+#include "common/knn_checks.h"
 #include "common/topk.h"
 
 namespace fourdrvo {

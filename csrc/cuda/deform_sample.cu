@@ -49,7 +49,7 @@
 #include <tuple>
 
 #include "common/bilinear.h"
-#include "common/deform_checks.h"
+#include "common/deform_sample_checks.h"
 #include "cuda/utils.cuh"
 
 namespace fourdrvo {

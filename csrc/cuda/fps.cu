@@ -22,7 +22,7 @@
 #include <limits>
 
 #include "common/distance.h"
-#include "common/fps_knn_checks.h"
+#include "common/fps_checks.h"
 #include "cuda/utils.cuh"
 
 namespace cg = cooperative_groups;

@@ -29,7 +29,7 @@
 #include <type_traits>
 #include <vector>
 
-#include "common/grouping_checks.h"
+#include "common/gather_checks.h"
 #include "cuda/deterministic_scatter.h"
 #include "cuda/utils.cuh"
 

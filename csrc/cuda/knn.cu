@@ -20,7 +20,7 @@
 #include <tuple>
 
 #include "common/distance.h"
-#include "common/fps_knn_checks.h"
+#include "common/knn_checks.h"
 #include "common/topk.h"
 #include "cuda/deterministic_scatter.h"
 #include "cuda/utils.cuh"

@@ -14,8 +14,8 @@ from typing import Optional, Tuple, Union
 import torch
 
 from .. import _validate as V
-from ..neighbors import knn as _knn
-from ..sampling import furthest_point_sample as _fps
+from ..fps import furthest_point_sample as _fps
+from ..knn import knn as _knn
 
 __all__ = ["fps", "knn"]
 
