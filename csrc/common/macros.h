@@ -4,8 +4,10 @@
 
 #if defined(__CUDACC__)
 #define FDR_HD __host__ __device__ __forceinline__
+#define FDR_UNROLL _Pragma("unroll")
 #else
 #define FDR_HD inline
+#define FDR_UNROLL  // GCC does not know #pragma unroll (a warning); no CPU kernel uses these loops in a hot path
 #endif
 
 // Host-side cache prefetch hint (read: rw=0, write: rw=1); a no-op where the compiler has none.

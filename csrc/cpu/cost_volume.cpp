@@ -36,13 +36,11 @@
 #include <vector>
 
 #include "common/cost_volume_checks.h"
+#include "common/vec.h"
 
 
 namespace fourdrvo {
 namespace {
-
-template <typename T>
-using acc_type_t = std::conditional_t<std::is_same<T, double>::value, double, float>;
 
 [[noreturn]] void bad_index(int64_t j, int64_t M) {
   TORCH_CHECK_INDEX(false, "idx: values must lie in [-1, ", M, ") (M = feat2.shape[1]; -1 marks padding), got ", j);

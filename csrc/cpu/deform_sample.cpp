@@ -21,12 +21,10 @@
 
 #include "common/bilinear.h"
 #include "common/deform_sample_checks.h"
+#include "common/vec.h"
 
 namespace fourdrvo {
 namespace {
-
-template <typename T>
-using acc_type_t = std::conditional_t<std::is_same<T, double>::value, double, float>;
 
 at::Tensor deform_sample_cpu(const at::Tensor& value_in, const at::Tensor& shapes_in, const at::Tensor& starts_in,
                              const at::Tensor& loc_in, const at::Tensor& weight_in) {

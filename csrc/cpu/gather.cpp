@@ -22,12 +22,10 @@
 #include <vector>
 
 #include "common/gather_checks.h"
+#include "common/vec.h"
 
 namespace fourdrvo {
 namespace {
-
-template <typename scalar_t>
-using acc_type_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
 
 // Channel slab of the scatter tasks: enough tasks to keep every thread busy even for B = 1, but
 // slabs of at least 16 channels so each inner loop still vectorises.

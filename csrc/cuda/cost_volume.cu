@@ -36,15 +36,13 @@
 #include <tuple>
 
 #include "common/cost_volume_checks.h"
+#include "common/vec.h"
 #include "cuda/deterministic_scatter.h"
 #include "cuda/utils.cuh"
 
 namespace fourdrvo {
 namespace cuda {
 namespace {
-
-template <typename T>
-using acc_type_t = std::conditional_t<std::is_same<T, double>::value, double, float>;
 
 constexpr int kThreads = 256;
 constexpr int kWarps = kThreads / 32;
@@ -55,18 +53,8 @@ __device__ __forceinline__ acc_t ld(const scalar_t* p) {
   return static_cast<acc_t>(*p);
 }
 
-template <typename T, int N>
-struct alignas(sizeof(T) * N) Pack {
-  T v[N];
-};
-
-// p must be aligned to sizeof(scalar_t) * V (the host checks the base pointers and C % V == 0).
-template <int V, typename scalar_t, typename acc_t>
-__device__ __forceinline__ void load_vec(const scalar_t* __restrict__ p, acc_t (&out)[V]) {
-  const Pack<scalar_t, V> pk = *reinterpret_cast<const Pack<scalar_t, V>*>(p);
-#pragma unroll
-  for (int e = 0; e < V; ++e) out[e] = static_cast<acc_t>(pk.v[e]);
-}
+// load_vec / store_vec (common/vec.h) need alignment to sizeof(scalar_t) * V: the host checks the
+// base pointers and C % V == 0.
 
 // Streaming (evict-first) store for the [B, N, K, C] output: it is written once and must not push
 // feat2 / idx (re-read K times) out of L2.
@@ -77,10 +65,7 @@ __device__ __forceinline__ void store_vec_stream(scalar_t* p, const acc_t (&in)[
   } else if constexpr (std::is_same<scalar_t, double>::value && V == 2) {
     __stcs(reinterpret_cast<double2*>(p), make_double2(in[0], in[1]));
   } else {
-    Pack<scalar_t, V> pk;
-#pragma unroll
-    for (int e = 0; e < V; ++e) pk.v[e] = static_cast<scalar_t>(in[e]);
-    *reinterpret_cast<Pack<scalar_t, V>*>(p) = pk;
+    store_vec<V>(p, in);
   }
 }
 

@@ -50,6 +50,7 @@
 
 #include "common/bilinear.h"
 #include "common/deform_sample_checks.h"
+#include "common/vec.h"
 #include "cuda/utils.cuh"
 
 namespace fourdrvo {
@@ -57,29 +58,6 @@ namespace cuda {
 namespace {
 
 constexpr int kThreads = 256;
-
-template <typename T>
-using acc_type_t = std::conditional_t<std::is_same<T, double>::value, double, float>;
-
-template <typename T, int N>
-struct alignas(sizeof(T) * N) Pack {
-  T v[N];
-};
-
-template <int VEC, typename scalar_t, typename acc_t>
-__device__ __forceinline__ void load_vec(const scalar_t* __restrict__ p, acc_t (&out)[VEC]) {
-  const Pack<scalar_t, VEC> pk = *reinterpret_cast<const Pack<scalar_t, VEC>*>(p);
-#pragma unroll
-  for (int e = 0; e < VEC; ++e) out[e] = static_cast<acc_t>(pk.v[e]);
-}
-
-template <int VEC, typename scalar_t, typename acc_t>
-__device__ __forceinline__ void store_vec(scalar_t* p, const acc_t (&in)[VEC]) {
-  Pack<scalar_t, VEC> pk;
-#pragma unroll
-  for (int e = 0; e < VEC; ++e) pk.v[e] = static_cast<scalar_t>(in[e]);
-  *reinterpret_cast<Pack<scalar_t, VEC>*>(p) = pk;
-}
 
 // PTX ISA 8.1 (CUDA 12.1) added the vector f32 reductions for sm_90; one instruction per 4 channels
 // instead of 4. p is 16-byte aligned wherever VEC % 4 == 0 (D % VEC == 0, channel offsets % VEC == 0).

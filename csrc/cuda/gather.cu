@@ -30,6 +30,7 @@
 #include <vector>
 
 #include "common/gather_checks.h"
+#include "common/vec.h"
 #include "cuda/deterministic_scatter.h"
 #include "cuda/utils.cuh"
 
@@ -43,9 +44,6 @@ constexpr int kMaxGridY = 65535;
 constexpr int64_t kSmemBytes = 48 * 1024;       // no opt-in attribute needed below this
 constexpr int64_t kSmemMaxWork = int64_t(1) << 22;  // scattered elements up to which the smem path wins
 
-template <typename scalar_t>
-using acc_type_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
-
 // Raw words with __ldg / __ldcs / __stcs overloads.
 template <int BYTES>
 struct RawWord;
@@ -57,11 +55,6 @@ template <>
 struct RawWord<8> { using type = uint2; };
 template <>
 struct RawWord<16> { using type = uint4; };
-
-template <typename T, int VEC>
-struct alignas(sizeof(T) * VEC) Pack {
-  T v[VEC];
-};
 
 // Read-only-path load (data reused by other rows: keep it cached).
 template <typename T, int VEC>
@@ -81,14 +74,6 @@ __device__ __forceinline__ Pack<T, VEC> load_stream(const T* p) {
   Pack<T, VEC> out;
   memcpy(&out, &r, sizeof(R));
   return out;
-}
-
-template <typename T, int VEC, typename A>
-__device__ __forceinline__ void store_cast(T* p, const A (&a)[VEC]) {
-  Pack<T, VEC> out;
-#pragma unroll
-  for (int i = 0; i < VEC; ++i) out.v[i] = static_cast<T>(a[i]);
-  *reinterpret_cast<Pack<T, VEC>*>(p) = out;
 }
 
 // p must be 16-byte aligned when A is float and VEC % 4 == 0 (vector atomics on sm_90+).
@@ -387,7 +372,7 @@ __global__ void __launch_bounds__(kThreads) wgs_forward_kernel(const scalar_t* _
           }
         }
       }
-      store_cast<scalar_t, VEC>(out + (row * nvec + v) * VEC, a);
+      store_vec<VEC>(out + (row * nvec + v) * VEC, a);
     }
   }
 }
@@ -473,7 +458,7 @@ __global__ void __launch_bounds__(kThreads) wgs_backward_kernel(
                 c[i] = static_cast<acc_t>(wv.v[i]) * static_cast<acc_t>(go.v[i]);
                 prod[i] = static_cast<acc_t>(go.v[i]) * static_cast<acc_t>(f.v[i]);
               }
-              store_cast<scalar_t, VEC>(gw + s * C + cv, prod);
+              store_vec<VEC>(gw + s * C + cv, prod);
             } else {
 #pragma unroll
               for (int i = 0; i < VEC; ++i) {
@@ -482,7 +467,7 @@ __global__ void __launch_bounds__(kThreads) wgs_backward_kernel(
               }
             }
             if (contrib) {
-              store_cast<acc_t, VEC>(contrib + s * C + cv, c);
+              store_vec<VEC>(contrib + s * C + cv, c);
             } else {
               atomic_add_vec<acc_t, VEC>(gf + (b * N + j) * C + cv, c);
             }
@@ -490,7 +475,7 @@ __global__ void __launch_bounds__(kThreads) wgs_backward_kernel(
             // A padding slot's contrib row is never read (its dest is -1), only gw needs zeros.
 #pragma unroll
             for (int i = 0; i < VEC; ++i) c[i] = acc_t(0);
-            store_cast<scalar_t, VEC>(gw + s * C + cv, c);
+            store_vec<VEC>(gw + s * C + cv, c);
           }
         }
       }
