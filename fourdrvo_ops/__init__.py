@@ -13,8 +13,8 @@ load_extension()
 
 from . import reference  # noqa: E402
 from .composites import knn_interpolate, sample_and_group  # noqa: E402
-from .cost_volume import (AttentiveCostVolume, cost_volume_first_layer, cost_volume_linear,  # noqa: E402
-                          cost_volume_preact, geometric_code, softmax_aggregate)
+from .cost_volume import (cost_volume_first_layer, cost_volume_linear, cost_volume_preact,  # noqa: E402
+                          geometric_code, softmax_aggregate)
 from .deform_sample import deform_sample  # noqa: E402
 from .fps import furthest_point_sample  # noqa: E402
 from .gather import gather, weighted_gather_sum  # noqa: E402
@@ -22,4 +22,4 @@ from .knn import knn  # noqa: E402
 
 __all__ = ["build_info", "BuildMismatchError", "furthest_point_sample", "gather", "knn", "knn_interpolate",
            "reference", "sample_and_group", "weighted_gather_sum", "deform_sample", "cost_volume_preact",
-           "cost_volume_first_layer", "softmax_aggregate", "geometric_code", "cost_volume_linear", "AttentiveCostVolume"]
+           "cost_volume_first_layer", "softmax_aggregate", "geometric_code", "cost_volume_linear"]

@@ -5,14 +5,14 @@ and its K neighbours k, splits exactly into per-point projections of each frame'
 projection of the 10-channel geometric code; ``cost_volume_preact`` gathers and sums those per
 neighbour in one kernel, so the ``B*N*K*(C1+C2+10)`` concatenation is never materialised.
 ``softmax_aggregate`` is the per-channel softmax over the K neighbours followed by the weighted sum,
-also one kernel (and one for its backward). ``AttentiveCostVolume`` is the PWCLO-Net module built on
-them; it can run on the reference ops instead (``backend=fourdrvo_ops.reference``).
+also one kernel (and one for its backward). The attentive cost volume module built on them is the
+model's (``fourdrvo.model.cost_volume.CostVolume``); the library keeps the ops and the functions that
+compose them (``geometric_code``, ``cost_volume_linear``).
 """
 from __future__ import annotations
 
-import importlib
 from types import ModuleType
-from typing import Optional, Sequence
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -22,7 +22,7 @@ from . import _validate as V
 from ._loader import require_kernels
 
 __all__ = ["cost_volume_preact", "cost_volume_first_layer", "softmax_aggregate", "geometric_code",
-           "cost_volume_linear", "AttentiveCostVolume"]
+           "cost_volume_linear"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -271,107 +271,3 @@ def _resolve_backend(backend: Optional[ModuleType]) -> ModuleType:
 
         return fourdrvo_ops
     return backend
-
-
-class AttentiveCostVolume(nn.Module):
-    """PWCLO-Net attentive cost volume (point-to-patch across frames, then patch-to-patch in frame 1).
-
-    1. Point-to-patch: ``idx_q = knn(xyz1 -> xyz2, nsample_q)``;
-       ``h = MLP1(concat(f1_i, f2_k, geo(p_i, q_k)))`` where the first layer is ``cost_volume_linear``
-       (fused, exact) and every layer is Linear + ReLU; attention scores
-       ``MLP2a(concat(ReLU(FC(geo)) -> mlp1[-1] channels, h))``; ``e_i = softmax_aggregate(scores, h)``.
-    2. Patch-to-patch: ``idx = knn(xyz1 -> xyz1, nsample)``; scores
-       ``MLP2b(concat(ReLU(FC(geo(p_i, p_k))), f1_i, e_k))``; ``out_i = softmax_aggregate(scores, e_k)``.
-
-    As in the original, every MLP layer (the last of MLP2 too, before the softmax) is followed by a
-    ReLU. No normalisation layers (plain Linear + ReLU: deterministic, batch-size independent); the
-    geometric code uses ``sqrt(max(d^2, 1e-20))`` where the TF code has ``sqrt(d^2 + 1e-20)``.
-
-    Args:
-        in_channels1, in_channels2: feature widths C1 (frame 1) and C2 (frame 2).
-        mlp1: widths of the cost MLP; the output width is ``mlp1[-1]``.
-        mlp2: widths of the attention MLPs; ``mlp2[-1]`` must equal ``mlp1[-1]`` (per-channel weights).
-        nsample: K of the patch-to-patch knn (within frame 1).
-        nsample_q: K of the point-to-patch knn (frame 1 queries into frame 2).
-        backend: module providing ``knn``, ``cost_volume_preact`` and ``softmax_aggregate``
-            (default ``fourdrvo_ops``, the custom ops; ``fourdrvo_ops.reference`` runs the same model
-            on the pure-PyTorch reference). Not a parameter: switch with ``module.backend = ...``.
-
-    Forward:
-        ``forward(xyz1 [B, N, 3], xyz2 [B, M, 3], feat1 [B, N, C1], feat2 [B, M, C2],
-        lengths1=None, lengths2=None) -> [B, N, mlp1[-1]]``. Optional int64 ``[B]`` lengths mark padded
-        clouds (padded points get no neighbours and output 0). All floating inputs share the module's
-        dtype and device.
-    """
-
-    def __init__(self, in_channels1: int, in_channels2: int, mlp1: Sequence[int] = (128, 64, 64),
-                 mlp2: Sequence[int] = (128, 64), nsample: int = 4, nsample_q: int = 32,
-                 backend: Optional[ModuleType] = None):
-        super().__init__()
-        mlp1, mlp2 = list(mlp1), list(mlp2)
-        if not mlp1 or not mlp2:
-            raise ValueError("mlp1 and mlp2: expected at least one layer each")
-        if mlp2[-1] != mlp1[-1]:
-            raise ValueError(f"mlp2: the last width ({mlp2[-1]}) must equal mlp1's last width ({mlp1[-1]}): the "
-                             f"attention weights multiply the cost features channel by channel")
-        V.positive_int("nsample", nsample)
-        V.positive_int("nsample_q", nsample_q)
-        self.in_channels1, self.in_channels2 = in_channels1, in_channels2
-        self.nsample, self.nsample_q = nsample, nsample_q
-        self.out_channels = mlp1[-1]
-        self.backend = backend
-        d = mlp1[-1]
-        # mlp1[0] consumes concat(f1_i, f2_k, geo) and is evaluated fused by cost_volume_linear.
-        self.mlp1 = nn.ModuleList([nn.Linear(in_channels1 + in_channels2 + 10, mlp1[0])] +
-                                  [nn.Linear(a, b) for a, b in zip(mlp1[:-1], mlp1[1:])])
-        self.geo_fc1 = nn.Linear(10, d)
-        self.mlp2a = nn.ModuleList([nn.Linear(2 * d, mlp2[0])] + [nn.Linear(a, b) for a, b in zip(mlp2[:-1], mlp2[1:])])
-        self.geo_fc2 = nn.Linear(10, d)
-        self.mlp2b = nn.ModuleList([nn.Linear(d + in_channels1 + d, mlp2[0])] +
-                                   [nn.Linear(a, b) for a, b in zip(mlp2[:-1], mlp2[1:])])
-
-    # The backend is kept by name so the module stays deep-copyable and picklable (modules are not).
-    @property
-    def backend(self) -> ModuleType:
-        return importlib.import_module(self._backend_name)
-
-    @backend.setter
-    def backend(self, value) -> None:
-        if isinstance(value, str):
-            name = value
-        else:
-            name = _resolve_backend(value).__name__
-        for fn in ("knn", "cost_volume_preact", "softmax_aggregate"):
-            if not hasattr(importlib.import_module(name), fn):
-                raise ValueError(f"backend: module {name} has no function {fn}")
-        self._backend_name = name
-
-    @staticmethod
-    def _mlp(layers: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
-        for layer in layers:
-            x = F.relu(layer(x))
-        return x
-
-    def forward(self, xyz1: torch.Tensor, xyz2: torch.Tensor, feat1: torch.Tensor, feat2: torch.Tensor,
-                lengths1: Optional[torch.Tensor] = None, lengths2: Optional[torch.Tensor] = None) -> torch.Tensor:
-        be = self.backend
-        gather = be.gather
-        geo = getattr(be, "geometric_code", geometric_code)
-        # point-to-patch (frame-1 points into frame 2)
-        _, idx_q = be.knn(xyz1, xyz2, self.nsample_q, lengths1, lengths2)
-        h = F.relu(cost_volume_linear(self.mlp1[0], feat1, feat2, xyz1, xyz2, idx_q, be))
-        h = self._mlp(self.mlp1[1:], h)
-        enc = F.relu(self.geo_fc1(geo(xyz1, xyz2, idx_q)))
-        wq = self._mlp(self.mlp2a, torch.cat([enc, h], -1))
-        e = be.softmax_aggregate(wq, h, idx_q)  # [B, N, D]
-        # patch-to-patch (within frame 1)
-        _, idx_p = be.knn(xyz1, xyz1, self.nsample, lengths1, lengths1)
-        enc2 = F.relu(self.geo_fc2(geo(xyz1, xyz1, idx_p)))
-        e_k = gather(e, idx_p)  # [B, N, nsample, D]
-        f1_t = feat1[:, :, None, :].expand(-1, -1, idx_p.shape[2], -1)
-        wp = self._mlp(self.mlp2b, torch.cat([enc2, f1_t, e_k], -1))
-        return be.softmax_aggregate(wp, e_k, idx_p)
-
-    def extra_repr(self) -> str:
-        return (f"in_channels1={self.in_channels1}, in_channels2={self.in_channels2}, out={self.out_channels}, "
-                f"nsample={self.nsample}, nsample_q={self.nsample_q}, backend={self._backend_name}")

@@ -1,8 +1,6 @@
-"""cost_volume_preact / softmax_aggregate / AttentiveCostVolume: parity with the reference (values and
+"""cost_volume_preact / softmax_aggregate: parity with the reference (values and
 gradients), the exact Linear(concat) split, padding, dtypes, strides, gradcheck, opcheck, compile,
 CUDA determinism, alerts, graphs, CPU == CUDA, bad input."""
-import copy
-
 import pytest
 import torch
 from torch import nn
@@ -362,49 +360,6 @@ def test_softmax_aggregate_opcheck(device, requires_grad, with_idx):
     torch.library.opcheck(torch.ops.fourdrvo.softmax_aggregate.default,
                           (s.requires_grad_(requires_grad), v.requires_grad_(requires_grad),
                            idx if with_idx else None))
-
-
-# ------------------------------------------------------------------------------------------ module
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("lengths", [False, True])
-def test_attentive_cost_volume_custom_equals_reference(device, lengths):
-    torch.manual_seed(10)
-    m = fourdrvo_ops.AttentiveCostVolume(6, 5, mlp1=(16, 8), mlp2=(12, 8), nsample=3, nsample_q=6)
-    m = m.to(torch.float64).to(device)
-    g = torch.Generator().manual_seed(11)
-    x1 = torch.randn(2, 20, 3, generator=g, dtype=torch.float64).to(device)
-    x2 = torch.randn(2, 25, 3, generator=g, dtype=torch.float64).to(device)
-    f1 = torch.randn(2, 20, 6, generator=g, dtype=torch.float64).to(device)
-    f2 = torch.randn(2, 25, 5, generator=g, dtype=torch.float64).to(device)
-    l1 = torch.tensor([20, 12], device=device) if lengths else None
-    l2 = torch.tensor([25, 4], device=device) if lengths else None  # fewer frame-2 points than nsample_q
-    results = []
-    for backend in (fourdrvo_ops, R):
-        m.backend = backend
-        leaves = [t.clone().requires_grad_() for t in (x1, x2, f1, f2)]
-        out = m(*leaves, l1, l2)
-        w = torch.randn(out.shape, generator=torch.Generator().manual_seed(12), dtype=out.dtype).to(device)
-        grads = torch.autograd.grad((out * w).sum(), leaves + list(m.parameters()))
-        results.append((out, grads))
-    assert results[0][0].shape == (2, 20, 8)
-    torch.testing.assert_close(results[0][0], results[1][0])
-    names = ["xyz1", "xyz2", "feat1", "feat2"] + [n for n, _ in m.named_parameters()]
-    for n, a, b in zip(names, results[0][1], results[1][1]):
-        torch.testing.assert_close(a, b, msg=lambda msg, n=n: f"grad {n}: {msg}")
-    if lengths:
-        assert (results[0][0][1, 12:] == 0).all()
-
-
-def test_attentive_cost_volume_config_and_copy():
-    with pytest.raises(ValueError, match="mlp2"):
-        fourdrvo_ops.AttentiveCostVolume(4, 4, mlp1=(8, 16), mlp2=(8, 8))
-    with pytest.raises(ValueError, match="backend"):
-        fourdrvo_ops.AttentiveCostVolume(4, 4, backend=torch)
-    m = fourdrvo_ops.AttentiveCostVolume(4, 4, backend=R)
-    m2 = copy.deepcopy(m)
-    assert m2.backend is R and m.out_channels == 64
-    assert sum(1 for _ in m.parameters()) == 2 * (3 + 1 + 2 + 1 + 2)
 
 
 # ------------------------------------------------------------------------------------------ CUDA only
