@@ -1,13 +1,16 @@
-"""Composites: knn_interpolate and sample_and_group against the reference (values and gradients),
-the zero-distance convention of the IDW weights, padding, compile, bad input."""
+"""Composites: knn_interpolate and sample_and_group on the shared op checks (tests/ops/op_suite.py:
+reference parity of values and gradients, gradcheck, compile, export, determinism, CPU == CUDA, bad
+input; no opcheck, they are Python compositions of the checked ops), and their own cases: the
+zero-distance convention of the IDW weights, padding, low precision, empty inputs."""
 import pytest
 import torch
 
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from conftest import CUDA, DEVICES
+from conftest import DEVICES
 from helpers import expected_error, random_points
+from op_suite import DifferentiableOpSuite
 
 knn_interpolate = fourdrvo_ops.knn_interpolate
 sample_and_group = fourdrvo_ops.sample_and_group
@@ -24,22 +27,79 @@ def _grads(fn, inputs, go):
     return out, torch.autograd.grad(out, leaves, go)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("k", [1, 3, 8])
-def test_knn_interpolate_matches_reference(device, dtype, k):
-    src = random_points(2, 20, device=device, dtype=dtype, seed=1)
-    dst = random_points(2, 13, device=device, dtype=dtype, seed=2)
-    feat = _feats(2, 20, 5, device, dtype, seed=3)
-    lens = torch.tensor([20, 6], device=device)  # cloud 1 has fewer valid sources than k=8
-    go = _feats(2, 13, 5, device, dtype, seed=4)
-    out, grads = _grads(lambda s, f, d: knn_interpolate(s, f, d, k, lens), (src, feat, dst), go)
-    rout, rgrads = _grads(lambda s, f, d: R.knn_interpolate(s, f, d, k, lens), (src, feat, dst), go)
-    tol = dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(out, rout, **tol)
-    for g, rg, name in zip(grads, rgrads, ("src_xyz", "src_features", "dst_xyz")):
-        torch.testing.assert_close(g, rg, **tol, msg=name)
-        assert g.abs().sum() > 0, name  # gradient reaches the coordinates too (through the weights)
+def _tol(dtype):
+    return {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float64: dict(rtol=1e-10, atol=1e-10),
+            torch.float16: dict(rtol=2e-2, atol=2e-2), torch.bfloat16: dict(rtol=2e-2, atol=2e-2)}[dtype]
+
+
+class TestKnnInterpolate(DifferentiableOpSuite):
+    """knn_interpolate on the shared checks; cloud 1 has fewer valid sources than k = 8."""
+
+    op = torch.ops.fourdrvo.knn.default  # the op its graphs must contain
+    fn = staticmethod(knn_interpolate)
+    ref = staticmethod(R.knn_interpolate)
+    test_opcheck = None  # a composition of knn and weighted_gather_sum, both opchecked in their files
+    KS = ["k1", "k3", "k8"]
+    CASES = {"test_matches_reference": KS, "test_gradients_match_reference": KS}
+    GRAD_DTYPES = [torch.float32, torch.float64]
+    CUDA_DTYPES = [torch.float32]
+    GRADCHECK_TOL = dict(eps=1e-6, atol=1e-6)
+    BAD_INPUTS = {
+        "src_features_shape": (lambda: (torch.randn(1, 8, 3), torch.randn(1, 7, 2), torch.randn(1, 4, 3)), ValueError,
+                               "src_features"),
+        "eps_zero": (lambda: (torch.randn(1, 8, 3), torch.randn(1, 8, 2), torch.randn(1, 4, 3), 3, None, 0.0),
+                     ValueError, "eps"),
+        "dst_xyz_dimension": (lambda: (torch.randn(1, 8, 3), torch.randn(1, 8, 2), torch.randn(1, 4, 2)), ValueError,
+                              "dst_xyz"),
+        "integer_src_xyz": (lambda: (torch.zeros(1, 8, 3, dtype=torch.long), torch.randn(1, 8, 2),
+                                     torch.randn(1, 4, 3)), TypeError, "src_xyz"),
+        "dst_xyz_dtype": (lambda: (torch.randn(1, 8, 3, dtype=torch.float64), torch.randn(1, 8, 2),
+                                   torch.randn(1, 4, 3)), TypeError, "dst_xyz"),
+    }
+
+    def tol(self, dtype):
+        return _tol(dtype)
+
+    grad_tol = tol
+
+    def _inputs(self, device, dtype, k):
+        src = random_points(2, 20, device=device, dtype=dtype, seed=1)
+        dst = random_points(2, 13, device=device, dtype=dtype, seed=2)
+        feat = _feats(2, 20, 5, device, dtype, seed=3)
+        return src, feat, dst, k, torch.tensor([20, 6], device=device)
+
+    def reference_inputs(self, device, dtype, case):
+        return self._inputs(device, dtype, int(case[1:]))
+
+    def grad_inputs(self, device, dtype, case):
+        return self._inputs(device, dtype, int(case[1:])), (0, 1, 2)
+
+    def gradcheck_case(self, device, case):
+        src = random_points(1, 8, device=device, dtype=torch.float64, seed=14).requires_grad_()
+        dst = random_points(1, 4, device=device, dtype=torch.float64, seed=15).requires_grad_()
+        feat = _feats(1, 8, 2, device, torch.float64, seed=16).requires_grad_()
+        return (lambda s, f, d: knn_interpolate(s, f, d, 3)), (src, feat, dst)
+
+    def backward_case(self, device):
+        # 2000 destinations on 50 sources: every source row is scattered into many times
+        return (random_points(2, 50, device=device, seed=30), _feats(2, 50, 32, device, seed=31),
+                random_points(2, 2000, device=device, seed=32), 3), (0, 1, 2)
+
+    def compile_case(self, device, case):
+        src = random_points(2, 32, device=device, seed=17)
+        dst = random_points(2, 16, device=device, seed=18)
+        feat = _feats(2, 32, 8, device, seed=19).requires_grad_()
+        return (lambda s, f, d: knn_interpolate(s, f, d, 3)), (src, feat, dst)
+
+    def export_case(self):
+        return (lambda s, f, d: knn_interpolate(s, f, d, 3)), (random_points(2, 12, seed=1), _feats(2, 12, 4, seed=2),
+                                                              random_points(2, 7, seed=3))
+
+    def cuda_tol(self, dtype):
+        return dict(rtol=1.3e-6, atol=1e-5)
+
+    def cuda_inputs(self, dtype, case):
+        return random_points(2, 300, seed=26), _feats(2, 300, 16, seed=28), random_points(2, 200, seed=27)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -91,52 +151,78 @@ def test_knn_interpolate_all_padding_rows_are_zero(device):
     assert (g[1] == 0).all() and torch.isfinite(g).all()
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_knn_interpolate_gradcheck(device):
-    src = random_points(1, 8, device=device, dtype=torch.float64, seed=14).requires_grad_()
-    dst = random_points(1, 4, device=device, dtype=torch.float64, seed=15).requires_grad_()
-    feat = _feats(1, 8, 2, device, torch.float64, seed=16).requires_grad_()
-    assert torch.autograd.gradcheck(lambda s, f, d: knn_interpolate(s, f, d, 3), (src, feat, dst), eps=1e-6,
-                                    atol=1e-6)
+SG_CASES = [f"{f}-{l}" for f in ("features", "no_features") for l in ("lengths", "no_lengths")]
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_knn_interpolate_compile(device):
-    src = random_points(2, 32, device=device, seed=17)
-    dst = random_points(2, 16, device=device, seed=18)
-    feat = _feats(2, 32, 8, device, seed=19).requires_grad_()
-    fn = torch.compile(lambda s, f, d: knn_interpolate(s, f, d, 3), fullgraph=True,
-                       backend="aot_eager" if device == "cpu" else "inductor")
-    a, b = fn(src, feat, dst), knn_interpolate(src, feat, dst, 3)
-    torch.testing.assert_close(a, b)
-    torch.testing.assert_close(torch.autograd.grad(a.sum(), feat), torch.autograd.grad(b.sum(), feat))
+class TestSampleAndGroup(DifferentiableOpSuite):
+    """sample_and_group on the shared checks: with and without features and lengths, exact against the
+    reference (the same ops underneath)."""
 
+    op = torch.ops.fourdrvo.furthest_point_sample.default  # the op its graphs must contain
+    fn = staticmethod(sample_and_group)
+    ref = staticmethod(R.sample_and_group)
+    test_opcheck = None  # a composition of FPS, knn and gather, all opchecked in their files
+    CASES = {"test_matches_reference": SG_CASES}
+    GRAD_DTYPES = [torch.float32, torch.float64]
+    CUDA_DTYPES = [torch.float32]
+    BAD_INPUTS = {
+        "features_shape": (lambda: (torch.randn(1, 8, 3), torch.randn(1, 7, 2), 4, 2), ValueError, "features"),
+    }
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("with_features", [True, False])
-@pytest.mark.parametrize("lengths", [None, [40, 9]])
-def test_sample_and_group_matches_reference(device, with_features, lengths):
-    xyz = random_points(2, 40, device=device, seed=20)
-    feat = _feats(2, 40, 6, device, seed=21) if with_features else None
-    lens = None if lengths is None else torch.tensor(lengths, device=device)
-    npoint, k = 12, 5
-    ours = sample_and_group(xyz, feat, npoint, k, lens)
-    ref = R.sample_and_group(xyz, feat, npoint, k, lens)
-    assert len(ours) == len(ref) == 5
-    for a, b, name in zip(ours, ref, ("new_xyz", "grouped_xyz", "grouped_features", "fps_idx", "nbr_idx")):
-        if b is None:
-            assert a is None, name
-            continue
-        assert a.shape == b.shape and a.dtype == b.dtype, name
-        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
-    new_xyz, gxyz, gfeat, fps_idx, nbr = ours
-    assert new_xyz.shape == (2, npoint, 3) and gxyz.shape == (2, npoint, k, 3) and nbr.shape == (2, npoint, k)
-    if lens is not None:
-        assert (fps_idx[1, 9:] == -1).all() and (nbr[1, 9:] == -1).all() and (gxyz[1, 9:] == 0).all()
+    def grad_tol(self, dtype):
+        return _tol(dtype)
+
+    def cuda_tol(self, dtype):
+        return dict(rtol=1.3e-6, atol=1e-5)
+
+    def reference_inputs(self, device, dtype, case):
+        with_features, lengths = case.split("-")
+        xyz = random_points(2, 40, device=device, dtype=dtype, seed=20)
+        feat = _feats(2, 40, 6, device, dtype, seed=21) if with_features == "features" else None
+        lens = torch.tensor([40, 9], device=device) if lengths == "lengths" else None
+        return xyz, feat, 12, 5, lens
+
+    def check_output(self, out, args, case):
+        npoint, k, lens = args[2], args[3], args[4]
+        assert len(out) == 5
+        new_xyz, gxyz, gfeat, fps_idx, nbr = out
+        assert new_xyz.shape == (2, npoint, 3) and gxyz.shape == (2, npoint, k, 3) and nbr.shape == (2, npoint, k)
+        assert (gfeat is None) == (args[1] is None)
+        if lens is not None:
+            assert (fps_idx[1, 9:] == -1).all() and (nbr[1, 9:] == -1).all() and (gxyz[1, 9:] == 0).all()
+
+    def loss_output(self, out):
+        new_xyz, gxyz, gfeat, _, _ = out
+        return torch.cat([new_xyz.flatten(), gxyz.flatten(), gfeat.flatten()])
+
+    def grad_inputs(self, device, dtype, case):
+        xyz = random_points(2, 30, device=device, dtype=dtype, seed=22)
+        feat = _feats(2, 30, 4, device, dtype, seed=23)
+        return (xyz, feat, 10, 4, torch.tensor([30, 7], device=device)), (0, 1)
+
+    def gradcheck_case(self, device, case):
+        xyz = random_points(1, 12, device=device, dtype=torch.float64, seed=24).requires_grad_()
+        feat = _feats(1, 12, 3, device, torch.float64, seed=25).requires_grad_()
+        return (lambda x, f: self.loss_output(sample_and_group(x, f, 4, 3))), (xyz, feat)
+
+    def backward_case(self, device):
+        return (random_points(2, 400, device=device, seed=33), _feats(2, 400, 16, device, seed=34), 64, 16), (0, 1)
+
+    def compile_case(self, device, case):
+        xyz = random_points(2, 64, device=device, seed=24)
+        feat = _feats(2, 64, 8, device, seed=25)
+        return (lambda x, f: sample_and_group(x, f, 16, 8)), (xyz, feat)
+
+    def export_case(self):
+        return (lambda x, f: sample_and_group(x, f, 6, 3)), (random_points(2, 20, seed=4), _feats(2, 20, 3, seed=5))
+
+    def cuda_inputs(self, dtype, case):
+        return random_points(2, 300, seed=26), _feats(2, 300, 16, seed=28), 64, 16
 
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_sample_and_group_gradients(device):
+    """A loss mixing every output (the suite's check weights them linearly)."""
     xyz = random_points(2, 30, device=device, dtype=torch.float64, seed=22)
     feat = _feats(2, 30, 4, device, torch.float64, seed=23)
     lens = torch.tensor([30, 7], device=device)
@@ -152,27 +238,6 @@ def test_sample_and_group_gradients(device):
     torch.testing.assert_close(g1[0], g2[0])
     torch.testing.assert_close(g1[1], g2[1])
     assert g1[0].abs().sum() > 0 and g1[1].abs().sum() > 0
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_sample_and_group_compile(device):
-    xyz = random_points(2, 64, device=device, seed=24)
-    feat = _feats(2, 64, 8, device, seed=25)
-    fn = torch.compile(lambda x, f: sample_and_group(x, f, 16, 8), fullgraph=True,
-                       backend="aot_eager" if device == "cpu" else "inductor")
-    for a, b in zip(fn(xyz, feat), sample_and_group(xyz, feat, 16, 8)):
-        torch.testing.assert_close(a, b)
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-def test_cuda_equals_cpu():
-    src = random_points(2, 300, seed=26)
-    dst = random_points(2, 200, seed=27)
-    feat = _feats(2, 300, 16, seed=28)
-    torch.testing.assert_close(knn_interpolate(src.cuda(), feat.cuda(), dst.cuda()).cpu(),
-                               knn_interpolate(src, feat, dst))
-    for a, b in zip(sample_and_group(src.cuda(), feat.cuda(), 64, 16), sample_and_group(src, feat, 64, 16)):
-        torch.testing.assert_close(a.cpu(), b)
 
 
 @pytest.mark.parametrize("sizes", [(2, 0, 4), (2, 5, 0), (0, 5, 4)])  # (B, N sources, M destinations)
@@ -204,25 +269,6 @@ def test_zero_point_dimension_raises_naming_the_argument(impl):
         sg(torch.randn(1, 4, 0), None, 2, 2)
 
 
-class TestBadInput:
-    def test_features_shape(self):
-        with pytest.raises(ValueError, match="src_features"):
-            knn_interpolate(torch.randn(1, 8, 3), torch.randn(1, 7, 2), torch.randn(1, 4, 3))
-        with pytest.raises(ValueError, match="features"):
-            sample_and_group(torch.randn(1, 8, 3), torch.randn(1, 7, 2), 4, 2)
-
-    def test_eps(self):
-        with pytest.raises(ValueError, match="eps"):
-            knn_interpolate(torch.randn(1, 8, 3), torch.randn(1, 8, 2), torch.randn(1, 4, 3), eps=0.0)
-
-    def test_destination_shape(self):
-        with pytest.raises(ValueError, match="dst_xyz"):
-            knn_interpolate(torch.randn(1, 8, 3), torch.randn(1, 8, 2), torch.randn(1, 4, 2))
-        with pytest.raises(ValueError, match="dst_xyz"):
-            R.knn_interpolate(torch.randn(2, 8, 3), torch.randn(2, 8, 2), torch.randn(1, 4, 3))
-
-    def test_coordinates(self):
-        with pytest.raises(TypeError, match="src_xyz"):
-            knn_interpolate(torch.zeros(1, 8, 3, dtype=torch.long), torch.randn(1, 8, 2), torch.randn(1, 4, 3))
-        with pytest.raises(TypeError, match="dst_xyz"):
-            knn_interpolate(torch.randn(1, 8, 3, dtype=torch.float64), torch.randn(1, 8, 2), torch.randn(1, 4, 3))
+def test_reference_checks_the_destination_batch():
+    with pytest.raises(ValueError, match="dst_xyz"):
+        R.knn_interpolate(torch.randn(2, 8, 3), torch.randn(2, 8, 2), torch.randn(1, 4, 3))

@@ -1,6 +1,7 @@
-"""cost_volume_preact / softmax_aggregate: parity with the reference (values and
-gradients), the exact Linear(concat) split, padding, dtypes, strides, gradcheck, opcheck, compile,
-CUDA determinism, alerts, graphs, CPU == CUDA, bad input."""
+"""cost_volume_preact / softmax_aggregate: the shared op checks (tests/ops/op_suite.py: reference
+parity of values and gradients, opcheck, gradcheck, compile, export, determinism, CPU == CUDA, bad
+input) and their own cases: the exact Linear(concat) split, padding, strides, channel / K sizes,
+every CUDA kernel path, alerts, graphs."""
 import pytest
 import torch
 from torch import nn
@@ -8,8 +9,9 @@ from torch import nn
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from conftest import CUDA, DEVICES
 from helpers import non_contiguous
+from op_suite import DifferentiableOpSuite
 
 cvp = fourdrvo_ops.cost_volume_preact
 sagg = fourdrvo_ops.softmax_aggregate
@@ -50,31 +52,114 @@ def to_cpu(a):
     return {k: v.cpu() for k, v in a.items()}
 
 
+ARG_ORDER = ["feat1", "feat2", "xyz1", "xyz2", "idx", "geo_weight", "bias"]
+FLOAT_POSITIONS = tuple(i for i, k in enumerate(ARG_ORDER) if k in FLOAT_KEYS)
+
+
+def cv_args(a):
+    """The op's positional arguments from a cv_inputs dict."""
+    return tuple(a[k] for k in ARG_ORDER)
+
+
+def _bad_cv(**change):
+    """cv_inputs() with the named entries replaced (each a function of the old value)."""
+    def make():
+        a = cv_inputs()
+        for k, f in change.items():
+            a[k] = f(a[k])
+        return cv_args(a)
+    return make
+
+
+def _low(dtype):
+    return dtype in (torch.float16, torch.bfloat16)
+
+
+class TestCostVolumePreact(DifferentiableOpSuite):
+    """The shared op checks with cost-volume inputs (a quarter of the neighbours padded, one point
+    with no neighbour at all)."""
+
+    op = torch.ops.fourdrvo.cost_volume_preact.default
+    fn = staticmethod(cvp)
+    ref = staticmethod(R.cost_volume_preact)
+    GRADCHECK_TOL = dict(eps=1e-6, atol=1e-6)
+    BAD_INPUTS = {
+        "feat2_channels": (_bad_cv(feat2=lambda t: torch.randn(2, 13, 8)), ValueError, "feat2"),
+        "xyz1_shape": (_bad_cv(xyz1=lambda t: torch.randn(2, 9, 2)), ValueError, "xyz1"),
+        "xyz2_shape": (_bad_cv(xyz2=lambda t: torch.randn(2, 12, 3)), ValueError, "xyz2"),
+        "idx_shape": (_bad_cv(idx=lambda t: t[:, :5]), ValueError, "idx"),
+        "idx_int32": (_bad_cv(idx=lambda t: t.to(torch.int32)), TypeError, "idx"),
+        "idx_float32": (_bad_cv(idx=lambda t: t.to(torch.float32)), TypeError, "idx"),
+        "geo_weight_columns": (_bad_cv(geo_weight=lambda t: torch.randn(7, 9)), ValueError, "geo_weight"),
+        "geo_weight_rows": (_bad_cv(geo_weight=lambda t: torch.randn(6, 10)), ValueError, "geo_weight"),
+        "bias_shape": (_bad_cv(bias=lambda t: torch.randn(8)), ValueError, "bias"),
+        "xyz2_float64": (_bad_cv(xyz2=lambda t: t.double()), TypeError, "xyz2"),
+        "integer_feat1": (_bad_cv(feat1=lambda t: torch.ones(2, 9, 7, dtype=torch.int64)), TypeError, "feat1"),
+    }
+
+    def tol(self, dtype):
+        return TOL[dtype]
+
+    def grad_tol(self, dtype):
+        return dict(atol=1e-1, rtol=5e-2) if _low(dtype) else TOL[dtype]
+
+    def reference_inputs(self, device, dtype, case):
+        return cv_args(cv_inputs(device=device, dtype=dtype))
+
+    def check_output(self, out, args, case):
+        assert out.dtype == args[0].dtype and out.shape == (2, 9, 5, 7) and out.is_contiguous()
+        assert (out[args[4] < 0] == 0).all()
+
+    def grad_inputs(self, device, dtype, case):
+        return cv_args(cv_inputs(device=device, dtype=dtype, seed=1)), FLOAT_POSITIONS
+
+    def gradcheck_case(self, device, case):
+        a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, dtype=torch.float64, seed=7)
+        leaves = [a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS]
+        idx = a["idx"]
+
+        def f(f1, f2, x1, x2, w, b):
+            return cvp(f1, f2, x1, x2, idx, w, b)
+
+        return f, tuple(leaves)
+
+    def backward_case(self, device):
+        # few frame-2 points shared by many neighbours: heavy scatter contention
+        return cv_args(cv_inputs(B=4, N=300, M=20, K=16, C=64, device=device, seed=15)), FLOAT_POSITIONS
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, seed=8)
+        return [tuple(a[k].requires_grad_(requires_grad) if k in FLOAT_KEYS else a[k] for k in ARG_ORDER)]
+
+    def compile_case(self, device, case):
+        def f(f1, f2, x1, x2, idx, w, b):
+            h = cvp(f1, f2, x1, x2, idx, w, b)
+            return sagg(h * 0.5, torch.relu(h), idx)
+
+        a = cv_inputs(device=device, seed=9)
+        return f, tuple(t.requires_grad_() if t.is_floating_point() else t for t in cv_args(a))
+
+    def export_case(self):
+        return (lambda *args: cvp(*args)), cv_args(cv_inputs(seed=10))
+
+    def cuda_tol(self, dtype):
+        return TOL[dtype]
+
+    def cuda_inputs(self, dtype, case):
+        return cv_args(cv_inputs(B=3, N=50, M=40, K=16, C=64, dtype=dtype, seed=13))
+
+    def check_cuda(self, args, dtype, case):
+        a = dict(zip(ARG_ORDER, args))
+        w = torch.randn(3, 50, 16, 64)
+        _, g_c = grads_of(cvp, a, w)
+        _, g_g = grads_of(cvp, {k: v.cuda() for k, v in a.items()}, w.cuda())
+        tol = dict(atol=2e-1, rtol=5e-2) if _low(dtype) else TOL[dtype]
+        for k in FLOAT_KEYS:
+            torch.testing.assert_close(g_g[k].cpu(), g_c[k], **({"atol": 1e-3, "rtol": 1e-4} if dtype == torch.float32
+                                                                 else tol))
+
+
 # ------------------------------------------------------------------------------------------ preact
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-def test_preact_matches_reference(device, dtype):
-    a = cv_inputs(device=device, dtype=dtype)
-    out = call_cv(cvp, a)
-    ref = call_cv(R.cost_volume_preact, to_cpu(a))
-    assert out.dtype == dtype and out.shape == (2, 9, 5, 7) and out.is_contiguous()
-    torch.testing.assert_close(out.cpu(), ref, **TOL[dtype])
-    assert (out[a["idx"] < 0] == 0).all()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-def test_preact_gradients_match_reference(device, dtype):
-    a = cv_inputs(device=device, dtype=dtype, seed=1)
-    w = torch.randn(2, 9, 5, 7, generator=torch.Generator().manual_seed(5)).to(device)
-    _, g = grads_of(cvp, a, w)
-    _, gr = grads_of(R.cost_volume_preact, to_cpu(a), w.cpu())
-    for k in FLOAT_KEYS:
-        assert g[k].dtype == dtype and g[k].shape == a[k].shape
-        tol = TOL[dtype] if dtype in (torch.float32, torch.float64) else dict(atol=1e-1, rtol=5e-2)
-        torch.testing.assert_close(g[k].cpu(), gr[k], **tol, msg=lambda m, k=k: f"grad {k}: {m}")
-
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("C,K", [(1, 1), (33, 3), (64, 16), (130, 4), (300, 2)])
@@ -200,57 +285,6 @@ def test_reference_preact_empty_frame2_matches_op():
         torch.testing.assert_close(g[key], rg[key], msg=key)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_preact_gradcheck_float64(device):
-    a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, dtype=torch.float64, seed=7)
-    leaves = [a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS]
-    idx = a["idx"]
-
-    def f(f1, f2, x1, x2, w, b):
-        return cvp(f1, f2, x1, x2, idx, w, b)
-
-    assert torch.autograd.gradcheck(f, leaves, eps=1e-6, atol=1e-6)
-
-
-def test_preact_double_backward_raises():
-    a = cv_inputs(dtype=torch.float64)
-    f1 = a["feat1"].requires_grad_()
-    out = call_cv(cvp, a)
-    (g,) = torch.autograd.grad((out * out).sum(), f1, create_graph=True)
-    with pytest.raises(RuntimeError, match="double backward"):
-        g.sum().backward()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("requires_grad", [False, True])
-def test_preact_opcheck(device, requires_grad):
-    a = cv_inputs(B=2, N=4, M=6, K=3, C=5, device=device, seed=8)
-    args = [a[k].requires_grad_(requires_grad) if k in FLOAT_KEYS else a[k]
-            for k in ["feat1", "feat2", "xyz1", "xyz2", "idx", "geo_weight", "bias"]]
-    torch.library.opcheck(torch.ops.fourdrvo.cost_volume_preact.default, tuple(args))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_compile_fullgraph_equals_eager(device):
-    a = cv_inputs(device=device, seed=9)
-
-    def f(f1, f2, x1, x2, idx, w, b):
-        h = cvp(f1, f2, x1, x2, idx, w, b)
-        return sagg(h * 0.5, torch.relu(h), idx)
-
-    cf = torch.compile(f, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
-    args = [a[k] for k in ["feat1", "feat2", "xyz1", "xyz2", "idx", "geo_weight", "bias"]]
-    torch.testing.assert_close(cf(*args), f(*args))
-    # and through backward
-    l1 = [t.detach().clone().requires_grad_() if t.is_floating_point() else t for t in args]
-    l2 = [t.detach().clone().requires_grad_() if t.is_floating_point() else t for t in args]
-    cf(*l1).sum().backward()
-    f(*l2).sum().backward()
-    for x, y in zip(l1, l2):
-        if x.is_floating_point():
-            torch.testing.assert_close(x.grad, y.grad)
-
-
 # ------------------------------------------------------------------------------------------ softmax
 
 def sa_inputs(B=2, N=6, K=5, C=7, device="cpu", dtype=torch.float32, seed=0, pad=True):
@@ -272,23 +306,79 @@ def sa_grads(fn, s, v, idx, w):
     return out.detach(), gs, gv
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("with_idx", [False, True])
-def test_softmax_aggregate_matches_reference(device, dtype, with_idx):
-    s, v, idx = sa_inputs(device=device, dtype=dtype)
-    idx = idx if with_idx else None
-    w = torch.randn(2, 6, 7).to(device)
-    out, gs, gv = sa_grads(sagg, s, v, idx, w)
-    ref, gsr, gvr = sa_grads(R.softmax_aggregate, s.cpu(), v.cpu(), None if idx is None else idx.cpu(), w.cpu())
-    assert out.dtype == dtype and out.shape == (2, 6, 7)
-    tol = TOL[dtype] if dtype in (torch.float32, torch.float64) else dict(atol=5e-2, rtol=5e-2)
-    torch.testing.assert_close(out.cpu(), ref, **tol)
-    torch.testing.assert_close(gs.cpu(), gsr, **tol)
-    torch.testing.assert_close(gv.cpu(), gvr, **tol)
-    if with_idx:
-        assert (out[1, 2] == 0).all() and (gs[1, 2] == 0).all() and (gv[1, 2] == 0).all()
-        assert (gs[idx < 0] == 0).all() and (gv[idx < 0] == 0).all()
+IDX_CASES = ["no_idx", "idx"]
+
+
+def _sa_args(case, **kw):
+    s, v, idx = sa_inputs(**kw)
+    return s, v, (idx if case == "idx" else None)
+
+
+class TestSoftmaxAggregate(DifferentiableOpSuite):
+    """The shared op checks with softmax_aggregate inputs, with and without a padding index (30 % of
+    the neighbours padded, one row all padded)."""
+
+    op = torch.ops.fourdrvo.softmax_aggregate.default
+    fn = staticmethod(sagg)
+    ref = staticmethod(R.softmax_aggregate)
+    CASES = {"test_matches_reference": IDX_CASES, "test_gradients_match_reference": IDX_CASES,
+             "test_gradcheck_float64": IDX_CASES, "test_opcheck": IDX_CASES}
+    BAD_INPUTS = {
+        "values_shape": (lambda: (lambda s, v, i: (s, v[:, :, :3]))(*sa_inputs()), ValueError, "values"),
+        "idx_shape": (lambda: (lambda s, v, i: (s, v, i[:, :, :3]))(*sa_inputs()), ValueError, "idx"),
+        "idx_int32": (lambda: (lambda s, v, i: (s, v, i.int()))(*sa_inputs()), TypeError, "idx"),
+        "values_float64": (lambda: (lambda s, v, i: (s, v.double()))(*sa_inputs()), TypeError, "values"),
+        "scores_rank": (lambda: (lambda s, v, i: (s[0], v[0]))(*sa_inputs()), ValueError, "scores"),
+    }
+
+    def tol(self, dtype):
+        return dict(atol=5e-2, rtol=5e-2) if _low(dtype) else TOL[dtype]
+
+    grad_tol = tol
+    cuda_tol = tol
+
+    def reference_inputs(self, device, dtype, case):
+        return _sa_args(case, device=device, dtype=dtype)
+
+    def check_output(self, out, args, case):
+        s, v, idx = args
+        assert out.dtype == s.dtype and out.shape == (2, 6, 7)
+        if idx is not None:
+            _, gs, gv = sa_grads(sagg, s, v, idx, torch.randn(2, 6, 7).to(s.device))
+            assert (out[1, 2] == 0).all() and (gs[1, 2] == 0).all() and (gv[1, 2] == 0).all()
+            assert (gs[idx < 0] == 0).all() and (gv[idx < 0] == 0).all()
+
+    def grad_inputs(self, device, dtype, case):
+        return _sa_args(case, device=device, dtype=dtype), (0, 1)
+
+    def gradcheck_case(self, device, case):
+        s, v, idx = _sa_args(case, B=2, N=3, K=4, C=3, device=device, dtype=torch.float64, seed=3)
+        return (lambda a, b: sagg(a, b, idx)), (s.requires_grad_(), v.requires_grad_())
+
+    def backward_case(self, device):
+        return sa_inputs(B=4, N=300, K=16, C=64, device=device, seed=16), (0, 1)
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        s, v, idx = _sa_args(case, B=2, N=3, K=4, C=5, device=device, seed=4)
+        return [(s.requires_grad_(requires_grad), v.requires_grad_(requires_grad), idx)]
+
+    def compile_case(self, device, case):
+        s, v, idx = sa_inputs(device=device, seed=5)
+        return (lambda a, b, i: sagg(torch.tanh(a), b, i)), (s.requires_grad_(), v.requires_grad_(), idx)
+
+    def export_case(self):
+        return (lambda s, v, i: sagg(s, v, i)), sa_inputs(seed=6)
+
+    def cuda_inputs(self, dtype, case):
+        return sa_inputs(B=3, N=50, K=16, C=64, dtype=dtype, seed=14)
+
+    def check_cuda(self, args, dtype, case):
+        s, v, idx = args
+        wc = torch.randn(3, 50, 64)
+        rc = sa_grads(sagg, s, v, idx, wc)
+        rg = sa_grads(sagg, s.cuda(), v.cuda(), idx.cuda(), wc.cuda())
+        for x, y in zip(rg, rc):
+            torch.testing.assert_close(x.cpu(), y, **self.tol(dtype))
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -336,53 +426,7 @@ def test_softmax_aggregate_non_contiguous(device):
     torch.testing.assert_close(out.cpu(), R.softmax_aggregate(s.cpu(), v.cpu(), idx.cpu()))
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("with_idx", [False, True])
-def test_softmax_aggregate_gradcheck_float64(device, with_idx):
-    s, v, idx = sa_inputs(B=2, N=3, K=4, C=3, device=device, dtype=torch.float64, seed=3)
-    idx = idx if with_idx else None
-    assert torch.autograd.gradcheck(lambda a, b: sagg(a, b, idx), (s.requires_grad_(), v.requires_grad_()))
-
-
-def test_softmax_aggregate_double_backward_raises():
-    s, v, idx = sa_inputs(dtype=torch.float64)
-    s.requires_grad_()
-    (g,) = torch.autograd.grad((sagg(s, v, idx) ** 2).sum(), s, create_graph=True)
-    with pytest.raises(RuntimeError, match="double backward"):
-        g.sum().backward()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("requires_grad", [False, True])
-@pytest.mark.parametrize("with_idx", [False, True])
-def test_softmax_aggregate_opcheck(device, requires_grad, with_idx):
-    s, v, idx = sa_inputs(B=2, N=3, K=4, C=5, device=device, seed=4)
-    torch.library.opcheck(torch.ops.fourdrvo.softmax_aggregate.default,
-                          (s.requires_grad_(requires_grad), v.requires_grad_(requires_grad),
-                           idx if with_idx else None))
-
-
 # ------------------------------------------------------------------------------------------ CUDA only
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-def test_cuda_equals_cpu(dtype):
-    a = cv_inputs(B=3, N=50, M=40, K=16, C=64, dtype=dtype, seed=13)
-    w = torch.randn(3, 50, 16, 64)
-    out_c, g_c = grads_of(cvp, a, w)
-    out_g, g_g = grads_of(cvp, {k: v.cuda() for k, v in a.items()}, w.cuda())
-    torch.testing.assert_close(out_g.cpu(), out_c, **TOL[dtype])
-    tol = TOL[dtype] if dtype in (torch.float32, torch.float64) else dict(atol=2e-1, rtol=5e-2)
-    for k in FLOAT_KEYS:
-        torch.testing.assert_close(g_g[k].cpu(), g_c[k], **({"atol": 1e-3, "rtol": 1e-4} if dtype == torch.float32
-                                                             else tol))
-    s, v, idx = sa_inputs(B=3, N=50, K=16, C=64, dtype=dtype, seed=14)
-    wc = torch.randn(3, 50, 64)
-    rc = sa_grads(sagg, s, v, idx, wc)
-    rg = sa_grads(sagg, s.cuda(), v.cuda(), idx.cuda(), wc.cuda())
-    for x, y in zip(rg, rc):
-        torch.testing.assert_close(x.cpu(), y, **tol)
-
 
 # Every CUDA kernel variant of cost_volume_preact against the float64 CPU result. Forward: float4
 # rows where C % 4 == 0 and the pointers are 16-byte aligned, scalar otherwise. Backward (float):
@@ -512,33 +556,6 @@ def test_cuda_graph_capture_and_replay():
 # ------------------------------------------------------------------------------------------ bad input
 
 class TestBadInput:
-    def test_feat2_channels(self):
-        a = cv_inputs()
-        a["feat2"] = torch.randn(2, 13, 8)
-        with pytest.raises(ValueError, match="feat2"):
-            call_cv(cvp, a)
-
-    def test_xyz_shapes(self):
-        a = cv_inputs()
-        a["xyz1"] = torch.randn(2, 9, 2)
-        with pytest.raises(ValueError, match="xyz1"):
-            call_cv(cvp, a)
-        a = cv_inputs()
-        a["xyz2"] = torch.randn(2, 12, 3)
-        with pytest.raises(ValueError, match="xyz2"):
-            call_cv(cvp, a)
-
-    def test_idx_shape_and_dtype(self):
-        a = cv_inputs()
-        a["idx"] = a["idx"][:, :5]
-        with pytest.raises(ValueError, match="idx"):
-            call_cv(cvp, a)
-        for bad in (torch.int32, torch.float32):
-            a = cv_inputs()
-            a["idx"] = a["idx"].to(bad)
-            with pytest.raises(TypeError, match="idx"):
-                call_cv(cvp, a)
-
     def test_idx_out_of_range_cpu(self):
         a = cv_inputs()
         a["idx"][1, 3, 2] = 13
@@ -547,49 +564,12 @@ class TestBadInput:
         with pytest.raises(IndexError, match="idx"):
             call_cv(R.cost_volume_preact, a)
 
-    def test_geo_weight_and_bias_shape(self):
-        a = cv_inputs()
-        a["geo_weight"] = torch.randn(7, 9)
-        with pytest.raises(ValueError, match="geo_weight"):
-            call_cv(cvp, a)
-        a = cv_inputs()
-        a["geo_weight"] = torch.randn(6, 10)
-        with pytest.raises(ValueError, match="geo_weight"):
-            call_cv(cvp, a)
-        a = cv_inputs()
-        a["bias"] = torch.randn(8)
-        with pytest.raises(ValueError, match="bias"):
-            call_cv(cvp, a)
-
-    def test_dtype_mismatch_and_integer_features(self):
-        a = cv_inputs()
-        a["xyz2"] = a["xyz2"].double()
-        with pytest.raises(TypeError, match="xyz2"):
-            call_cv(cvp, a)
-        a = cv_inputs()
-        a["feat1"] = torch.ones(2, 9, 7, dtype=torch.int64)
-        with pytest.raises(TypeError, match="feat1"):
-            call_cv(cvp, a)
-
     def test_fake_kernel_checks_name_the_argument(self):
         a = cv_inputs()
         a["geo_weight"] = torch.randn(7, 3)
         # dynamo wraps the fake kernel's ValueError in its own error type; the message is kept
         with pytest.raises((ValueError, RuntimeError), match="geo_weight: expected shape"):
             torch.compile(lambda a: call_cv(cvp, a), fullgraph=True, backend="aot_eager")(a)
-
-    def test_softmax_aggregate_shapes(self):
-        s, v, idx = sa_inputs()
-        with pytest.raises(ValueError, match="values"):
-            sagg(s, v[:, :, :3])
-        with pytest.raises(ValueError, match="idx"):
-            sagg(s, v, idx[:, :, :3])
-        with pytest.raises(TypeError, match="idx"):
-            sagg(s, v, idx.int())
-        with pytest.raises(TypeError, match="values"):
-            sagg(s, v.double())
-        with pytest.raises(ValueError, match="scores"):
-            sagg(s[0], v[0])
 
     @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
     def test_devices_differ(self):

@@ -8,7 +8,8 @@ from torch import nn
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from conftest import CUDA, DEVICES
+from op_suite import DifferentiableOpSuite
 
 cvfl = fourdrvo_ops.cost_volume_first_layer
 
@@ -44,22 +45,109 @@ def grads_of(fn, a, w):
     return out.detach(), dict(zip(FLOAT_KEYS, gs))
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("P,C", [(8, 8), (5, 8)])
-def test_matches_reference_values_and_gradients(device, dtype, P, C):
-    a = inputs(device=device, dtype=dtype, P=P, C=C)
-    w = torch.randn(2, 9, 5, C, generator=torch.Generator().manual_seed(1)).to(device)
-    out, g = grads_of(cvfl, a, w)
-    # the reference in float64: the op's own rounding is then the only difference
-    a64 = {k: (v.double() if v.is_floating_point() else v) for k, v in a.items()}
-    ref, gr = grads_of(R.cost_volume_first_layer, a64, w.double())
-    assert out.dtype == dtype and out.shape == (2, 9, 5, C)
-    torch.testing.assert_close(out.double(), ref, **TOL[dtype])
-    for k in FLOAT_KEYS:
-        assert g[k].dtype == dtype and g[k].shape == a[k].shape, k
-        torch.testing.assert_close(g[k].double(), gr[k], **TOL[dtype], msg=lambda m, k=k: f"grad {k}: {m}")
-        assert g[k].abs().sum() > 0, f"grad {k} is all zero: the test would not see a wrong formula"
+def _ref_float64(*args):
+    """The reference in float64, cast back: the op's own rounding is then the only difference."""
+    wide = [a.double() if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args]
+    return R.cost_volume_first_layer(*wide).to(args[0].dtype)
+
+
+def _bad(**change):
+    return lambda: tuple(dict(inputs(), **change)[k] for k in KEYS)
+
+
+_BAD_ERRORS = (ValueError, TypeError, RuntimeError)
+
+
+class TestCostVolumeFirstLayer(DifferentiableOpSuite):
+    """The shared op checks (tests/ops/op_suite.py) with first-layer inputs, P = C and P < C."""
+
+    op = torch.ops.fourdrvo.cost_volume_first_layer.default
+    fn = staticmethod(cvfl)
+    ref = staticmethod(_ref_float64)
+    PC = ["P8C8", "P5C8"]
+    CASES = {"test_matches_reference": PC, "test_gradients_match_reference": PC,
+             "test_cuda_equals_cpu": ["P64C64", "P64C128"]}
+    CUDA_DTYPES = [torch.float32, torch.float64, torch.bfloat16]
+    GRADCHECK_TOL = dict(eps=1e-6, atol=1e-6)
+    BAD_INPUTS = {
+        "weight1_c1_mismatch": (_bad(weight1=torch.zeros(5, 4)), _BAD_ERRORS, "weight1"),
+        "weight2_p_mismatch": (_bad(weight2=torch.zeros(4, 7)), _BAD_ERRORS, "weight2"),
+        "p_above_c": (_bad(weight1=torch.zeros(9, 6), weight2=torch.zeros(9, 7)), _BAD_ERRORS, "weight1"),
+        "weight1_dtype": (_bad(weight1=torch.zeros(5, 6, dtype=torch.float64)), _BAD_ERRORS, "weight1"),
+        "feat2_batch": (_bad(feat2=torch.zeros(3, 13, 7)), _BAD_ERRORS, "feat2"),
+        "feat1_dim": (_bad(feat1=torch.zeros(2, 9)), _BAD_ERRORS, "feat1"),
+        "xyz1_points": (_bad(xyz1=torch.zeros(2, 8, 3)), _BAD_ERRORS, "xyz1"),
+        "idx_not_an_index": (_bad(idx=torch.zeros(2, 9, 5)), _BAD_ERRORS, "idx"),
+        "bias_channels": (_bad(bias=torch.zeros(7)), _BAD_ERRORS, "bias"),
+    }
+
+    @staticmethod
+    def _pc(case):
+        p, c = case[1:].split("C")
+        return int(p), int(c)
+
+    def tol(self, dtype):
+        return TOL[dtype]
+
+    grad_tol = tol
+
+    def reference_inputs(self, device, dtype, case):
+        P, C = self._pc(case)
+        return tuple(inputs(device=device, dtype=dtype, P=P, C=C)[k] for k in KEYS)
+
+    def check_output(self, out, args, case):
+        assert out.dtype == args[0].dtype and out.shape == (2, 9, 5, self._pc(case)[1])
+
+    def grad_inputs(self, device, dtype, case):
+        P, C = self._pc(case)
+        a = inputs(device=device, dtype=dtype, P=P, C=C)
+        return tuple(a[k] for k in KEYS), tuple(i for i, k in enumerate(KEYS) if k in FLOAT_KEYS)
+
+    def gradcheck_case(self, device, case):
+        a = inputs(B=2, N=4, M=6, K=3, C1=3, C2=4, P=3, C=5, device=device, dtype=torch.float64, seed=7)
+        leaves = [a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS]
+        idx = a["idx"]
+
+        def f(f1, f2, x1, x2, w1, w2, wg, b):
+            return cvfl(f1, f2, x1, x2, idx, w1, w2, wg, b)
+
+        return f, tuple(leaves)
+
+    def backward_case(self, device):
+        a = inputs(B=2, N=40, M=30, K=8, device=device, seed=10)
+        return tuple(a[k] for k in KEYS), tuple(i for i, k in enumerate(KEYS) if k in FLOAT_KEYS)
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        a = inputs(B=2, N=4, M=6, K=3, device=device, seed=8)
+        return [tuple(a[k].requires_grad_(requires_grad) if k in FLOAT_KEYS else a[k] for k in KEYS)]
+
+    def compile_case(self, device, case):
+        def f(*args):
+            return torch.relu(cvfl(*args)).sum(2)
+
+        a = inputs(device=device, seed=9)
+        return f, tuple(a[k].requires_grad_() if k in FLOAT_KEYS else a[k] for k in KEYS)
+
+    def export_case(self):
+        a = inputs(seed=15)
+        return (lambda *args: cvfl(*args)), tuple(a[k] for k in KEYS)
+
+    def cuda_tol(self, dtype):
+        return TOL[dtype] if dtype != torch.float32 else dict(atol=2e-4, rtol=2e-4)
+
+    def cuda_inputs(self, dtype, case):
+        P, C = self._pc(case)
+        a = inputs(B=3, N=50, M=60, K=16, C1=32, C2=48, P=P, C=C, dtype=dtype, seed=11)
+        return tuple(a[k] for k in KEYS)
+
+    def check_cuda(self, args, dtype, case):
+        a = dict(zip(KEYS, args))
+        w = torch.randn(3, 50, 16, self._pc(case)[1], generator=torch.Generator().manual_seed(3))
+        _, g_c = grads_of(cvfl, a, w)
+        _, g_g = grads_of(cvfl, {k: v.cuda() for k, v in a.items()}, w.cuda())
+        for k in FLOAT_KEYS:
+            torch.testing.assert_close(g_g[k].cpu(), g_c[k], **self.cuda_tol(dtype),
+                                       msg=lambda m, k=k: f"grad {k}: {m}")
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -109,83 +197,6 @@ def test_cost_volume_linear_is_one_autograd_node():
     assert nexts <= {"AccumulateGrad", "SplitWithSizesBackward0"}, nexts
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_gradcheck_float64(device):
-    a = inputs(B=2, N=4, M=6, K=3, C1=3, C2=4, P=3, C=5, device=device, dtype=torch.float64, seed=7)
-    leaves = [a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS]
-    idx = a["idx"]
-
-    def f(f1, f2, x1, x2, w1, w2, wg, b):
-        return cvfl(f1, f2, x1, x2, idx, w1, w2, wg, b)
-
-    assert torch.autograd.gradcheck(f, leaves, eps=1e-6, atol=1e-6)
-
-
-def test_double_backward_raises():
-    a = inputs(dtype=torch.float64)
-    x1 = a["xyz1"].requires_grad_()
-    out = call(cvfl, a)
-    (g,) = torch.autograd.grad((out * out).sum(), x1, create_graph=True)
-    with pytest.raises(RuntimeError, match="double backward"):
-        g.sum().backward()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("requires_grad", [False, True])
-def test_opcheck(device, requires_grad):
-    a = inputs(B=2, N=4, M=6, K=3, device=device, seed=8)
-    args = [a[k].requires_grad_(requires_grad) if k in FLOAT_KEYS else a[k] for k in KEYS]
-    torch.library.opcheck(torch.ops.fourdrvo.cost_volume_first_layer.default, tuple(args))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_compile_fullgraph_equals_eager(device):
-    a = inputs(device=device, seed=9)
-
-    def f(*args):
-        return torch.relu(cvfl(*args)).sum(2)
-
-    cf = torch.compile(f, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
-    args = [a[k] for k in KEYS]
-    torch.testing.assert_close(cf(*args), f(*args))
-    l1 = [t.detach().clone().requires_grad_() if t.is_floating_point() else t for t in args]
-    l2 = [t.detach().clone().requires_grad_() if t.is_floating_point() else t for t in args]
-    cf(*l1).sum().backward()
-    f(*l2).sum().backward()
-    for x, y in zip(l1, l2):
-        if x.is_floating_point():
-            torch.testing.assert_close(x.grad, y.grad)
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_deterministic_mode_backward_is_bitwise_repeatable(device):
-    a = inputs(B=2, N=40, M=30, K=8, device=device, seed=10)
-    w = torch.randn(2, 40, 8, 8, generator=torch.Generator().manual_seed(2)).to(device)
-    prev = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True)
-    try:
-        _, g1 = grads_of(cvfl, a, w)
-        _, g2 = grads_of(cvfl, a, w)
-    finally:
-        torch.use_deterministic_algorithms(prev)
-    for k in FLOAT_KEYS:
-        assert torch.equal(g1[k], g2[k]), k
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
-@pytest.mark.parametrize("P,C", [(64, 64), (64, 128)])
-def test_cuda_equals_cpu(dtype, P, C):
-    a = inputs(B=3, N=50, M=60, K=16, C1=32, C2=48, P=P, C=C, dtype=dtype, seed=11)
-    w = torch.randn(3, 50, 16, C, generator=torch.Generator().manual_seed(3))
-    out_c, g_c = grads_of(cvfl, a, w)
-    out_g, g_g = grads_of(cvfl, {k: v.cuda() for k, v in a.items()}, w.cuda())
-    tol = TOL[dtype] if dtype != torch.float32 else dict(atol=2e-4, rtol=2e-4)
-    torch.testing.assert_close(out_g.cpu(), out_c, **tol)
-    for k in FLOAT_KEYS:
-        torch.testing.assert_close(g_g[k].cpu(), g_c[k], **tol, msg=lambda m, k=k: f"grad {k}: {m}")
-
-
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_cuda_graph_capture_and_replay():
     a = {k: v.cuda() for k, v in inputs(B=2, N=64, M=64, K=16, C1=16, C2=16, P=32, C=48, seed=12).items()}
@@ -206,23 +217,6 @@ def test_cuda_graph_capture_and_replay():
     torch.testing.assert_close(out, call(cvfl, static))
 
 
-@pytest.mark.parametrize("change,match", [
-    (dict(weight1=torch.zeros(5, 4)), "weight1"),              # C1 mismatch
-    (dict(weight2=torch.zeros(4, 7)), "weight2"),              # P mismatch
-    (dict(weight1=torch.zeros(9, 6), weight2=torch.zeros(9, 7)), "weight1"),  # P > C
-    (dict(weight1=torch.zeros(5, 6, dtype=torch.float64)), "weight1"),        # dtype
-    (dict(feat2=torch.zeros(3, 13, 7)), "feat2"),              # batch
-    (dict(feat1=torch.zeros(2, 9)), "feat1"),                  # dim
-    (dict(xyz1=torch.zeros(2, 8, 3)), "xyz1"),
-    (dict(idx=torch.zeros(2, 9, 5)), "idx"),                   # not an index tensor
-    (dict(bias=torch.zeros(7)), "bias"),
-])
-def test_bad_input_names_the_argument(change, match):
-    a = dict(inputs(), **change)
-    with pytest.raises((ValueError, TypeError, RuntimeError), match=match):
-        call(cvfl, a)
-
-
 @pytest.mark.parametrize("device", DEVICES)
 def test_autocast_does_not_change_the_dtype(device):
     """Inside a bfloat16 autocast region the op still computes in its inputs' dtype (the nested
@@ -235,18 +229,6 @@ def test_autocast_does_not_change_the_dtype(device):
     assert auto.dtype == ref.dtype == torch.float32
     torch.testing.assert_close(auto, plain)
     torch.testing.assert_close(ref, plain, **TOL[torch.float32])
-
-
-def test_torch_export_sees_the_op():
-    a = inputs(seed=15)
-
-    class M(torch.nn.Module):
-        def forward(self, *args):
-            return cvfl(*args)
-
-    ep = torch.export.export(M(), tuple(a[k] for k in KEYS))
-    assert "fourdrvo.cost_volume_first_layer" in str(ep.graph)
-    torch.testing.assert_close(ep.module()(*[a[k] for k in KEYS]), call(cvfl, a))
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -8,6 +8,7 @@ import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
 from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from op_suite import DifferentiableOpSuite
 
 deform_sample = fourdrvo_ops.deform_sample
 
@@ -67,17 +68,116 @@ def assert_close_scaled(a, b, dtype, what):
     torch.testing.assert_close(a, b, rtol=tol["rtol"], atol=tol["atol"] * scale, msg=lambda m: f"{what}: {m}")
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-def test_matches_reference(device, dtype):
-    inp = make_inputs(3, 9, 2, 16, SHAPES_3, 3, dtype=dtype, device=device, seed=1)
-    go = torch.randn(3, 9, 2 * 16, dtype=torch.float64).to(dtype).to(device)
-    out, gv, gl, gw = grads(deform_sample, *inp, go)
-    rout, rgv, rgl, rgw = ref_grads(*inp, go)
-    assert out.dtype == dtype and out.shape == (3, 9, 32) and out.device.type == device
-    assert gv.dtype == dtype and gl.dtype == dtype and gw.dtype == dtype
-    for a, b, what in ((out, rout, "out"), (gv, rgv, "grad_value"), (gl, rgl, "grad_loc"), (gw, rgw, "grad_weight")):
-        assert_close_scaled(a, b, dtype, what)
+def _bad(mutate):
+    """Arguments of a small valid call, changed by ``mutate(v, ss, st, loc, w)`` into a bad one."""
+    return lambda: mutate(*make_inputs(2, 3, 2, 4, SHAPES_2, 2, seed=16))
+
+
+class TestDeformSample(DifferentiableOpSuite):
+    """The shared op checks (tests/ops/op_suite.py) with deformable-attention inputs (3 levels, samples
+    inside, partly and fully outside the maps); outputs and gradients within a tolerance scaled by
+    the magnitude of the expected values."""
+
+    op = torch.ops.fourdrvo.deform_sample.default
+    fn = staticmethod(deform_sample)
+    ref = staticmethod(R.deform_sample)
+    CASES = {"test_gradcheck_float64": [f"D{d}" for d in (4, 30, 32, 64, 71, 1025)],
+             "test_cuda_equals_cpu": [f"D{d}" for d in (16, 32, 71)]}
+    BAD_INPUTS = {
+        "value_rank": (_bad(lambda v, ss, st, loc, w: (v[0], ss, st, loc, w)), ValueError, "value"),
+        "loc_rank": (_bad(lambda v, ss, st, loc, w: (v, ss, st, loc[..., 0], w)), ValueError, "loc"),
+        "weight_rank": (_bad(lambda v, ss, st, loc, w: (v, ss, st, loc, w[..., 0])), ValueError, "weight"),
+        "spatial_shapes_rank": (_bad(lambda v, ss, st, loc, w: (v, ss.flatten(), st, loc, w)), ValueError,
+                                "spatial_shapes"),
+        "level_start_index_rank": (_bad(lambda v, ss, st, loc, w: (v, ss, st[None], loc, w)), ValueError,
+                                   "level_start_index"),
+        "loc_batch": (_bad(lambda v, ss, st, loc, w: (v, ss, st, loc[:1], w[:1])), ValueError, "loc"),
+        "loc_heads": (_bad(lambda v, ss, st, loc, w: (v, ss, st, loc[:, :, :1], w[:, :, :1])), ValueError, "loc"),
+        "loc_levels": (_bad(lambda v, ss, st, loc, w: (v, ss[:1], st[:1], loc, w)), ValueError, "loc"),
+        "weight_points": (_bad(lambda v, ss, st, loc, w: (v, ss, st, loc, w[:, :, :, :, :1])), ValueError, "weight"),
+        "spatial_shapes_columns": (_bad(lambda v, ss, st, loc, w: (v, torch.cat([ss, ss[:, :1]], 1), st, loc, w)),
+                                   ValueError, "spatial_shapes"),
+        "level_start_index_length": (_bad(lambda v, ss, st, loc, w: (v, ss, st[:1], loc, w)), ValueError,
+                                     "level_start_index"),
+        # 28 pixels, S = 30
+        "levels_too_few_pixels": (_bad(lambda v, ss, st, loc, w: (v, torch.tensor([[6, 4], [2, 2]]), st, loc, w)),
+                                  ValueError, "spatial_shapes"),
+        "value_too_few_pixels": (_bad(lambda v, ss, st, loc, w: (v[:, :29], ss, st, loc, w)), ValueError,
+                                 "spatial_shapes"),
+        "level_of_zero_rows": (_bad(lambda v, ss, st, loc, w: (v, torch.tensor([[6, 5], [0, 2]]), st, loc, w)),
+                               ValueError, "spatial_shapes"),
+        "level_start_index_gap": (_bad(lambda v, ss, st, loc, w: (v, ss, torch.tensor([0, 23]), loc, w)), ValueError,
+                                  "level_start_index"),
+        "level_start_index_offset": (_bad(lambda v, ss, st, loc, w: (v, ss, torch.tensor([1, 24]), loc, w)),
+                                     ValueError, "level_start_index"),
+        "spatial_shapes_float": (_bad(lambda v, ss, st, loc, w: (v, ss.float(), st, loc, w)), TypeError,
+                                 "spatial_shapes"),
+        "spatial_shapes_int32": (_bad(lambda v, ss, st, loc, w: (v, ss.int(), st, loc, w)), TypeError,
+                                 "spatial_shapes"),
+        "level_start_index_float64": (_bad(lambda v, ss, st, loc, w: (v, ss, st.double(), loc, w)), TypeError,
+                                      "level_start_index"),
+        "integer_value": (_bad(lambda v, ss, st, loc, w: (v.long(), ss, st, loc.long(), w.long())), TypeError,
+                          "value"),
+        "loc_float64": (_bad(lambda v, ss, st, loc, w: (v, ss, st, loc.double(), w)), TypeError, "loc"),
+        "weight_float16": (_bad(lambda v, ss, st, loc, w: (v, ss, st, loc, w.half())), TypeError, "weight"),
+    }
+
+    def assert_matches(self, ours, theirs, tol, dtype, what):
+        assert ours.dtype == theirs.dtype and ours.shape == theirs.shape, what
+        assert_close_scaled(ours, theirs, dtype, what)
+
+    def reference_inputs(self, device, dtype, case):
+        return make_inputs(3, 9, 2, 16, SHAPES_3, 3, dtype=dtype, device=device, seed=1)
+
+    def check_output(self, out, args, case):
+        assert out.dtype == args[0].dtype and out.shape == (3, 9, 32)
+
+    def grad_inputs(self, device, dtype, case):
+        return make_inputs(3, 9, 2, 16, SHAPES_3, 3, dtype=dtype, device=device, seed=1), (0, 3, 4)
+
+    def gradcheck_case(self, device, case):
+        D = int(case[1:])
+        B, Q, H, P = (1, 2, 2, 2) if D < 64 else (1, 2, 1, 2)
+        shapes = SHAPES_2 if D < 1025 else [(2, 3), (1, 2)]
+        value, ss, st, loc, weight = make_inputs(B, Q, H, D, shapes, P, dtype=torch.float64, device=device, seed=D)
+        value = (value * 0.01).requires_grad_()
+        loc = loc.requires_grad_()
+        weight = weight.requires_grad_()
+        # Large inputs: fast mode checks random projections of the Jacobian instead of every column.
+        return ((lambda v, l, w: deform_sample(v, ss, st, l, w)), (value, loc, weight),
+                dict(eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=D >= 64))
+
+    def backward_case(self, device):
+        # 800 queries x 4 heads x 2 levels x 4 points on 30 pixels: heavy sharing of destinations
+        return make_inputs(2, 800, 4, 32, SHAPES_2, 4, device=device, seed=13), (0, 3, 4)
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        value, ss, st, loc, weight = make_inputs(2, 5, 2, 8, SHAPES_2, 2, device=device, seed=7)
+        for t in (value, loc, weight):
+            t.requires_grad_(requires_grad)
+        return [(value, ss, st, loc, weight)]
+
+    def compile_case(self, device, case):
+        value, ss, st, loc, weight = make_inputs(2, 6, 2, 8, SHAPES_2, 2, device=device, seed=9)
+
+        def f(v, l, w):
+            return torch.tanh(deform_sample(v, ss, st, l, w)).sum()
+
+        return f, tuple(t.clone().requires_grad_() for t in (value, loc, weight))
+
+    def export_case(self):
+        value, ss, st, loc, weight = make_inputs(2, 4, 2, 8, SHAPES_2, 2, seed=12)
+        return (lambda v, l, w: deform_sample(v, ss, st, l, w)), (value, loc, weight)
+
+    def cuda_inputs(self, dtype, case):
+        return make_inputs(3, 50, 4, int(case[1:]), SHAPES_3, 4, dtype=dtype, seed=11)
+
+    def check_cuda(self, args, dtype, case):
+        go = torch.randn(3, 50, args[0].shape[2] * args[0].shape[3], dtype=torch.float64).to(dtype)
+        c = grads(deform_sample, *args, go)
+        g = grads(deform_sample, *[t.cuda() for t in args], go.cuda())
+        for x, y, what in zip(g, c, ("out", "grad_value", "grad_loc", "grad_weight")):
+            assert_close_scaled(x, y, dtype, what)
 
 
 # Channel counts that hit every dispatch branch: on CUDA (vector width VEC = 16 bytes of the dtype
@@ -95,20 +195,6 @@ def test_channel_counts_match_reference(device, dtype, D):
     rout, rgv, rgl, rgw = ref_grads(*inp, go)
     for a, b, what in ((out, rout, "out"), (gv, rgv, "grad_value"), (gl, rgl, "grad_loc"), (gw, rgw, "grad_weight")):
         assert_close_scaled(a, b, dtype, f"D={D} {what}")
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("D", [4, 30, 32, 64, 71, 1025])
-def test_gradcheck_float64(device, D):
-    B, Q, H, P = (1, 2, 2, 2) if D < 64 else (1, 2, 1, 2)
-    shapes = SHAPES_2 if D < 1025 else [(2, 3), (1, 2)]
-    value, ss, st, loc, weight = make_inputs(B, Q, H, D, shapes, P, dtype=torch.float64, device=device, seed=D)
-    value = (value * 0.01).requires_grad_()
-    loc = loc.requires_grad_()
-    weight = weight.requires_grad_()
-    # Large inputs: fast mode checks random projections of the Jacobian instead of every column.
-    assert torch.autograd.gradcheck(lambda v, l, w: deform_sample(v, ss, st, l, w), (value, loc, weight),
-                                    eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=D >= 64)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -212,44 +298,11 @@ def test_only_some_inputs_require_grad(device):
     torch.testing.assert_close(gv, ref)
 
 
-def test_double_backward_raises():
-    value, ss, st, loc, weight = make_inputs(1, 3, 1, 4, SHAPES_2, 2, dtype=torch.float64)
-    loc.requires_grad_()
-    (g,) = torch.autograd.grad(deform_sample(value, ss, st, loc, weight).sum(), loc, create_graph=True)
-    with pytest.raises(RuntimeError, match="double backward"):
-        g.sum().backward()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("requires_grad", [False, True])
-def test_opcheck(device, requires_grad):
-    value, ss, st, loc, weight = make_inputs(2, 5, 2, 8, SHAPES_2, 2, device=device, seed=7)
-    for t in (value, loc, weight):
-        t.requires_grad_(requires_grad)
-    torch.library.opcheck(torch.ops.fourdrvo.deform_sample.default, (value, ss, st, loc, weight))
-
-
 @pytest.mark.parametrize("device", DEVICES)
 def test_opcheck_backward_op(device):
     value, ss, st, loc, weight = make_inputs(2, 5, 2, 8, SHAPES_2, 2, device=device, seed=8)
     go = torch.randn(2, 5, 16, device=device)
     torch.library.opcheck(torch.ops.fourdrvo._deform_sample_backward.default, (go, value, ss, st, loc, weight, True))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_compile_fullgraph_equals_eager(device):
-    value, ss, st, loc, weight = make_inputs(2, 6, 2, 8, SHAPES_2, 2, device=device, seed=9)
-
-    def f(v, l, w):
-        return torch.tanh(deform_sample(v, ss, st, l, w)).sum()
-
-    cf = torch.compile(f, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
-    args_c = [t.clone().requires_grad_() for t in (value, loc, weight)]
-    args_e = [t.clone().requires_grad_() for t in (value, loc, weight)]
-    yc, ye = cf(*args_c), f(*args_e)
-    torch.testing.assert_close(yc, ye)
-    for a, b in zip(torch.autograd.grad(yc, args_c), torch.autograd.grad(ye, args_e)):
-        torch.testing.assert_close(a, b)
 
 
 def test_cpu_backward_is_deterministic():
@@ -259,18 +312,6 @@ def test_cpu_backward_is_deterministic():
     b = grads(deform_sample, *inp, go)
     for x, y in zip(a, b):
         assert torch.equal(x, y)
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("D", [16, 32, 71])
-def test_cuda_equals_cpu(dtype, D):
-    inp = make_inputs(3, 50, 4, D, SHAPES_3, 4, dtype=dtype, seed=11)
-    go = torch.randn(3, 50, 4 * D, dtype=torch.float64).to(dtype)
-    c = grads(deform_sample, *inp, go)
-    g = grads(deform_sample, *[t.cuda() for t in inp], go.cuda())
-    for x, y, what in zip(g, c, ("out", "grad_value", "grad_loc", "grad_weight")):
-        assert_close_scaled(x, y, dtype, what)
 
 
 # A level whose per-head value plane exceeds 256 KB is read with ld.global.cg (L1 bypass), the
@@ -378,68 +419,6 @@ def test_cuda_inconsistent_levels_are_memory_safe():
 class TestBadInput:
     def inputs(self):
         return make_inputs(2, 3, 2, 4, SHAPES_2, 2, seed=16)
-
-    def test_wrong_rank(self):
-        v, ss, st, loc, w = self.inputs()
-        with pytest.raises(ValueError, match="value"):
-            deform_sample(v[0], ss, st, loc, w)
-        with pytest.raises(ValueError, match="loc"):
-            deform_sample(v, ss, st, loc[..., 0], w)
-        with pytest.raises(ValueError, match="weight"):
-            deform_sample(v, ss, st, loc, w[..., 0])
-        with pytest.raises(ValueError, match="spatial_shapes"):
-            deform_sample(v, ss.flatten(), st, loc, w)
-        with pytest.raises(ValueError, match="level_start_index"):
-            deform_sample(v, ss, st[None], loc, w)
-
-    def test_shape_mismatch(self):
-        v, ss, st, loc, w = self.inputs()
-        with pytest.raises(ValueError, match="loc"):
-            deform_sample(v, ss, st, loc[:1], w[:1])  # batch
-        with pytest.raises(ValueError, match="loc"):
-            deform_sample(v, ss, st, loc[:, :, :1], w[:, :, :1])  # heads
-        with pytest.raises(ValueError, match="loc"):
-            deform_sample(v, ss[:1], st[:1], loc, w)  # levels
-        with pytest.raises(ValueError, match="weight"):
-            deform_sample(v, ss, st, loc, w[:, :, :, :, :1])  # points
-        with pytest.raises(ValueError, match="spatial_shapes"):
-            deform_sample(v, torch.cat([ss, ss[:, :1]], 1), st, loc, w)
-        with pytest.raises(ValueError, match="level_start_index"):
-            deform_sample(v, ss, st[:1], loc, w)
-
-    def test_levels_do_not_add_up(self):
-        v, ss, st, loc, w = self.inputs()
-        with pytest.raises(ValueError, match="spatial_shapes"):
-            deform_sample(v, torch.tensor([[6, 4], [2, 2]]), st, loc, w)  # 28 pixels, S = 30
-        with pytest.raises(ValueError, match="spatial_shapes"):
-            deform_sample(v[:, :29], ss, st, loc, w)
-        with pytest.raises(ValueError, match="spatial_shapes"):
-            deform_sample(v, torch.tensor([[6, 5], [0, 2]]), st, loc, w)
-
-    def test_level_start_index_inconsistent(self):
-        v, ss, st, loc, w = self.inputs()
-        with pytest.raises(ValueError, match="level_start_index"):
-            deform_sample(v, ss, torch.tensor([0, 23]), loc, w)
-        with pytest.raises(ValueError, match="level_start_index"):
-            deform_sample(v, ss, torch.tensor([1, 24]), loc, w)
-
-    def test_non_integer_index_tensors(self):
-        v, ss, st, loc, w = self.inputs()
-        with pytest.raises(TypeError, match="spatial_shapes"):
-            deform_sample(v, ss.float(), st, loc, w)
-        with pytest.raises(TypeError, match="spatial_shapes"):
-            deform_sample(v, ss.int(), st, loc, w)
-        with pytest.raises(TypeError, match="level_start_index"):
-            deform_sample(v, ss, st.double(), loc, w)
-
-    def test_dtypes(self):
-        v, ss, st, loc, w = self.inputs()
-        with pytest.raises(TypeError, match="value"):
-            deform_sample(v.long(), ss, st, loc.long(), w.long())
-        with pytest.raises(TypeError, match="loc"):
-            deform_sample(v, ss, st, loc.double(), w)
-        with pytest.raises(TypeError, match="weight"):
-            deform_sample(v, ss, st, loc, w.half())
 
     def test_backward_grad_out_shape(self):
         v, ss, st, loc, w = self.inputs()

@@ -5,22 +5,57 @@ import torch
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from conftest import CUDA, DEVICES
 from helpers import expected_error, non_contiguous, random_points
+from op_suite import OpSuite
 
 fps = fourdrvo_ops.furthest_point_sample
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-def test_matches_reference(device, dtype):
-    p = random_points(3, 97, dtype=dtype, device=device)
-    lengths = torch.tensor([97, 40, 5], device=device)
-    out = fps(p, 24, lengths)
-    ref = R.furthest_point_sample(p.cpu(), 24, lengths.cpu())
-    assert out.dtype == torch.int64 and out.shape == (3, 24)
-    assert torch.equal(out.cpu(), ref)
-    assert (out[2, 5:] == -1).all() and (out[2, :5] >= 0).all()
+class TestFps(OpSuite):
+    """The shared op checks (tests/ops/op_suite.py) with FPS inputs; indices agree bit for bit."""
+
+    op = torch.ops.fourdrvo.furthest_point_sample.default
+    fn = staticmethod(fps)
+    ref = staticmethod(R.furthest_point_sample)
+    BAD_INPUTS = {
+        "wrong_rank": (lambda: (torch.randn(10, 3), 4), ValueError, "points"),
+        "integer_coordinates": (lambda: (torch.randint(0, 5, (1, 10, 3)), 4), TypeError, "points"),
+        "k_not_positive": (lambda: (torch.randn(1, 10, 3), 0), ValueError, "k"),
+        "lengths_above_n": (lambda: (torch.randn(2, 10, 3), 4, torch.tensor([3, 11])), ValueError, "lengths"),
+        "lengths_negative": (lambda: (torch.randn(2, 10, 3), 4, torch.tensor([3, -1])), ValueError, "lengths"),
+        "lengths_float": (lambda: (torch.randn(2, 10, 3), 4, torch.tensor([3.0, 4.0])), TypeError, "lengths"),
+        "lengths_wrong_shape": (lambda: (torch.randn(2, 10, 3), 4, torch.tensor([3, 4, 5])), ValueError, "lengths"),
+        "start_idx_out_of_range": (lambda: (torch.randn(1, 10, 3), 4, None, torch.tensor([10])), ValueError,
+                                   "start_idx"),
+    }
+
+    def reference_inputs(self, device, dtype, case):
+        return random_points(3, 97, dtype=dtype, device=device), 24, torch.tensor([97, 40, 5], device=device)
+
+    def check_output(self, out, args, case):
+        assert out.dtype == torch.int64 and out.shape == (3, 24)
+        assert (out[2, 5:] == -1).all() and (out[2, :5] >= 0).all()
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        p = random_points(2, 30, device=device)
+        if requires_grad:
+            return [(p.requires_grad_(), 8, None, None)]
+        return [(p, 8, torch.tensor([30, 11], device=device), None)]
+
+    def compile_case(self, device, case):
+        return (lambda x: fps(x, 16)), (random_points(2, 64, device=device),)
+
+    def export_case(self):
+        return (lambda x: fps(x, 4)), (random_points(1, 16),)
+
+    def cuda_inputs(self, dtype, case):
+        return random_points(4, 1000, dtype=dtype, seed=5), 100
+
+    @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+    def test_lengths_on_other_device(self):
+        with pytest.raises(ValueError, match="lengths"):
+            fps(torch.randn(2, 10, 3, device="cuda"), 4, torch.tensor([3, 4]))
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -84,13 +119,6 @@ def test_cuda_cluster_and_large_paths_equal_cpu(B, N, k):
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-def test_cuda_equals_cpu_bitwise(dtype):
-    p = random_points(4, 1000, dtype=dtype, seed=5)
-    assert torch.equal(fps(p, 100), fps(p.cuda(), 100).cpu())
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_cuda_graph_capture_and_replay():
     p = random_points(8, 256, device="cuda")
     static_out = fps(p, 128)
@@ -109,29 +137,6 @@ def test_cuda_graph_capture_and_replay():
     assert torch.equal(static_out.cpu(), R.furthest_point_sample(new.cpu(), 128))
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_opcheck(device):
-    p = random_points(2, 30, device=device)
-    torch.library.opcheck(torch.ops.fourdrvo.furthest_point_sample.default, (p, 8, torch.tensor([30, 11], device=device), None))
-    torch.library.opcheck(torch.ops.fourdrvo.furthest_point_sample.default, (p.requires_grad_(), 8, None, None))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_compile_fullgraph_equals_eager(device):
-    p = random_points(2, 64, device=device)
-    f = torch.compile(lambda x: fps(x, 16), fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
-    assert torch.equal(f(p), fps(p, 16))
-
-
-def test_export():
-    class M(torch.nn.Module):
-        def forward(self, x):
-            return fps(x, 4)
-
-    ep = torch.export.export(M(), (random_points(1, 16),))
-    assert "fourdrvo.furthest_point_sample" in str(ep.graph)
-
-
 @pytest.mark.parametrize("impl", ["op", "reference", "compile"])
 def test_zero_point_dimension_raises(impl):
     # D = 0 crashed the kernel from k = 2 on (the distance sum reads coordinate 0).
@@ -146,38 +151,3 @@ def test_k_too_large_names_k(impl):
     fn = {"op": fps, "reference": R.furthest_point_sample}[impl]
     with pytest.raises(expected_error(impl), match=r"k: must be < 2\^31 .*\(output shape \[2, 1099511627776\]\)"):
         fn(torch.randn(2, 4, 3), 2 ** 40)
-
-
-class TestBadInput:
-    def test_wrong_rank(self):
-        with pytest.raises(ValueError, match="points"):
-            fps(torch.randn(10, 3), 4)
-
-    def test_integer_coordinates(self):
-        with pytest.raises(TypeError, match="points"):
-            fps(torch.randint(0, 5, (1, 10, 3)), 4)
-
-    def test_k_not_positive(self):
-        with pytest.raises(ValueError, match="k"):
-            fps(torch.randn(1, 10, 3), 0)
-
-    def test_lengths_out_of_range(self):
-        with pytest.raises(ValueError, match="lengths"):
-            fps(torch.randn(2, 10, 3), 4, torch.tensor([3, 11]))
-        with pytest.raises(ValueError, match="lengths"):
-            fps(torch.randn(2, 10, 3), 4, torch.tensor([3, -1]))
-
-    def test_lengths_wrong_dtype_or_shape(self):
-        with pytest.raises(TypeError, match="lengths"):
-            fps(torch.randn(2, 10, 3), 4, torch.tensor([3.0, 4.0]))
-        with pytest.raises(ValueError, match="lengths"):
-            fps(torch.randn(2, 10, 3), 4, torch.tensor([3, 4, 5]))
-
-    def test_start_idx_out_of_range(self):
-        with pytest.raises(ValueError, match="start_idx"):
-            fps(torch.randn(1, 10, 3), 4, None, torch.tensor([10]))
-
-    @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-    def test_lengths_on_other_device(self):
-        with pytest.raises(ValueError, match="lengths"):
-            fps(torch.randn(2, 10, 3, device="cuda"), 4, torch.tensor([3, 4]))

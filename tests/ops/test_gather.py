@@ -6,8 +6,9 @@ import torch
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from conftest import CUDA, DEVICES
 from helpers import non_contiguous
+from op_suite import DifferentiableOpSuite
 
 gather = fourdrvo_ops.gather
 
@@ -34,28 +35,83 @@ def _grad_oracle(f, idx, w):
     return g.to(f.dtype)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("shape", IDX_SHAPES)
-def test_matches_reference(device, dtype, shape):
-    f = _feats(3, 11, 6, device, dtype, seed=1)
-    i = _idx(shape, 11, device, seed=2)
-    out = gather(f, i)
-    assert out.shape == shape + (6,) and out.dtype == dtype and out.device.type == device
-    assert torch.equal(out.cpu(), R.gather(f.cpu(), i.cpu()))
-    assert (out[i == -1] == 0).all()
+def _label(shape):
+    return "idx" + "x".join(map(str, shape))
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("shape", [(3, 9), (3, 6, 5)])
-def test_gradients_match_reference(device, dtype, shape):
-    f = _feats(3, 8, 5, device, dtype, seed=3).requires_grad_()
-    i = _idx(shape, 8, device, seed=4)  # 8 rows, many repeats: the scatter really accumulates
-    w = torch.randn(*shape, 5, dtype=torch.float64).to(dtype).to(device)
-    (g,) = torch.autograd.grad((gather(f, i) * w).sum(), f)
-    assert g.dtype == dtype and g.shape == f.shape
-    torch.testing.assert_close(g.cpu(), _grad_oracle(f, i, w), **TOL[dtype])
+def _shape(label):
+    return tuple(int(n) for n in label[3:].split("x"))
+
+
+class TestGather(DifferentiableOpSuite):
+    """The shared op checks (tests/ops/op_suite.py) with gather inputs of several index shapes."""
+
+    op = torch.ops.fourdrvo.gather.default
+    fn = staticmethod(gather)
+    ref = staticmethod(R.gather)
+    CASES = {"test_matches_reference": [_label(s) for s in IDX_SHAPES],
+             "test_gradients_match_reference": [_label((3, 9)), _label((3, 6, 5))],
+             "test_cuda_equals_cpu": [f"C{c}" for c in (1, 3, 4, 8, 64, 67, 256)]}
+    GRADCHECK_TOL = dict(eps=1e-6, atol=1e-8)
+    ATOMIC_TOL = dict(rtol=1e-4, atol=1e-4)
+    BAD_INPUTS = {
+        "features_rank": (lambda: (torch.randn(5, 3), torch.zeros(5, 2, dtype=torch.long)), ValueError, "features"),
+        "batch_mismatch": (lambda: (torch.randn(2, 5, 3), torch.zeros(3, 2, dtype=torch.long)), ValueError, "idx"),
+        "idx_int32": (lambda: (torch.randn(1, 5, 3), torch.zeros(1, 2, dtype=torch.int32)), TypeError, "idx"),
+        "idx_float": (lambda: (torch.randn(1, 5, 3), torch.zeros(1, 2)), TypeError, "idx"),
+        "features_dtype": (lambda: (torch.zeros(1, 5, 3, dtype=torch.long), torch.zeros(1, 2, dtype=torch.long)),
+                           TypeError, "features"),
+        "idx_rank": (lambda: (torch.randn(1, 5, 3), torch.tensor(0)), ValueError, "idx"),
+    }
+
+    def grad_tol(self, dtype):
+        return TOL[dtype]
+
+    def reference_inputs(self, device, dtype, case):
+        return _feats(3, 11, 6, device, dtype, seed=1), _idx(_shape(case), 11, device, seed=2)
+
+    def check_output(self, out, args, case):
+        f, i = args
+        assert out.shape == _shape(case) + (6,) and out.dtype == f.dtype
+        assert (out[i == -1] == 0).all()
+
+    def grad_inputs(self, device, dtype, case):
+        # 8 rows, many repeats: the scatter really accumulates
+        return (_feats(3, 8, 5, device, dtype, seed=3), _idx(_shape(case), 8, device, seed=4)), (0,)
+
+    def gradcheck_case(self, device, case):
+        f = _feats(2, 6, 3, device, torch.float64, seed=8).requires_grad_()
+        i = _idx((2, 4, 3), 6, device, seed=9)
+        return (lambda a: gather(a, i)), (f,)
+
+    def backward_case(self, device):
+        # radar size, many sources per row: the shared-memory atomic path on CUDA
+        return (_feats(8, 256, 64, device, seed=21), _idx((8, 4096), 256, device, seed=22)), (0,)
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        f = _feats(2, 7, 4, device, seed=10).requires_grad_(requires_grad)
+        return [(f, _idx(shape, 7, device, seed=11)) for shape in [(2, 5), (2, 3, 4)]]
+
+    def compile_case(self, device, case):
+        def fn(a, idx):
+            return (gather(a, idx) * 2.0).sum(2)
+
+        return fn, (_feats(2, 16, 8, device, seed=12).requires_grad_(), _idx((2, 6, 4), 16, device, seed=13))
+
+    def export_case(self):
+        return (lambda f, i: gather(f, i)), (_feats(2, 9, 4, seed=1), _idx((2, 5, 3), 9, seed=2))
+
+    def cuda_inputs(self, dtype, case):
+        """All vector widths (16/8/4/2-byte words) and both backward paths against the CPU kernels."""
+        return _feats(3, 50, int(case[1:]), dtype=dtype, seed=16), _idx((3, 40, 5), 50, seed=17)
+
+    def check_cuda(self, args, dtype, case):
+        f, i = args
+        go = torch.randn(3, 40, 5, f.shape[2], dtype=torch.float64).to(dtype)
+        gc = torch.ops.fourdrvo._gather_backward(go, i, 50, False)
+        for det in (False, True):
+            gg = torch.ops.fourdrvo._gather_backward(go.cuda(), i.cuda(), 50, det)
+            torch.testing.assert_close(gg.cpu(), gc, **TOL[dtype])
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -96,45 +152,6 @@ def test_reference_empty_cloud_matches_op():
     assert g.shape == (2, 0, 3)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_gradcheck_float64(device):
-    f = _feats(2, 6, 3, device, torch.float64, seed=8).requires_grad_()
-    i = _idx((2, 4, 3), 6, device, seed=9)
-    assert torch.autograd.gradcheck(lambda a: gather(a, i), (f,), eps=1e-6, atol=1e-8)
-
-
-def test_double_backward_raises():
-    f = _feats(1, 4, 2, dtype=torch.float64).requires_grad_()
-    i = torch.tensor([[0, 0, 3]])
-    (g,) = torch.autograd.grad((gather(f, i) ** 2).sum(), f, create_graph=True)
-    with pytest.raises(RuntimeError, match="double backward"):
-        g.sum().backward()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("requires_grad", [False, True])
-def test_opcheck(device, requires_grad):
-    f = _feats(2, 7, 4, device, seed=10).requires_grad_(requires_grad)
-    for shape in [(2, 5), (2, 3, 4)]:
-        torch.library.opcheck(torch.ops.fourdrvo.gather.default, (f, _idx(shape, 7, device, seed=11)))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_compile_fullgraph_equals_eager(device):
-    f = _feats(2, 16, 8, device, seed=12).requires_grad_()
-    i = _idx((2, 6, 4), 16, device, seed=13)
-
-    def fn(a, idx):
-        return (gather(a, idx) * 2.0).sum(2)
-
-    cf = torch.compile(fn, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
-    o1, o2 = cf(f, i), fn(f, i)
-    torch.testing.assert_close(o1, o2)
-    (g1,) = torch.autograd.grad(o1.sum(), f)
-    (g2,) = torch.autograd.grad(o2.sum(), f)
-    torch.testing.assert_close(g1, g2)
-
-
 def test_cpu_backward_is_deterministic():
     f = _feats(2, 10, 16, dtype=torch.float32, seed=14).requires_grad_()
     i = _idx((2, 300, 8), 10, seed=15)
@@ -148,21 +165,6 @@ def test_cpu_backward_is_deterministic():
 # ---- CUDA only ----------------------------------------------------------------------------------------
 
 needs_cuda = pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-
-
-@needs_cuda
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("C", [1, 3, 4, 8, 64, 67, 256])
-def test_cuda_equals_cpu(dtype, C):
-    """All vector widths (16/8/4/2-byte words) and both backward paths against the CPU kernels."""
-    f = _feats(3, 50, C, dtype=dtype, seed=16)
-    i = _idx((3, 40, 5), 50, seed=17)
-    assert torch.equal(gather(f.cuda(), i.cuda()).cpu(), gather(f, i))
-    go = torch.randn(3, 40, 5, C, dtype=torch.float64).to(dtype)
-    gc = torch.ops.fourdrvo._gather_backward(go, i, 50, False)
-    for det in (False, True):
-        gg = torch.ops.fourdrvo._gather_backward(go.cuda(), i.cuda(), 50, det)
-        torch.testing.assert_close(gg.cpu(), gc, **TOL[dtype])
 
 
 @needs_cuda
@@ -213,9 +215,9 @@ def test_cuda_out_of_range_is_padding():
 
 
 @needs_cuda
-@pytest.mark.parametrize("size", [(8, 256, 4096), (2, 4096, 65536)])
-def test_cuda_deterministic_backward_is_bitwise_reproducible(size):
-    B, N, L = size
+def test_cuda_deterministic_backward_is_bitwise_reproducible_large():
+    """The global vector-atomic path (the suite's determinism check runs the radar size)."""
+    B, N, L = 2, 4096, 65536
     f = _feats(B, N, 64, "cuda", seed=21).requires_grad_()
     i = _idx((B, L), N, "cuda", seed=22)
     go = torch.randn(B, L, 64, device="cuda")
@@ -271,28 +273,6 @@ def test_cuda_graph_capture_and_replay():
 # ---- bad input ----------------------------------------------------------------------------------------
 
 class TestBadInput:
-    def test_features_rank(self):
-        with pytest.raises(ValueError, match="features"):
-            gather(torch.randn(5, 3), torch.zeros(5, 2, dtype=torch.long))
-
-    def test_batch_mismatch(self):
-        with pytest.raises(ValueError, match="idx"):
-            gather(torch.randn(2, 5, 3), torch.zeros(3, 2, dtype=torch.long))
-
-    def test_index_dtype(self):
-        with pytest.raises(TypeError, match="idx"):
-            gather(torch.randn(1, 5, 3), torch.zeros(1, 2, dtype=torch.int32))
-        with pytest.raises(TypeError, match="idx"):
-            gather(torch.randn(1, 5, 3), torch.zeros(1, 2))
-
-    def test_features_dtype(self):
-        with pytest.raises(TypeError, match="features"):
-            gather(torch.zeros(1, 5, 3, dtype=torch.long), torch.zeros(1, 2, dtype=torch.long))
-
-    def test_index_rank(self):
-        with pytest.raises(ValueError, match="idx"):
-            gather(torch.randn(1, 5, 3), torch.tensor(0))
-
     @pytest.mark.parametrize("bad", [5, -2, 100])
     def test_index_out_of_range_cpu(self, bad):
         with pytest.raises(IndexError, match="idx"):

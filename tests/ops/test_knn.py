@@ -6,32 +6,94 @@ import torch
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from conftest import CUDA, DEVICES
 from helpers import expected_error, non_contiguous, random_points
+from op_suite import DifferentiableOpSuite
 
 knn = fourdrvo_ops.knn
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("k", [1, 3, 16, 40])
-def test_matches_reference(device, dtype, k):
-    q = random_points(3, 37, dtype=dtype, device=device, seed=1)
-    r = random_points(3, 70, dtype=dtype, device=device, seed=2)
-    ql = torch.tensor([37, 20, 0], device=device)
-    rl = torch.tensor([70, 5, 9], device=device)
-    d, i = knn(q, r, k, ql, rl)
-    dr, ir = R.knn(q.cpu(), r.cpu(), k, ql.cpu(), rl.cpu())
-    assert d.dtype == dtype and i.dtype == torch.int64 and d.shape == (3, 37, k)
-    assert torch.equal(i.cpu(), ir)
-    assert torch.equal(d.cpu(), dr)
-    # padding rules: k beyond the valid refs, padded queries
-    assert (i[1, :20, 5:] == -1).all() and torch.isinf(d[1, :20, 5:]).all()
-    assert (i[1, 20:] == -1).all() and (i[2] == -1).all()
-    # ascending distances on valid slots
-    valid = i[0] >= 0
-    dd = d[0].float().masked_fill(~valid, float("inf"))
-    assert (dd[:, 1:] >= dd[:, :-1]).all()
+class TestKnn(DifferentiableOpSuite):
+    """The shared op checks (tests/ops/op_suite.py) with KNN inputs; indices and distances agree bit
+    for bit with the reference and across devices."""
+
+    op = torch.ops.fourdrvo.knn.default
+    fn = staticmethod(knn)
+    ref = staticmethod(R.knn)
+    CASES = {"test_matches_reference": ["k1", "k3", "k16", "k40"],
+             "test_cuda_equals_cpu": ["k3", "k16", "k32", "k50"]}
+    # the neighbour choice of a float16 / bfloat16 input may differ from its float64 copy's (ties)
+    GRAD_DTYPES = [torch.float64, torch.float32]
+    BAD_INPUTS = {
+        "query_rank": (lambda: (torch.randn(5, 3), torch.randn(1, 5, 3), 2), ValueError, "query"),
+        "ref_rank": (lambda: (torch.randn(1, 5, 3), torch.randn(5, 3), 2), ValueError, "ref"),
+        "dimension_mismatch": (lambda: (torch.randn(1, 5, 3), torch.randn(1, 5, 2), 2), ValueError, "ref"),
+        "batch_mismatch": (lambda: (torch.randn(2, 5, 3), torch.randn(1, 5, 3), 2), ValueError, "batch"),
+        "k_not_positive": (lambda: (torch.randn(1, 5, 3), torch.randn(1, 5, 3), 0), ValueError, "k"),
+        "integer_coordinates": (lambda: (torch.randint(0, 3, (1, 5, 3)), torch.randint(0, 3, (1, 5, 3)), 2),
+                                TypeError, "query"),
+        "dtype_mismatch": (lambda: (torch.randn(1, 5, 3), torch.randn(1, 5, 3, dtype=torch.float64), 2), TypeError,
+                           "ref"),
+        "ref_lengths_above_n": (lambda: (torch.randn(1, 5, 3), torch.randn(1, 5, 3), 2, None, torch.tensor([6])),
+                                ValueError, "ref_lengths"),
+        "query_lengths_int32": (lambda: (torch.randn(1, 5, 3), torch.randn(1, 5, 3), 2,
+                                         torch.tensor([2], dtype=torch.int32)), TypeError, "query_lengths"),
+    }
+
+    def reference_inputs(self, device, dtype, case):
+        k = int(case[1:])
+        q = random_points(3, 37, dtype=dtype, device=device, seed=1)
+        r = random_points(3, 70, dtype=dtype, device=device, seed=2)
+        return q, r, k, torch.tensor([37, 20, 0], device=device), torch.tensor([70, 5, 9], device=device)
+
+    def check_output(self, out, args, case):
+        d, i = out
+        k = args[2]
+        assert d.dtype == args[0].dtype and i.dtype == torch.int64 and d.shape == (3, 37, k)
+        # padding rules: k beyond the valid refs, padded queries
+        assert (i[1, :20, 5:] == -1).all() and torch.isinf(d[1, :20, 5:]).all()
+        assert (i[1, 20:] == -1).all() and (i[2] == -1).all()
+        # ascending distances on valid slots
+        valid = i[0] >= 0
+        dd = d[0].float().masked_fill(~valid, float("inf"))
+        assert (dd[:, 1:] >= dd[:, :-1]).all()
+
+    def loss_output(self, out):
+        d = out[0]
+        return torch.where(torch.isinf(d), 0, d)  # padded slots (+inf) carry no gradient
+
+    def grad_inputs(self, device, dtype, case):
+        q = random_points(2, 12, device=device, dtype=dtype, seed=7)
+        r = random_points(2, 20, device=device, dtype=dtype, seed=8)
+        return (q, r, 5, None, torch.tensor([20, 3], device=device)), (0, 1)
+
+    def gradcheck_case(self, device, case):
+        q = random_points(2, 6, device=device, dtype=torch.float64, seed=9).requires_grad_()
+        r = random_points(2, 9, device=device, dtype=torch.float64, seed=10).requires_grad_()
+        return (lambda a, b: knn(a, b, 4)[0]), (q, r)
+
+    def backward_case(self, device):
+        q = random_points(4, 300, device=device, seed=17)
+        r = random_points(4, 40, device=device, seed=18)  # many queries share refs
+        return (q, r, 16), (0, 1)
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        q = random_points(2, 7, device=device, seed=11).requires_grad_(requires_grad)
+        r = random_points(2, 12, device=device, seed=12).requires_grad_(requires_grad)
+        return [(q, r, 4, None, torch.tensor([12, 6], device=device))]
+
+    def compile_case(self, device, case):
+        def f(a, b):
+            d, i = knn(a, b, 4)
+            return d.sqrt().sum(-1), i
+
+        return f, (random_points(2, 16, device=device, seed=13), random_points(2, 32, device=device, seed=14))
+
+    def export_case(self):
+        return (lambda a, b: knn(a, b, 3)), (random_points(1, 8, seed=1), random_points(1, 12, seed=2))
+
+    def cuda_inputs(self, dtype, case):
+        return random_points(4, 600, dtype=dtype, seed=15), random_points(4, 700, dtype=dtype, seed=16), int(case[1:])
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -79,89 +141,6 @@ def test_non_finite_points(device):
     assert torch.equal(i.cpu(), ir) and torch.equal(d.cpu(), dr)
     assert not ((i == 2) | (i == 7)).any()
     assert (i[0, 0, 8:] == -1).all() and (i[0, 1] == -1).all()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_gradients_match_reference(device):
-    q = random_points(2, 12, device=device, dtype=torch.float64, seed=7).requires_grad_()
-    r = random_points(2, 20, device=device, dtype=torch.float64, seed=8).requires_grad_()
-    rl = torch.tensor([20, 3], device=device)
-    d, _ = knn(q, r, 5, None, rl)
-    w = torch.randn(d.shape, dtype=d.dtype, device=device)
-    gq, gr = torch.autograd.grad((torch.where(torch.isinf(d), 0, d) * w).sum(), (q, r))
-    qc, rc = q.detach().cpu().requires_grad_(), r.detach().cpu().requires_grad_()
-    d2, _ = R.knn(qc, rc, 5, None, rl.cpu())
-    gq2, gr2 = torch.autograd.grad((torch.where(torch.isinf(d2), 0, d2) * w.cpu()).sum(), (qc, rc))
-    torch.testing.assert_close(gq.cpu(), gq2)
-    torch.testing.assert_close(gr.cpu(), gr2)
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_gradcheck_float64(device):
-    q = random_points(2, 6, device=device, dtype=torch.float64, seed=9).requires_grad_()
-    r = random_points(2, 9, device=device, dtype=torch.float64, seed=10).requires_grad_()
-    assert torch.autograd.gradcheck(lambda a, b: knn(a, b, 4)[0], (q, r), eps=1e-6, atol=1e-5)
-
-
-def test_double_backward_raises():
-    q = random_points(1, 4, dtype=torch.float64).requires_grad_()
-    r = random_points(1, 6, dtype=torch.float64).requires_grad_()
-    (g,) = torch.autograd.grad(knn(q, r, 2)[0].sum(), q, create_graph=True)
-    with pytest.raises(RuntimeError, match="double backward"):
-        g.sum().backward()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("requires_grad", [False, True])
-def test_opcheck(device, requires_grad):
-    q = random_points(2, 7, device=device, seed=11).requires_grad_(requires_grad)
-    r = random_points(2, 12, device=device, seed=12).requires_grad_(requires_grad)
-    torch.library.opcheck(torch.ops.fourdrvo.knn.default, (q, r, 4, None, torch.tensor([12, 6], device=device)))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_compile_fullgraph_equals_eager(device):
-    q = random_points(2, 16, device=device, seed=13)
-    r = random_points(2, 32, device=device, seed=14)
-
-    def f(a, b):
-        d, i = knn(a, b, 4)
-        return d.sqrt().sum(-1), i
-
-    cf = torch.compile(f, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
-    (a1, i1), (a2, i2) = cf(q, r), f(q, r)
-    assert torch.equal(i1, i2)
-    torch.testing.assert_close(a1, a2)
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("k", [3, 16, 32, 50])
-def test_cuda_equals_cpu_bitwise(dtype, k):
-    q = random_points(4, 600, dtype=dtype, seed=15)
-    r = random_points(4, 700, dtype=dtype, seed=16)
-    dc, ic = knn(q, r, k)
-    dg, ig = knn(q.cuda(), r.cuda(), k)
-    assert torch.equal(ic, ig.cpu()) and torch.equal(dc, dg.cpu())
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-def test_cuda_deterministic_backward_is_bitwise_reproducible():
-    q = random_points(4, 300, device="cuda", seed=17).requires_grad_()
-    r = random_points(4, 40, device="cuda", seed=18).requires_grad_()  # many queries share refs
-    grads = []
-    torch.use_deterministic_algorithms(True)
-    try:
-        for _ in range(2):
-            d, _ = knn(q, r, 16)
-            grads.append(torch.autograd.grad(d.sum(), (q, r)))
-    finally:
-        torch.use_deterministic_algorithms(False)
-    assert torch.equal(grads[0][1], grads[1][1]) and torch.equal(grads[0][0], grads[1][0])
-    d, _ = knn(q, r, 16)
-    fast = torch.autograd.grad(d.sum(), (q, r))
-    # The atomic path sums in another order: equal up to float32 rounding of ~100-term sums.
-    torch.testing.assert_close(fast[1], grads[0][1], rtol=1e-4, atol=1e-3)
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
@@ -225,24 +204,6 @@ def test_reference_nan_query_gets_zero_gradient():
 
 
 class TestBadInput:
-    def test_wrong_rank(self):
-        with pytest.raises(ValueError, match="query"):
-            knn(torch.randn(5, 3), torch.randn(1, 5, 3), 2)
-        with pytest.raises(ValueError, match="ref"):
-            knn(torch.randn(1, 5, 3), torch.randn(5, 3), 2)
-
-    def test_dimension_mismatch(self):
-        with pytest.raises(ValueError, match="ref"):
-            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 2), 2)
-
-    def test_batch_mismatch(self):
-        with pytest.raises(ValueError, match="batch"):
-            knn(torch.randn(2, 5, 3), torch.randn(1, 5, 3), 2)
-
-    def test_k_not_positive(self):
-        with pytest.raises(ValueError, match="k"):
-            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3), 0)
-
     @pytest.mark.parametrize("impl", ["op", "reference", "compile"])
     def test_zero_point_dimension(self, impl):
         # D = 0 crashed the kernels (the distance sum reads coordinate 0); the fake kernel let it through.
@@ -270,20 +231,6 @@ class TestBadInput:
         q = torch.randn(1, 3, 3).expand(2 ** 20, 3, 3)
         with pytest.raises(RuntimeError, match=r"k: cannot allocate the output of shape \[1048576, 3, 2147483647\]"):
             knn(q, q, 2 ** 31 - 1)
-
-    def test_integer_coordinates(self):
-        with pytest.raises(TypeError, match="query"):
-            knn(torch.randint(0, 3, (1, 5, 3)), torch.randint(0, 3, (1, 5, 3)), 2)
-
-    def test_dtype_mismatch(self):
-        with pytest.raises(TypeError, match="ref"):
-            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3, dtype=torch.float64), 2)
-
-    def test_lengths(self):
-        with pytest.raises(ValueError, match="ref_lengths"):
-            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3), 2, None, torch.tensor([6]))
-        with pytest.raises(TypeError, match="query_lengths"):
-            knn(torch.randn(1, 5, 3), torch.randn(1, 5, 3), 2, torch.tensor([2], dtype=torch.int32))
 
     @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
     def test_devices_differ(self):

@@ -6,8 +6,9 @@ import torch
 import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
-from conftest import CUDA, DEVICES, FLOAT_DTYPES
+from conftest import CUDA, DEVICES
 from helpers import non_contiguous
+from op_suite import DifferentiableOpSuite
 
 wgs = fourdrvo_ops.weighted_gather_sum
 
@@ -34,25 +35,105 @@ def _oracle(f, i, w, go):
     return out.to(f.dtype), gf.to(f.dtype), gw.to(w.dtype)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("per_channel", [False, True])
-def test_matches_reference(device, dtype, per_channel):
-    B, N, M, K, C = 2, 9, 7, 5, 8
-    f = _rand(B, N, C, device=device, dtype=dtype, seed=1).requires_grad_()
-    i = _idx(B, M, K, N, device, seed=2)
-    w = _rand(*((B, M, K, C) if per_channel else (B, M, K)), device=device, dtype=dtype, seed=3).requires_grad_()
-    out = wgs(f, i, w)
-    assert out.shape == (B, M, C) and out.dtype == dtype
-    go = _rand(B, M, C, device=device, dtype=dtype, seed=4)
-    gf, gw = torch.autograd.grad(out, (f, w), go)
-    ro, rgf, rgw = _oracle(f, i, w, go)
-    torch.testing.assert_close(out.cpu(), ro, **TOL[dtype])
-    torch.testing.assert_close(gf.cpu(), rgf, **TOL[dtype])
-    torch.testing.assert_close(gw.cpu(), rgw, **TOL[dtype])
-    # the reference in the input dtype itself agrees as well
-    torch.testing.assert_close(out.cpu(), R.weighted_gather_sum(f.detach().cpu(), i.cpu(), w.detach().cpu()),
-                               **TOL[dtype])
+_F, _I, _W = torch.randn(2, 5, 3), torch.zeros(2, 4, 2, dtype=torch.long), torch.ones(2, 4, 2)
+WEIGHTS = ["scalar", "per_channel"]
+
+
+class TestWeightedGatherSum(DifferentiableOpSuite):
+    """The shared op checks (tests/ops/op_suite.py) with scalar ([B, M, K]) and per-channel
+    ([B, M, K, C]) weights; gradients to features AND weights."""
+
+    op = torch.ops.fourdrvo.weighted_gather_sum.default
+    fn = staticmethod(wgs)
+    ref = staticmethod(R.weighted_gather_sum)
+    CASES = {"test_matches_reference": WEIGHTS, "test_gradients_match_reference": WEIGHTS,
+             "test_gradcheck_float64": WEIGHTS, "test_opcheck": WEIGHTS,
+             "test_cuda_equals_cpu": [f"C{c}-{w}" for c in (1, 3, 8, 64, 66, 200) for w in WEIGHTS]}
+    GRADCHECK_TOL = dict(eps=1e-6, atol=1e-8)
+    BAD_INPUTS = {
+        "features_rank": (lambda: (torch.randn(5, 3), _I, _W), ValueError, "features"),
+        "idx_rank": (lambda: (_F, torch.zeros(2, 4, dtype=torch.long), _W), ValueError, "idx"),
+        "idx_int32": (lambda: (_F, _I.int(), _W), TypeError, "idx"),
+        "idx_float": (lambda: (_F, _I.float(), _W), TypeError, "idx"),
+        "weights_shape_k": (lambda: (_F, _I, torch.ones(2, 4, 3)), ValueError, "weights"),
+        "weights_shape_c": (lambda: (_F, _I, torch.ones(2, 4, 2, 4)), ValueError, "weights"),
+        "weights_float64": (lambda: (_F, _I, _W.double()), TypeError, "weights"),
+        "weights_int64": (lambda: (_F, _I, _W.long()), TypeError, "weights"),
+        "batch_mismatch": (lambda: (_F, torch.zeros(3, 4, 2, dtype=torch.long), torch.ones(3, 4, 2)), ValueError,
+                           "idx"),
+    }
+
+    def tol(self, dtype):
+        return TOL[dtype]
+
+    def grad_tol(self, dtype):
+        return TOL[dtype]
+
+    def _inputs(self, device, dtype, per_channel, B=2, N=9, M=7, K=5, C=8):
+        f = _rand(B, N, C, device=device, dtype=dtype, seed=1)
+        i = _idx(B, M, K, N, device, seed=2)
+        w = _rand(*((B, M, K, C) if per_channel else (B, M, K)), device=device, dtype=dtype, seed=3)
+        return f, i, w
+
+    def reference_inputs(self, device, dtype, case):
+        return self._inputs(device, dtype, case == "per_channel")
+
+    def check_output(self, out, args, case):
+        f, i, w = args
+        assert out.shape == (2, 7, 8) and out.dtype == f.dtype
+        go = _rand(2, 7, 8, device=f.device, dtype=f.dtype, seed=4)
+        torch.testing.assert_close(out.cpu(), _oracle(f, i, w, go)[0], **TOL[f.dtype])
+
+    def grad_inputs(self, device, dtype, case):
+        return self._inputs(device, dtype, case == "per_channel"), (0, 2)
+
+    def gradcheck_case(self, device, case):
+        f = _rand(2, 6, 3, device=device, dtype=torch.float64, seed=12).requires_grad_()
+        i = _idx(2, 4, 3, 6, device, seed=13)
+        w = _rand(*((2, 4, 3, 3) if case == "per_channel" else (2, 4, 3)), device=device, dtype=torch.float64,
+                  seed=14).requires_grad_()
+        return (lambda a, b: wgs(a, i, b)), (f, w)
+
+    def backward_case(self, device):
+        B, N, M, K, C = 4, 64, 2048, 16, 64  # many slots per feature row: heavy atomic contention
+        return (_rand(B, N, C, device=device, seed=31), _idx(B, M, K, N, device, seed=32),
+                _rand(B, M, K, device=device, seed=33)), (0, 2)
+
+    def opcheck_inputs(self, device, requires_grad, case):
+        f = _rand(2, 7, 4, device=device, seed=15).requires_grad_(requires_grad)
+        w = _rand(*((2, 5, 3, 4) if case == "per_channel" else (2, 5, 3)), device=device,
+                  seed=16).requires_grad_(requires_grad)
+        return [(f, _idx(2, 5, 3, 7, device, seed=17), w)]
+
+    def compile_case(self, device, case):
+        def fn(a, idx, b):
+            return wgs(a, idx, torch.softmax(b, -1)).relu()
+
+        f = _rand(2, 16, 8, device=device, seed=18).requires_grad_()
+        w = _rand(2, 6, 4, device=device, seed=19).requires_grad_()
+        return fn, (f, _idx(2, 6, 4, 16, device, seed=20), w)
+
+    def export_case(self):
+        return (lambda f, i, w: wgs(f, i, w)), (_rand(2, 9, 4, seed=1), _idx(2, 5, 3, 9, seed=2),
+                                                _rand(2, 5, 3, seed=3))
+
+    def cuda_tol(self, dtype):
+        return TOL[dtype]
+
+    def cuda_inputs(self, dtype, case):
+        C, weights = case.split("-")
+        B, N, M, K, C = 3, 40, 30, 16, int(C[1:])
+        return (_rand(B, N, C, dtype=dtype, seed=25), _idx(B, M, K, N, seed=26),
+                _rand(*((B, M, K, C) if weights == "per_channel" else (B, M, K)), dtype=dtype, seed=27))
+
+    def check_cuda(self, args, dtype, case):
+        f, i, w = args
+        go = _rand(f.shape[0], i.shape[1], f.shape[2], dtype=dtype, seed=28)
+        cf, cw = torch.ops.fourdrvo._weighted_gather_sum_backward(go, f, i, w, False)
+        for det in (False, True):
+            gf, gw = torch.ops.fourdrvo._weighted_gather_sum_backward(go.cuda(), f.cuda(), i.cuda(), w.cuda(), det)
+            torch.testing.assert_close(gf.cpu(), cf, **TOL[dtype])
+            torch.testing.assert_close(gw.cpu(), cw, **TOL[dtype])
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -122,51 +203,6 @@ def test_reference_empty_cloud_matches_op(per_channel):
     assert ge.shape == (2, 0, 3) and (gw == 0).all()
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("per_channel", [False, True])
-def test_gradcheck_float64(device, per_channel):
-    f = _rand(2, 6, 3, device=device, dtype=torch.float64, seed=12).requires_grad_()
-    i = _idx(2, 4, 3, 6, device, seed=13)
-    w = _rand(*((2, 4, 3, 3) if per_channel else (2, 4, 3)), device=device, dtype=torch.float64,
-              seed=14).requires_grad_()
-    assert torch.autograd.gradcheck(lambda a, b: wgs(a, i, b), (f, w), eps=1e-6, atol=1e-8)
-
-
-def test_double_backward_raises():
-    f = _rand(1, 4, 2, dtype=torch.float64).requires_grad_()
-    w = _rand(1, 2, 2, dtype=torch.float64).requires_grad_()
-    i = torch.tensor([[[0, 3], [1, 1]]])
-    (g,) = torch.autograd.grad((wgs(f, i, w) ** 2).sum(), f, create_graph=True)
-    with pytest.raises(RuntimeError, match="double backward"):
-        g.sum().backward()
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("requires_grad", [False, True])
-@pytest.mark.parametrize("per_channel", [False, True])
-def test_opcheck(device, requires_grad, per_channel):
-    f = _rand(2, 7, 4, device=device, seed=15).requires_grad_(requires_grad)
-    w = _rand(*((2, 5, 3, 4) if per_channel else (2, 5, 3)), device=device, seed=16).requires_grad_(requires_grad)
-    torch.library.opcheck(torch.ops.fourdrvo.weighted_gather_sum.default, (f, _idx(2, 5, 3, 7, device, seed=17), w))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_compile_fullgraph_equals_eager(device):
-    f = _rand(2, 16, 8, device=device, seed=18).requires_grad_()
-    w = _rand(2, 6, 4, device=device, seed=19).requires_grad_()
-    i = _idx(2, 6, 4, 16, device, seed=20)
-
-    def fn(a, idx, b):
-        return wgs(a, idx, torch.softmax(b, -1)).relu()
-
-    cf = torch.compile(fn, fullgraph=True, backend="aot_eager" if device == "cpu" else "inductor")
-    o1, o2 = cf(f, i, w), fn(f, i, w)
-    torch.testing.assert_close(o1, o2)
-    g1 = torch.autograd.grad(o1.sum(), (f, w))
-    g2 = torch.autograd.grad(o2.sum(), (f, w))
-    torch.testing.assert_close(g1, g2)
-
-
 def test_cpu_backward_is_deterministic():
     f = _rand(2, 10, 16, seed=21)
     i = _idx(2, 200, 8, 10, seed=22)
@@ -180,24 +216,6 @@ def test_cpu_backward_is_deterministic():
 # ---- CUDA only ----------------------------------------------------------------------------------------
 
 needs_cuda = pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-
-
-@needs_cuda
-@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-@pytest.mark.parametrize("C", [1, 3, 8, 64, 66, 200])
-@pytest.mark.parametrize("per_channel", [False, True])
-def test_cuda_equals_cpu(dtype, C, per_channel):
-    B, N, M, K = 3, 40, 30, 16
-    f = _rand(B, N, C, dtype=dtype, seed=25)
-    i = _idx(B, M, K, N, seed=26)
-    w = _rand(*((B, M, K, C) if per_channel else (B, M, K)), dtype=dtype, seed=27)
-    go = _rand(B, M, C, dtype=dtype, seed=28)
-    torch.testing.assert_close(wgs(f.cuda(), i.cuda(), w.cuda()).cpu(), wgs(f, i, w), **TOL[dtype])
-    cf, cw = torch.ops.fourdrvo._weighted_gather_sum_backward(go, f, i, w, False)
-    for det in (False, True):
-        gf, gw = torch.ops.fourdrvo._weighted_gather_sum_backward(go.cuda(), f.cuda(), i.cuda(), w.cuda(), det)
-        torch.testing.assert_close(gf.cpu(), cf, **TOL[dtype])
-        torch.testing.assert_close(gw.cpu(), cw, **TOL[dtype])
 
 
 @needs_cuda
@@ -289,39 +307,9 @@ def test_cuda_graph_capture_and_replay():
 # ---- bad input ----------------------------------------------------------------------------------------
 
 class TestBadInput:
-    f = torch.randn(2, 5, 3)
-    i = torch.zeros(2, 4, 2, dtype=torch.long)
-    w = torch.ones(2, 4, 2)
-
-    def test_features_rank(self):
-        with pytest.raises(ValueError, match="features"):
-            wgs(torch.randn(5, 3), self.i, self.w)
-
-    def test_idx_rank(self):
-        with pytest.raises(ValueError, match="idx"):
-            wgs(self.f, torch.zeros(2, 4, dtype=torch.long), self.w)
-
-    def test_idx_dtype(self):
-        with pytest.raises(TypeError, match="idx"):
-            wgs(self.f, self.i.int(), self.w)
-        with pytest.raises(TypeError, match="idx"):
-            wgs(self.f, self.i.float(), self.w)
-
-    def test_weights_shape(self):
-        with pytest.raises(ValueError, match="weights"):
-            wgs(self.f, self.i, torch.ones(2, 4, 3))
-        with pytest.raises(ValueError, match="weights"):
-            wgs(self.f, self.i, torch.ones(2, 4, 2, 4))
-
-    def test_weights_dtype(self):
-        with pytest.raises(TypeError, match="weights"):
-            wgs(self.f, self.i, self.w.double())
-        with pytest.raises(TypeError, match="weights"):
-            wgs(self.f, self.i, self.w.long())
-
-    def test_batch_mismatch(self):
-        with pytest.raises(ValueError, match="idx"):
-            wgs(self.f, torch.zeros(3, 4, 2, dtype=torch.long), torch.ones(3, 4, 2))
+    f = _F
+    i = _I
+    w = _W
 
     @pytest.mark.parametrize("bad", [5, -2])
     def test_index_out_of_range_cpu(self, bad):
