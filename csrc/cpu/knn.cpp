@@ -1,8 +1,23 @@
 // knn and its backward on the CPU.
 //
-// Forward: one query at a time, parallel over (batch, query) with at::parallel_for; each thread
-// keeps one sorted (distance, index) buffer of size k, reused for all its queries, fed in ascending
-// reference index through common/topk.h, so ties go to the smaller index exactly as on CUDA.
+// Forward: parallel over queries with at::parallel_for; each query keeps its k best candidates in
+// a max-heap ordered by (distance, index), which holds exactly the k smallest pairs whatever order
+// the candidates come in, so ties go to the smaller index as on CUDA (whose ascending scan keeps
+// the same set). For D = 3 the references of each cloud are also bucketed into a uniform grid of
+// cubic cells (counting sort, the cell size refined from the occupancy the points see), the
+// queries are taken in cell order, and each query starts from a bound on its k-th distance given
+// by its predecessor's k-th distance plus the step between them (triangle inequality): candidates
+// beyond it are never pushed. Then one of two exact searches, chosen by the cloud size:
+//  * brute force (small clouds, any D): the references are read in blocks, the distances of one
+//    query to a block are formed in a plain loop over structure-of-arrays coordinates (the
+//    compiler vectorises it), and only candidates below the current bound enter the heap;
+//  * the grid (D = 3, large clouds): a query with a bound visits the box of cells its ball spans;
+//    the first of a run visits rings of cells around its own and stops once everything unvisited
+//    is farther than its k-th neighbour. Rows and cells are skipped only when their distance
+//    bound, loosened well beyond float rounding, is strictly above the current bound, so ties are
+//    found; a query that ends with fewer than k below its starting bound searches again without.
+// Every distance is common/distance.h's sqdist in coordinate order (the same float as CUDA and
+// fourdrvo_ops.reference), so both paths return the brute force's indices and distances.
 // Backward: d(dist2)/dq = 2 (q - r), d(dist2)/dr = -2 (q - r); parallel over the batch so each
 // thread owns its clouds' gradient rows: a fixed summation order, deterministic by construction.
 #include <ATen/Dispatch.h>
@@ -11,6 +26,8 @@
 #include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
+#include <algorithm>
+#include <cmath>
 #include <limits>
 #include <tuple>
 #include <type_traits>
@@ -18,14 +35,364 @@
 
 #include "common/distance.h"
 #include "common/fps_knn_checks.h"
-#include "common/topk.h"
 
 namespace fourdrvo {
 namespace {
 
+// References per block of the brute force: a block's distances (1 KiB in float) and coordinates
+// stay in L1 while its candidates are filtered.
+constexpr int64_t kKnnRefBlock = 256;
+// Clouds with at least this many references (D = 3) take the grid search: below it visiting
+// cells costs more than scanning every reference (on the 2-core benchmark machine,
+// docs/benchmarks/cpu-2core.md, the brute force was as fast at 256 references and slower at 512,
+// k = 16).
+constexpr int64_t kKnnGridMinRefs = 384;
+// ... and only while k is small next to the cloud: a k that is a large share of the references
+// makes every query visit most cells, where the plain scan is cheaper.
+constexpr int64_t kKnnGridMaxKShare = 8;  // grid only when k * kKnnGridMaxKShare <= N
+// Mean references per grid cell a point sees: a query's 27 nearest cells then hold a few dozen,
+// about what k = 16 needs (1, 2, 4 and 8 were within the machine's noise at 4 x 4096^2, k = 16;
+// 1 was slower at 8 x 4096^2).
+constexpr double kKnnPointsPerCell = 2.0;
+// Memory bound of the grid: cells per reference point at most (empty cells cost 8 bytes each).
+constexpr double kKnnMaxCellsPerPoint = 4.0;
+
 template <typename acc_t>
 acc_t point_dist(const acc_t* q, const acc_t* r, int64_t D) {
   return D == 3 ? sqdist<3>(q, r) : sqdist_dyn(q, 1, r, 1, int(D));
+}
+
+// The k best candidates of one query: a max-heap ordered by (distance, index), so its root is the
+// current k-th neighbour; candidates may come in any order (the grid visits cells, not indices) and
+// the heap keeps exactly the k smallest (distance, index) pairs, which is what the ascending scan
+// with ties to the smaller index keeps. KT > 0: a fixed size (stack arrays); KT == 0: any k.
+template <int KT, typename acc_t>
+struct TopK {
+  acc_t fd[KT > 0 ? KT : 1];
+  int64_t fi[KT > 0 ? KT : 1];
+  std::vector<acc_t> vd;
+  std::vector<int64_t> vi;
+  acc_t* d;
+  int64_t* i;
+  int64_t k;
+  int64_t size = 0;
+  // A known upper bound of the k-th distance (+inf: none): nothing farther is needed.
+  acc_t cap = std::numeric_limits<acc_t>::infinity();
+  explicit TopK(int64_t k_) : vd(KT > 0 ? 0 : k_), vi(KT > 0 ? 0 : k_), k(KT > 0 ? KT : k_) {
+    d = KT > 0 ? fd : vd.data();
+    i = KT > 0 ? fi : vi.data();
+  }
+  void reset() {
+    size = 0;
+    cap = std::numeric_limits<acc_t>::infinity();
+  }
+  bool full() const { return size == k; }
+  // The distance a candidate must not exceed to be needed (cap while not full).
+  acc_t bound() const { return size == k && d[0] < cap ? d[0] : cap; }
+  static bool less(acc_t da, int64_t ia, acc_t db, int64_t ib) { return da < db || (da == db && ia < ib); }
+  // A non-finite distance never enters, as in the brute force (its empty slots are +inf).
+  void push(acc_t dist, int64_t idx) {
+    if (!(dist < std::numeric_limits<acc_t>::infinity())) return;
+    if (size < k) {
+      int64_t c = size++;
+      while (c > 0) {  // sift up
+        const int64_t p = (c - 1) / 2;
+        if (!less(d[p], i[p], dist, idx)) break;
+        d[c] = d[p];
+        i[c] = i[p];
+        c = p;
+      }
+      d[c] = dist;
+      i[c] = idx;
+      return;
+    }
+    if (!less(dist, idx, d[0], i[0])) return;
+    sift_down(0, size, dist, idx);
+  }
+  // Places (dist, idx) at hole `c` of the heap d[0, n) and sifts it down.
+  void sift_down(int64_t c, int64_t n, acc_t dist, int64_t idx) {
+    for (;;) {
+      int64_t ch = 2 * c + 1;
+      if (ch >= n) break;
+      if (ch + 1 < n && less(d[ch], i[ch], d[ch + 1], i[ch + 1])) ++ch;
+      if (!less(dist, idx, d[ch], i[ch])) break;
+      d[c] = d[ch];
+      i[c] = i[ch];
+      c = ch;
+    }
+    d[c] = dist;
+    i[c] = idx;
+  }
+  // Writes the neighbours ascending by (distance, index), then the padding (-1, +inf); empties the heap.
+  template <typename out_t>
+  void write(out_t* dout, int64_t* iout) {
+    for (int64_t s = size; s < k; ++s) {
+      iout[s] = -1;
+      dout[s] = static_cast<out_t>(std::numeric_limits<acc_t>::infinity());
+    }
+    for (int64_t n = size; n > 0; --n) {  // heap sort: the root is the largest left
+      dout[n - 1] = static_cast<out_t>(d[0]);
+      iout[n - 1] = i[0];
+      if (n > 1) sift_down(0, n - 1, d[n - 1], i[n - 1]);
+    }
+    reset();
+  }
+};
+
+// A bound on squared float distances, loosened so that it is below every distance sqdist can
+// round to for points it bounds: a relative margin far above sqdist's few ulps and an absolute
+// one for squares that underflow. `lb` is the exact-arithmetic bound computed in double.
+template <typename acc_t>
+double safe_lower_bound(double lb) {
+  const double eps = std::numeric_limits<acc_t>::epsilon();
+  return lb * (1.0 - 64 * eps) - 16 * double(std::numeric_limits<acc_t>::min());
+}
+
+// The same margins the other way: above every distance sqdist can round to for points whose
+// exact squared distance is at most `ub`.
+template <typename acc_t>
+double safe_upper_bound(double ub) {
+  const double eps = std::numeric_limits<acc_t>::epsilon();
+  return ub * (1.0 + 64 * eps) + 16 * double(std::numeric_limits<acc_t>::min());
+}
+
+// Uniform grid over the finite references [0, nr) of one cloud (D = 3).
+template <typename acc_t>
+struct KnnGrid {
+  double lo[3] = {0, 0, 0};
+  double h = 1, inv_h = 1;
+  double slack = 0;  // per-axis slop of a cell's bounds: a point's cell comes from rounded arithmetic
+  int64_t dims[3] = {1, 1, 1};
+  std::vector<int64_t> cell_start;  // cell c holds sorted points [cell_start[c], cell_start[c + 1])
+  std::vector<acc_t> xs, ys, zs;    // coordinates, sorted by cell (ascending index within a cell)
+  std::vector<int64_t> ids;         // reference index of each sorted point
+
+  int64_t cell_of(double v, int j) const {
+    const double c = std::floor((v - lo[j]) * inv_h);
+    return c <= 0 ? 0 : (c >= double(dims[j] - 1) ? dims[j] - 1 : int64_t(c));
+  }
+
+  void build(const acc_t* r, int64_t nr) {
+    std::vector<int64_t> fin;
+    fin.reserve(nr);
+    double hi[3];
+    for (int j = 0; j < 3; ++j) {
+      lo[j] = std::numeric_limits<double>::infinity();
+      hi[j] = -std::numeric_limits<double>::infinity();
+    }
+    for (int64_t n = 0; n < nr; ++n) {
+      const acc_t* p = r + n * 3;
+      if (!(is_finite_val(p[0]) && is_finite_val(p[1]) && is_finite_val(p[2]))) continue;
+      fin.push_back(n);
+      for (int j = 0; j < 3; ++j) {
+        lo[j] = std::min(lo[j], double(p[j]));
+        hi[j] = std::max(hi[j], double(p[j]));
+      }
+    }
+    const int64_t nf = int64_t(fin.size());
+    if (nf == 0) {
+      for (int j = 0; j < 3; ++j) lo[j] = 0;
+      dims[0] = dims[1] = dims[2] = 1;
+      cell_start.assign(2, 0);
+      xs.clear(), ys.clear(), zs.clear(), ids.clear();
+      return;
+    }
+    // Cell edge h such that the cells over the box hold kKnnPointsPerCell points on average;
+    // an axis narrower than h counts as one cell, so flat or linear clouds get 2-D or 1-D grids.
+    double ext[3];
+    for (int j = 0; j < 3; ++j) ext[j] = hi[j] - lo[j];
+    const double want = std::max(1.0, double(nf) / kKnnPointsPerCell);
+    const double max_ext = std::max({ext[0], ext[1], ext[2]});
+    h = max_ext > 0 ? max_ext : 1.0;
+    for (int pass = 0; pass < 3 && max_ext > 0; ++pass) {
+      double vol = 1;
+      int wide = 0;
+      for (int j = 0; j < 3; ++j)
+        if (ext[j] >= h) {
+          vol *= ext[j];
+          ++wide;
+        }
+      if (wide == 0) break;
+      const double hn = std::pow(vol / want, 1.0 / wide);
+      if (!(hn > 0) || !std::isfinite(hn)) break;
+      h = hn;
+    }
+    // Clouds are rarely uniform in their box (a dense core, sparse outskirts), so h is then
+    // refined from the mean occupancy a point sees (sum of squared cell counts / points): up to
+    // two rescalings towards kKnnPointsPerCell, never above kKnnMaxCellsPerPoint cells per point.
+    std::vector<int64_t> cid(nf);
+    for (int pass = 0;; ++pass) {
+      for (;;) {  // memory bound on the cell count, whatever h came out as
+        double cells = 1;
+        for (int j = 0; j < 3; ++j) cells *= std::floor(ext[j] / h) + 1;
+        if (cells <= kKnnMaxCellsPerPoint * double(nf) + 8) break;
+        h *= 1.25;
+      }
+      inv_h = 1.0 / h;
+      slack = 1e-4 * h;
+      for (int j = 0; j < 3; ++j) dims[j] = int64_t(std::floor(ext[j] / h)) + 1;
+      const int64_t ncell = dims[0] * dims[1] * dims[2];
+      cell_start.assign(ncell + 1, 0);
+      for (int64_t t = 0; t < nf; ++t) {
+        const acc_t* p = r + fin[t] * 3;
+        const int64_t c = (cell_of(p[0], 0) * dims[1] + cell_of(p[1], 1)) * dims[2] + cell_of(p[2], 2);
+        cid[t] = c;
+        ++cell_start[c + 1];
+      }
+      double occ = 0;
+      for (int64_t c = 1; c <= ncell; ++c) occ += double(cell_start[c]) * double(cell_start[c]);
+      occ /= double(nf);
+      if (pass == 2 || occ <= 2 * kKnnPointsPerCell || ncell >= kKnnMaxCellsPerPoint * double(nf)) break;
+      h *= std::cbrt(kKnnPointsPerCell / occ);
+    }
+    const int64_t ncell = dims[0] * dims[1] * dims[2];
+    for (int64_t c = 0; c < ncell; ++c) cell_start[c + 1] += cell_start[c];
+    std::vector<int64_t> pos(cell_start.begin(), cell_start.end() - 1);
+    xs.resize(nf), ys.resize(nf), zs.resize(nf), ids.resize(nf);
+    for (int64_t t = 0; t < nf; ++t) {  // stable: ascending index within each cell
+      const int64_t s = pos[cid[t]]++;
+      const acc_t* p = r + fin[t] * 3;
+      xs[s] = p[0], ys[s] = p[1], zs[s] = p[2];
+      ids[s] = fin[t];
+    }
+  }
+
+  template <int KT>
+  void query(const acc_t* q, TopK<KT, acc_t>& top) const {
+    if (top.cap < std::numeric_limits<acc_t>::infinity()) {
+      // A bound is known: every point that can be needed lies in the box of cells spanned by
+      // the ball of that radius (cell_of is monotone), so visit that box, no rings.
+      const double rad = std::sqrt(safe_upper_bound<acc_t>(double(top.cap))) + slack;
+      int64_t c0[3], c1[3];
+      for (int j = 0; j < 3; ++j) {
+        c0[j] = cell_of(double(q[j]) - rad, j);
+        c1[j] = cell_of(double(q[j]) + rad, j);
+      }
+      visit_box(q, c0, c1, top);
+      return;
+    }
+    int64_t qc[3];
+    for (int j = 0; j < 3; ++j) qc[j] = cell_of(double(q[j]), j);
+    const int64_t rmax = std::max({qc[0], dims[0] - 1 - qc[0], qc[1], dims[1] - 1 - qc[1], qc[2], dims[2] - 1 - qc[2]});
+    for (int64_t ring = 0; ring <= rmax; ++ring) {
+      if (ring > 0) {
+        // Everything unvisited lies outside the cube of rings < `ring`, i.e. in a cell past one of
+        // its faces; such a point is at least that face's distance away, less the cell slack.
+        double o = std::numeric_limits<double>::infinity();
+        for (int j = 0; j < 3; ++j) {
+          const double qj = double(q[j]);
+          if (qc[j] - (ring - 1) > 0) o = std::min(o, qj - (lo[j] + double(qc[j] - ring + 1) * h) - slack);
+          if (qc[j] + (ring - 1) < dims[j] - 1) o = std::min(o, (lo[j] + double(qc[j] + ring) * h) - qj - slack);
+        }
+        o = std::max(o, 0.0);
+        if (safe_lower_bound<acc_t>(o * o) > double(top.bound())) return;
+      }
+      int64_t c0[3], c1[3];
+      for (int j = 0; j < 3; ++j) {
+        c0[j] = std::max<int64_t>(0, qc[j] - ring);
+        c1[j] = std::min<int64_t>(dims[j] - 1, qc[j] + ring);
+      }
+      // Cells are z-fastest, so the cells of one (x, y) over a z range are one contiguous run of
+      // points. A row or cell is skipped when even its axis-wise bound exceeds the k-th distance.
+      for (int64_t x = c0[0]; x <= c1[0]; ++x) {
+        const double ex = axis_bound(q, 0, x);
+        if (safe_lower_bound<acc_t>(ex) > double(top.bound())) continue;
+        const bool xe = x == qc[0] - ring || x == qc[0] + ring;
+        for (int64_t y = c0[1]; y <= c1[1]; ++y) {
+          const double exy = ex + axis_bound(q, 1, y);
+          if (safe_lower_bound<acc_t>(exy) > double(top.bound())) continue;
+          const int64_t row = (x * dims[1] + y) * dims[2];
+          if (xe || y == qc[1] - ring || y == qc[1] + ring) {
+            // A face row of the ring's cube: every z. The passing z form one interval (the bound
+            // grows away from the query's cell), found from both ends.
+            int64_t za = c0[2], zb = c1[2];
+            const double lim = double(top.bound());
+            while (za <= zb && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, za)) > lim) ++za;
+            while (zb >= za && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, zb)) > lim) --zb;
+            if (za <= zb) scan(q, cell_start[row + za], cell_start[row + zb + 1], top);
+          } else {
+            // Inside the cube's x-y square: only the two z ends are new.
+            for (const int64_t z : {qc[2] - ring, qc[2] + ring}) {
+              if (z < 0 || z >= dims[2]) continue;
+              if (safe_lower_bound<acc_t>(exy + axis_bound(q, 2, z)) > double(top.bound())) continue;
+              scan(q, cell_start[row + z], cell_start[row + z + 1], top);
+            }
+          }
+        }
+      }
+    }
+  }
+
+  // Every cell of the index box [c0, c1], rows and z ends pruned by the current bound.
+  template <int KT>
+  void visit_box(const acc_t* q, const int64_t* c0, const int64_t* c1, TopK<KT, acc_t>& top) const {
+    for (int64_t x = c0[0]; x <= c1[0]; ++x) {
+      const double ex = axis_bound(q, 0, x);
+      if (safe_lower_bound<acc_t>(ex) > double(top.bound())) continue;
+      for (int64_t y = c0[1]; y <= c1[1]; ++y) {
+        const double exy = ex + axis_bound(q, 1, y);
+        if (safe_lower_bound<acc_t>(exy) > double(top.bound())) continue;
+        const int64_t row = (x * dims[1] + y) * dims[2];
+        int64_t za = c0[2], zb = c1[2];
+        const double lim = double(top.bound());
+        while (za <= zb && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, za)) > lim) ++za;
+        while (zb >= za && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, zb)) > lim) --zb;
+        if (za <= zb) scan(q, cell_start[row + za], cell_start[row + zb + 1], top);
+      }
+    }
+  }
+
+  // Squared distance bound from q to the slab of cells with index c along axis j.
+  double axis_bound(const acc_t* q, int j, int64_t c) const {
+    const double qj = double(q[j]);
+    // The outermost cells also hold points past the grid's nominal edge (clamped): unbounded there.
+    const double below = c > 0 ? lo[j] + double(c) * h - slack - qj : 0.0;
+    const double above = c < dims[j] - 1 ? qj - (lo[j] + double(c + 1) * h + slack) : 0.0;
+    const double e = std::max({below, above, 0.0});
+    return e * e;
+  }
+
+  template <int KT>
+  void scan(const acc_t* q, int64_t s0, int64_t s1, TopK<KT, acc_t>& top) const {
+    acc_t bnd = top.bound();
+    for (int64_t s = s0; s < s1; ++s) {
+      const acc_t p[3] = {xs[s], ys[s], zs[s]};
+      const acc_t d = sqdist<3>(q, p);
+      if (d <= bnd) {
+        top.push(d, ids[s]);
+        bnd = top.bound();
+      }
+    }
+  }
+};
+
+template <typename acc_t, int KT>
+void brute_query(const acc_t* qq, const acc_t* rb, const acc_t* rsoa, int64_t N, int64_t nr, int64_t D,
+                 TopK<KT, acc_t>& top) {
+  if (D != 3) {
+    // A non-finite reference point gives a non-finite distance, which topk rejects.
+    for (int64_t n = 0; n < nr; ++n) top.push(point_dist(qq, rb + n * D, D), n);
+    return;
+  }
+  const acc_t* xs = rsoa;
+  const acc_t* ys = rsoa + N;
+  const acc_t* zs = rsoa + 2 * N;
+  const acc_t q0 = qq[0], q1 = qq[1], q2 = qq[2];
+  acc_t dist[kKnnRefBlock];
+  acc_t bnd = top.bound();
+  for (int64_t n0 = 0; n0 < nr; n0 += kKnnRefBlock) {
+    const int64_t len = std::min(kKnnRefBlock, nr - n0);
+    // sqdist<3>'s order: ((d0*d0) + d1*d1) + d2*d2, each rounded (no contraction, see setup.py).
+    for (int64_t t = 0; t < len; ++t) {
+      const acc_t d0 = q0 - xs[n0 + t], d1 = q1 - ys[n0 + t], d2 = q2 - zs[n0 + t];
+      dist[t] = (d0 * d0 + d1 * d1) + d2 * d2;
+    }
+    for (int64_t t = 0; t < len; ++t)
+      if (dist[t] < bnd) {  // ascending index: a tie with the k-th never enters
+        top.push(dist[t], n0 + t);
+        bnd = top.bound();
+      }
+  }
 }
 
 std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at::Tensor& ref_in, int64_t k,
@@ -39,6 +406,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
   at::Tensor rl = rlen.has_value() ? rlen->contiguous() : at::Tensor();
   const int64_t* qlp = ql.defined() ? ql.data_ptr<int64_t>() : nullptr;
   const int64_t* rlp = rl.defined() ? rl.data_ptr<int64_t>() : nullptr;
+  const bool use_grid = D == 3 && N >= kKnnGridMinRefs && k * kKnnGridMaxKShare <= N;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, query_in.scalar_type(), "knn_cpu", [&] {
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
     // One conversion pass to the accumulation dtype (also makes non-contiguous inputs contiguous).
@@ -48,49 +416,86 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
     const acc_t* rp = r.data_ptr<acc_t>();
     scalar_t* dp = dist.data_ptr<scalar_t>();
     int64_t* ip = idx.data_ptr<int64_t>();
-    const acc_t inf = std::numeric_limits<acc_t>::infinity();
-    const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, N));
+    // Brute force, D = 3: the references as [B, 3, N] so the distance loop reads unit strides.
+    const at::Tensor rsoa = (!use_grid && D == 3) ? r.transpose(1, 2).contiguous() : at::Tensor();
+    const acc_t* rsp = rsoa.defined() ? rsoa.data_ptr<acc_t>() : nullptr;
+    // D = 3 (both paths): a grid per cloud, searched by the grid path and used by both to order
+    // the queries.
+    const bool spatial = D == 3;
+    std::vector<KnnGrid<acc_t>> grids(spatial ? B : 0);
+    // The queries of each cloud in cell order (padded and non-finite ones last), so that
+    // consecutive queries are near each other and each can start from its predecessor's bound.
+    std::vector<int64_t> qorder(spatial ? B * M : 0);
+    if (spatial) {
+      at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+        std::vector<std::pair<int64_t, int64_t>> keyed;
+        for (int64_t b = b0; b < b1; ++b) {
+          const KnnGrid<acc_t>& gr = grids[b];
+          grids[b].build(rp + b * N * 3, rlp ? rlp[b] : N);
+          const int64_t nq = qlp ? qlp[b] : M;
+          keyed.clear();
+          for (int64_t m = 0; m < M; ++m) {
+            const acc_t* qq = qp + (b * M + m) * 3;
+            const bool fin = m < nq && is_finite_val(qq[0]) && is_finite_val(qq[1]) && is_finite_val(qq[2]);
+            const int64_t key = fin ? (gr.cell_of(qq[0], 0) * gr.dims[1] + gr.cell_of(qq[1], 1)) * gr.dims[2] +
+                                          gr.cell_of(qq[2], 2)
+                                    : std::numeric_limits<int64_t>::max();
+            keyed.emplace_back(key, m);
+          }
+          std::sort(keyed.begin(), keyed.end());
+          for (int64_t m = 0; m < M; ++m) qorder[b * M + m] = b * M + keyed[m].second;
+        }
+      });
+    }
+    const int64_t grain = spatial ? 64 : std::max<int64_t>(1, 4096 / std::max<int64_t>(1, N));
     auto run = [&](auto kt_tag) {
       constexpr int KT = decltype(kt_tag)::value;
       at::parallel_for(0, B * M, grain, [&](int64_t i0, int64_t i1) {
-        // KT > 0: fixed-size sorted buffer (the same insertion as the CUDA register path);
-        // KT == 0: any k, buffers sized at run time once per chunk.
-        std::vector<acc_t> bdv(KT > 0 ? 0 : k);
-        std::vector<int64_t> biv(KT > 0 ? 0 : k);
-        for (int64_t bm = i0; bm < i1; ++bm) {
+        TopK<KT, acc_t> top(k);
+        const acc_t* prev = nullptr;  // the previous query of this chunk with k neighbours ...
+        int64_t prev_b = -1;
+        double prev_kth = 0;          // ... and its k-th distance
+        for (int64_t pos = i0; pos < i1; ++pos) {
+          const int64_t bm = spatial ? qorder[pos] : pos;
           const int64_t b = bm / M, m = bm % M;
           const int64_t nq = qlp ? qlp[b] : M;
           const int64_t nr = rlp ? rlp[b] : N;
-          acc_t bdf[KT > 0 ? KT : 1];
-          int64_t bif[KT > 0 ? KT : 1];
-          acc_t* bd = KT > 0 ? bdf : bdv.data();
-          int64_t* bi = KT > 0 ? bif : biv.data();
-          const int64_t kb = KT > 0 ? KT : k;
-          for (int64_t s = 0; s < kb; ++s) {
-            bd[s] = inf;
-            bi[s] = -1;
-          }
+          top.reset();
           const acc_t* qq = qp + (b * M + m) * D;
           bool qfin = m < nq;
           for (int64_t j = 0; j < D && qfin; ++j) qfin = is_finite_val(qq[j]);
-          if (qfin) {
-            const acc_t* rb = rp + b * N * D;
-            // A non-finite reference point gives a non-finite distance, which topk rejects.
-            for (int64_t n = 0; n < nr; ++n) {
-              const acc_t d = point_dist(qq, rb + n * D, D);
-              if constexpr (KT > 0) {
-                topk_insert<KT>(bdf, bif, d, n);
-              } else {
-                topk_insert_dyn(bd, bi, k, d, n);
-              }
+          auto search = [&] {
+            if (use_grid) {
+              grids[b].query(qq, top);
+            } else {
+              brute_query(qq, rp + b * N * D, rsp ? rsp + b * 3 * N : nullptr, N, nr, D, top);
             }
+          };
+          if (qfin && spatial) {
+            if (prev && prev_b == b) {
+              // Triangle inequality: the predecessor's k neighbours are all within its k-th
+              // distance plus the step between the two queries (loosened for rounding).
+              double step = 0;
+              for (int j = 0; j < 3; ++j) step += (double(qq[j]) - double(prev[j])) * (double(qq[j]) - double(prev[j]));
+              const double r = std::sqrt(safe_upper_bound<acc_t>(prev_kth)) + std::sqrt(step);
+              const double cap = safe_upper_bound<acc_t>(r * r);
+              if (cap < double(std::numeric_limits<acc_t>::max()))  // rounded up into acc_t
+                top.cap = std::nextafter(acc_t(cap), std::numeric_limits<acc_t>::infinity());
+            }
+            search();
+            if (!top.full() && top.cap < std::numeric_limits<acc_t>::infinity()) {
+              // Fewer than k below the bound: rounding beyond the margins, or a tie exactly at it
+              // (the brute force admits only strictly closer): search again without it.
+              top.reset();
+              search();
+            }
+            prev = top.full() ? qq : nullptr;
+            prev_b = b;
+            prev_kth = top.full() ? double(top.d[0]) : 0;
+          } else if (qfin) {
+            search();
           }
-          scalar_t* dout = dp + bm * k;
-          int64_t* iout = ip + bm * k;
-          for (int64_t s = 0; s < k; ++s) {
-            iout[s] = bi[s];
-            dout[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
-          }
+          top.write(dp + bm * k, ip + bm * k);
         }
       });
     };
