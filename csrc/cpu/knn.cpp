@@ -11,9 +11,8 @@
 //  * brute force (small clouds, any D): the references are read in blocks, the distances of one
 //    query to a block are formed in a plain loop over structure-of-arrays coordinates (the
 //    compiler vectorises it), and only candidates below the current bound enter the heap;
-//  * the grid (D = 3, large clouds): a query with a bound visits the box of cells its ball spans;
-//    the first of a run visits rings of cells around its own and stops once everything unvisited
-//    is farther than its k-th neighbour. Rows and cells are skipped only when their distance
+//  * the grid (D = 3, large clouds): a query visits rings of cells around its own and stops once
+//    everything unvisited is farther than its k-th neighbour (or its starting bound). Rows and cells are skipped only when their distance
 //    bound, loosened well beyond float rounding, is strictly above the current bound, so ties are
 //    found; a query that ends with fewer than k below its starting bound searches again without.
 // Every distance is common/distance.h's sqdist in coordinate order (the same float as CUDA and
@@ -259,18 +258,6 @@ struct KnnGrid {
 
   template <int KT>
   void query(const acc_t* q, TopK<KT, acc_t>& top) const {
-    if (top.cap < std::numeric_limits<acc_t>::infinity()) {
-      // A bound is known: every point that can be needed lies in the box of cells spanned by
-      // the ball of that radius (cell_of is monotone), so visit that box, no rings.
-      const double rad = std::sqrt(safe_upper_bound<acc_t>(double(top.cap))) + slack;
-      int64_t c0[3], c1[3];
-      for (int j = 0; j < 3; ++j) {
-        c0[j] = cell_of(double(q[j]) - rad, j);
-        c1[j] = cell_of(double(q[j]) + rad, j);
-      }
-      visit_box(q, c0, c1, top);
-      return;
-    }
     int64_t qc[3];
     for (int j = 0; j < 3; ++j) qc[j] = cell_of(double(q[j]), j);
     const int64_t rmax = std::max({qc[0], dims[0] - 1 - qc[0], qc[1], dims[1] - 1 - qc[1], qc[2], dims[2] - 1 - qc[2]});
@@ -319,25 +306,6 @@ struct KnnGrid {
             }
           }
         }
-      }
-    }
-  }
-
-  // Every cell of the index box [c0, c1], rows and z ends pruned by the current bound.
-  template <int KT>
-  void visit_box(const acc_t* q, const int64_t* c0, const int64_t* c1, TopK<KT, acc_t>& top) const {
-    for (int64_t x = c0[0]; x <= c1[0]; ++x) {
-      const double ex = axis_bound(q, 0, x);
-      if (safe_lower_bound<acc_t>(ex) > double(top.bound())) continue;
-      for (int64_t y = c0[1]; y <= c1[1]; ++y) {
-        const double exy = ex + axis_bound(q, 1, y);
-        if (safe_lower_bound<acc_t>(exy) > double(top.bound())) continue;
-        const int64_t row = (x * dims[1] + y) * dims[2];
-        int64_t za = c0[2], zb = c1[2];
-        const double lim = double(top.bound());
-        while (za <= zb && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, za)) > lim) ++za;
-        while (zb >= za && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, zb)) > lim) --zb;
-        if (za <= zb) scan(q, cell_start[row + za], cell_start[row + zb + 1], top);
       }
     }
   }
