@@ -25,7 +25,8 @@ sys.path.insert(1, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from common import RESULTS_DIR, count_kernel_launches, environment, markdown_table, save_results, time_fn  # noqa: E402
 import op_cases  # noqa: E402
 
-COLUMNS = ["op", "size", "scale", "impl", "median_ms", "p90_ms", "runs", "speedup_vs_baseline", "launches"]
+COLUMNS = ["op", "size", "scale", "impl", "median_ms", "p90_ms", "runs", "speedup_vs_baseline", "launches",
+           "peer_over_ours"]
 
 
 def all_cases(device, only, quick=False):
@@ -73,6 +74,9 @@ def run_device(device: str, runs: int, only, quick: bool):
         for row in rows[-len(case.impls):]:
             if row["impl"] == "ours" and base and ours:
                 row["speedup_vs_baseline"] = f"{base['median_ms'] / ours['median_ms']:.1f}x vs {case.baseline}"
+            peer = timings.get(row["impl"]) if row["impl"] in case.meta.get("peers", ()) else None
+            if peer and ours:  # > 1: ours is faster than this peer library
+                row["peer_over_ours"] = f"{peer['median_ms'] / ours['median_ms']:.2f}"
         print(markdown_table(rows[-len(case.impls):], COLUMNS).split("\n", 2)[-1], flush=True)
     return rows
 

@@ -163,3 +163,55 @@ def test_results_default_to_an_untracked_folder():
     assert common.RESULTS_DIR == os.path.join(ROOT, "runs", "benchmarks")
     with open(os.path.join(ROOT, ".gitignore")) as f:
         assert "/runs/" in f.read().split()
+
+
+def _fpsample_equal_to_ours(p, k, theirs):
+    """fpsample's bucket FPS starts from its own reordering's point 0: ours started at its first
+    pick must then pick the same points in the same order (both are exact FPS)."""
+    import fourdrvo_ops
+    for b, t in enumerate(theirs):
+        t = torch.as_tensor(t.astype("int64"))
+        ours = fourdrvo_ops.furthest_point_sample(p[b:b + 1], k, None, t[:1])[0]
+        assert torch.equal(ours, t), b
+
+
+@pytest.mark.parametrize("peer", ["torch_cluster", "fpsample"])
+def test_cpu_peer_rows_run_and_agree_with_ours(peer):
+    """The rows of benchmarks/op_cases/cpu_peers.py (present only where the peer is installed) run
+    and compute what ours computes: a peer row that measures something else would be a wrong
+    comparison."""
+    pytest.importorskip(peer)
+    from benchmarks.op_cases import cpu_peers
+    rows = [c for c in cpu_peers.cases("cpu", ("radar",)) if peer in c.impls]
+    assert rows, f"{peer} is installed but no radar case of cpu_peers has a {peer} row"
+    for case in rows:
+        assert peer in case.meta["peers"]
+        ours, theirs = case.impls["ours"](), case.impls[peer]()
+        if case.op == "knn":  # torch_cluster: [2, E] edges, the same neighbour sets as ours
+            _, idx = ours
+            B, M, k = idx.shape
+            col = theirs[1].view(B, M, k) - (torch.arange(B) * idx.shape[1])[:, None, None]
+            assert torch.equal(col.sort(-1).values, idx.sort(-1).values), case.size
+        elif peer == "fpsample":
+            (p,) = case.meta["inputs"]
+            _fpsample_equal_to_ours(p, ours.shape[1], theirs)
+        else:  # torch_cluster fps: flat indices, the batch's clouds one after the other
+            (p,) = case.meta["inputs"]
+            B, k = ours.shape
+            assert torch.equal(theirs.view(B, k) - torch.arange(B)[:, None] * p.shape[1], ours), case.size
+
+
+@pytest.mark.parametrize("peer,op", [("torch_cluster", "knn"), ("fpsample", "fps")])
+def test_bench_ops_cpu_puts_peer_over_ours_beside_each_peer_row(peer, op, tmp_path, monkeypatch):
+    pytest.importorskip(peer)
+    import json
+
+    from benchmarks import bench_ops
+    real = bench_ops.time_fn
+    monkeypatch.setattr(bench_ops, "time_fn",
+                        lambda fn, device, **kw: real(fn, device, runs=2, warmup=1, min_runs=2, budget_s=0.05))
+    assert bench_ops.main(["--device", "cpu", "--quick", "--only", op, "--out", str(tmp_path)]) == 0
+    (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
+    rows = [r for r in json.loads(js.read_text())["rows"] if r["impl"] == peer and "threads=" in r["size"]]
+    assert rows, f"no cpu_peers row of {peer}"
+    assert all(float(r["peer_over_ours"]) > 0 for r in rows), rows
