@@ -53,6 +53,10 @@ constexpr int64_t kKnnGridMaxKShare = 8;  // grid only when k * kKnnGridMaxKShar
 // about what k = 16 needs (1, 2, 4 and 8 were within the machine's noise at 4 x 4096^2, k = 16;
 // 1 was slower at 8 x 4096^2).
 constexpr double kKnnPointsPerCell = 2.0;
+// Calls with fewer queries in all (D = 3) run on one thread: each parallel region waits for its
+// slowest thread, and on the shared 2-core benchmark machine 8 x 256 queries (k = 16, 256
+// references) took 6.0 ms on one thread and 12.0 ms on two.
+constexpr int64_t kKnnMinParallelQueries = 4096;
 // Memory bound of the grid: cells per reference point at most (empty cells cost 8 bytes each).
 constexpr double kKnnMaxCellsPerPoint = 4.0;
 
@@ -395,7 +399,8 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
     // consecutive queries are near each other and each can start from its predecessor's bound.
     std::vector<int64_t> qorder(spatial ? B * M : 0);
     if (spatial) {
-      at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      at::parallel_for(0, B, std::max<int64_t>(1, kKnnMinParallelQueries / std::max<int64_t>(1, M)),
+                       [&](int64_t b0, int64_t b1) {
         std::vector<std::pair<int64_t, int64_t>> keyed;
         for (int64_t b = b0; b < b1; ++b) {
           const KnnGrid<acc_t>& gr = grids[b];
@@ -415,7 +420,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
         }
       });
     }
-    const int64_t grain = spatial ? 64 : std::max<int64_t>(1, 4096 / std::max<int64_t>(1, N));
+    const int64_t grain = std::max<int64_t>(spatial ? kKnnMinParallelQueries : 1, 4096 / std::max<int64_t>(1, N));
     auto run = [&](auto kt_tag) {
       constexpr int KT = decltype(kt_tag)::value;
       at::parallel_for(0, B * M, grain, [&](int64_t i0, int64_t i1) {
