@@ -37,11 +37,13 @@ pip="$tmp/venv/bin/pip"
 echo "newest versions installed:"
 "$pip" freeze | grep -iE '^(numpy|opencv-python-headless|matplotlib|kiss-icp|small[-_]gicp|safetensors|tqdm|pyyaml|ninja|pytest|scipy|evo|hypothesis|setuptools|torch)==' | sed 's/^/  /'
 echo "differences from constraints.txt:"
-"$pip" freeze | python - constraints.txt <<'PY'
+# the freeze goes through a file: the script itself is python's stdin (the here-document)
+"$pip" freeze > "$tmp/freeze.txt"
+python - constraints.txt "$tmp/freeze.txt" <<'PY'
 import sys
 norm = lambda n: n.lower().replace("_", "-")
 pins = dict(norm(l.strip()).split("==", 1) for l in open(sys.argv[1]) if "==" in l and not l.startswith("#"))
-for line in sys.stdin:
+for line in open(sys.argv[2]):
     if "==" in line:
         name, ver = line.strip().split("==", 1)
         if norm(name) in pins and pins[norm(name)] != ver:
