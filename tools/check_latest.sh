@@ -46,7 +46,7 @@ pins = dict(norm(l.strip()).split("==", 1) for l in open(sys.argv[1]) if "==" in
 for line in open(sys.argv[2]):
     if "==" in line:
         name, ver = line.strip().split("==", 1)
-        if norm(name) in pins and pins[norm(name)] != ver:
+        if norm(name) in pins and pins[norm(name)] != ver.split("+")[0]:  # torch's "+cpu" is no drift
             print(f"  {name}: tested {pins[norm(name)]}, newest {ver}")
 PY
 (cd "$tmp/src" && MAX_JOBS=${MAX_JOBS:-2} "$pip" install -q --no-build-isolation --no-deps -e .)
