@@ -271,4 +271,6 @@ def test_cluster_faces_agree_with_torch_cluster():
         theirs = torch_cluster.knn(x, y, k, bx, by)
         assert ours.shape == theirs.shape and torch.equal(ours[0], theirs[0]), k
         # torch_cluster's CPU order within one query's neighbours is its search's; compare them as sets
-        assert torch.equal(ours[1].reshape(-1, k).sort(1).values, theirs[1].reshape(-1, k).sort(1).values), k
+        # (a query of an example with fewer than k points has fewer edges: key the edges by (row, col))
+        key = lambda e: (e[0] * len(x) + e[1]).sort().values  # noqa: E731
+        assert torch.equal(key(ours), key(theirs)), k
