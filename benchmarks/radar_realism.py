@@ -166,10 +166,30 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--write", default=None, help="also write the test set (VoD layout, images) to this folder")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field of the base radar profile (calibration runs), e.g. --set sigma_el_deg=1.0")
     args = ap.parse_args()
-    from dataclasses import replace
+    from dataclasses import fields, replace
 
     from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset, load_clip_specs
+    from fourdrvo.data.synthetic.radar import PROFILES
+
+    base = PROFILES["vod"]
+    overrides = {}
+    known = {f.name: f for f in fields(base)}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or key not in known or key == "name":
+            print(f"radar_realism: error: --set {item!r}: expected FIELD=VALUE with FIELD one of "
+                  f"{sorted(k for k in known if k != 'name')}", file=sys.stderr)
+            return 2
+        try:
+            cur = getattr(base, key)
+            overrides[key] = tuple(type(cur[0])(v) for v in value.split(",")) if isinstance(cur, tuple) else \
+                type(cur)(value)
+        except ValueError:
+            print(f"radar_realism: error: --set {item!r}: {value!r} is not a valid {key}", file=sys.stderr)
+            return 2
 
     try:
         specs = load_clip_specs(args.testset)
@@ -180,7 +200,9 @@ def main() -> int:
         specs = specs[:args.clips]
     if args.frames:
         specs = [replace(s, n_frames=min(s.n_frames, args.frames)) for s in specs]
-    cfg = SynthConfig(clip_specs=specs, lidar_points=0)
+    cfg = SynthConfig(clip_specs=specs, lidar_points=0, profile=replace(base, **overrides) if overrides else "vod")
+    if overrides:
+        print("radar profile overrides:", ", ".join(f"{k}={v}" for k, v in overrides.items()))
     t0 = time.perf_counter()
     tasks = [(cfg, c) for c in range(cfg.n_clips)]
     if args.workers > 1:

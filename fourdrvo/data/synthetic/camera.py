@@ -170,6 +170,17 @@ class Renderer:
         clouds = cv2.resize(_periodic_noise(rng, 64, 96, 1.2), (W, H), interpolation=cv2.INTER_CUBIC)
         self.sky = np.clip(np.broadcast_to(sky, (H, W, 3)) + 18 * clouds[..., None], 0, 255).astype(np.uint8)
         self.exposure = rng.uniform(0.85, 1.1)
+        # the static geometry as arrays, built once: each frame then culls, transforms and clips
+        # all of it with a few array operations instead of per-polygon Python
+        sc = scene
+        n_w = len(sc.wall_p0)
+        z = np.zeros(n_w)
+        self._wall_quads = np.stack([np.stack([sc.wall_p0[:, 0], sc.wall_p0[:, 1], z], 1),
+                                     np.stack([sc.wall_p1[:, 0], sc.wall_p1[:, 1], z], 1),
+                                     np.stack([sc.wall_p1[:, 0], sc.wall_p1[:, 1], sc.wall_h], 1),
+                                     np.stack([sc.wall_p0[:, 0], sc.wall_p0[:, 1], sc.wall_h], 1)], 1) \
+            if n_w else np.zeros((0, 4, 3))
+        self._static_faces = self._face_table(sc.box_c, sc.box_yaw, sc.box_dims, sc.box_kind, sc.box_color)
 
     # ------------------------------------------------------------------ drawing primitives
     def _project(self, Pc):
@@ -186,7 +197,7 @@ class Renderer:
         m = np.zeros((h, w), np.uint8)
         pts = np.round((uv - (x0, y0)) * 16).astype(np.int32)
         cv2.fillConvexPoly(m, pts, 1, lineType=cv2.LINE_8, shift=4)
-        return m.view(bool)
+        return m
 
     def _textured(self, img, Pc, O_c, U_c, V_c, pyr, ppm, shade, depth_for_level, aniso=1.0):
         """Draw a clipped camera-frame polygon ``Pc`` of the plane ``X = O + a U + b V`` (a, b in
@@ -205,9 +216,8 @@ class Renderer:
         warped = cv2.warpPerspective(pyr[L], Hm, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         if shade != 1.0:
             warped = cv2.convertScaleAbs(warped, alpha=shade)
-        m = self._mask(uv, x0, y0, w, h)
         roi = img[y0:y1, x0:x1]
-        np.copyto(roi, warped, where=m[..., None])
+        cv2.copyTo(warped, self._mask(uv, x0, y0, w, h), roi)   # in place: roi is a view of img
 
     def _flat(self, img, Pc, color):
         uv = self._project(Pc)
@@ -255,32 +265,28 @@ class Renderer:
         # vertical polygons, sorted far to near
         items = []     # (depth, kind, payload)
         rng_cull = 130.0
-        for i in range(len(sc.wall_p0)):
-            p0, p1 = sc.wall_p0[i], sc.wall_p1[i]
-            if min(np.linalg.norm(p0 - cam[:2]), np.linalg.norm(p1 - cam[:2])) > rng_cull:
-                continue
-            h = sc.wall_h[i]
-            quad = np.array([[p0[0], p0[1], 0.0], [p1[0], p1[1], 0.0], [p1[0], p1[1], h], [p0[0], p0[1], h]])
-            Pc = _clip(to_c(quad), NEAR, FAR)
-            if len(Pc) < 3:
-                continue
-            items.append((float(Pc[:, 2].mean()), "wall", (i, Pc)))
-        boxes = [(sc.box_c[i], sc.box_yaw[i], sc.box_dims[i], sc.box_kind[i], sc.box_color[i]) for i in range(len(sc.box_c))]
+        if len(self._wall_quads):
+            near_w = np.minimum(np.linalg.norm(sc.wall_p0 - cam[:2], axis=1),
+                                np.linalg.norm(sc.wall_p1 - cam[:2], axis=1)) <= rng_cull
+            idx = np.nonzero(near_w)[0]
+            for i, Pc in zip(idx, self._clipped(self._wall_quads[idx] @ R.T + tr)):
+                if Pc is not None:
+                    items.append((float(Pc[:, 2].mean()), "wall", (int(i), Pc)))
+        faces, normals, colors, owner_c = self._static_faces
         if len(sc.mov_s0):
             mc, myaw, _, _ = sc.mover_state(t)
-            boxes += [(mc[i], myaw[i], sc.mov_dims[i], sc.mov_kind[i], sc.mov_color[i]) for i in range(len(mc))]
-        for c, yaw, dims, kind, color in boxes:
-            if np.linalg.norm(c - cam[:2]) > rng_cull:
-                continue
-            for (cx, cy), ang, (l, w), z0, z1, col in self._box_parts(c, yaw, dims, kind, color):
-                for face, n in self._box_faces(cx, cy, ang, l, w, z0, z1):
-                    if n @ (cam - face.mean(0)) <= 0:        # back-face culling
-                        continue
-                    Pc = _clip(to_c(face), NEAR, FAR)
-                    if len(Pc) < 3:
-                        continue
-                    shade = 0.55 + 0.45 * max(0.0, float(n @ SUN))
-                    items.append((float(Pc[:, 2].mean()), "flat", (Pc, np.asarray(col, float) * shade)))
+            mf = self._face_table(mc, myaw, sc.mov_dims, sc.mov_kind, sc.mov_color)
+            faces, normals, colors, owner_c = (np.concatenate([a, b]) for a, b in
+                                               zip((faces, normals, colors, owner_c), mf))
+        if len(faces):
+            # distance culling by the owning object's centre, then back-face culling
+            vis = np.linalg.norm(owner_c - cam[:2], axis=1) <= rng_cull
+            vis &= np.einsum("fj,fj->f", normals, cam[None] - faces.mean(1)) > 0
+            idx = np.nonzero(vis)[0]
+            shade = 0.55 + 0.45 * np.maximum(0.0, normals[idx] @ SUN)
+            for j, Pc in enumerate(self._clipped(faces[idx] @ R.T + tr)):
+                if Pc is not None:
+                    items.append((float(Pc[:, 2].mean()), "flat", (Pc, colors[idx[j]] * shade[j])))
         items.sort(key=lambda it: -it[0])
         for depth, kind, payload in items:
             if kind == "flat":
@@ -302,6 +308,31 @@ class Renderer:
         if self.exposure != 1.0:
             img = cv2.convertScaleAbs(img, alpha=self.exposure)
         return img
+
+    @staticmethod
+    def _clipped(polys: np.ndarray):
+        """Camera-frame polygons ``[F, n, 3]`` clipped to NEAR <= z <= FAR: one array per polygon,
+        None where fewer than 3 vertices remain (the common all-inside case is not clipped)."""
+        z = polys[..., 2]
+        inside = (z >= NEAR).all(1) & (z <= FAR).all(1)
+        out = []
+        for f in range(len(polys)):
+            P = polys[f] if inside[f] else _clip(polys[f], NEAR, FAR)
+            out.append(P if len(P) >= 3 else None)
+        return out
+
+    def _face_table(self, centers, yaws, dims, kinds, colors):
+        """Every face of the objects as arrays in the painting order of the object list (object,
+        part, face): world quads ``[F, 4, 3]``, outward normals ``[F, 3]``, part colours ``[F, 3]``
+        and the owning object's centre ``[F, 2]`` (used for distance culling)."""
+        quads, normals, cols, owners = [], [], [], []
+        for c, yaw, d, kind, color in zip(centers, yaws, dims, kinds, colors):
+            for (cx, cy), ang, (l, w), z0, z1, col in self._box_parts(c, yaw, d, kind, color):
+                for face, n in self._box_faces(cx, cy, ang, l, w, z0, z1):
+                    quads.append(face); normals.append(n); cols.append(np.asarray(col, float)); owners.append(c)
+        if not quads:
+            return np.zeros((0, 4, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2))
+        return np.array(quads), np.array(normals), np.array(cols), np.array(owners, dtype=float)
 
     @staticmethod
     def _box_parts(c, yaw, dims, kind, color):

@@ -206,14 +206,15 @@ class CameraLook:
         if self.blur > 0.05:
             img = cv2.GaussianBlur(img, (0, 0), self.blur)
         lut = np.arange(256, dtype=np.float64) / 255.0
-        out = []
-        for ch in range(3):
-            t = np.clip(255.0 * (lut ** self.gamma) * self.gain * self.colour[ch], 0, 255).astype(np.uint8)
-            out.append(cv2.LUT(img[..., ch], t))
-        img = cv2.merge(out)
+        # one 3-channel table: cv2.LUT maps each channel through its own column
+        table = np.stack([np.clip(255.0 * (lut ** self.gamma) * self.gain * self.colour[ch], 0, 255).astype(np.uint8)
+                          for ch in range(3)], axis=1)
+        img = cv2.LUT(img, table[:, None, :])
         if self.noise > 0.05:
             n = rng.normal(0.0, self.noise, img.shape[:2]).astype(np.float32)
-            img = cv2.add(img.astype(np.float32), n[..., None].repeat(3, axis=2)).clip(0, 255).astype(np.uint8)
+            out = img.astype(np.float32)
+            out += n[..., None]
+            img = np.clip(out, 0, 255, out=out).astype(np.uint8)
         return img
 
 
