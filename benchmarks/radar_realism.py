@@ -31,6 +31,13 @@ import numpy as np  # noqa: E402
 METHODS = ("icp-po2po", "icp-po2pl", "gicp")
 #: 4DRVO-Net paper, Table I (View-of-Delft test sequences 03 04 09 17 19 22 24): mean t_rel (m/m), r_rel (deg/m)
 PUBLISHED = {"icp-po2po": (0.43, 1.37), "icp-po2pl": (0.76, 1.93), "gicp": (0.38, 0.51)}
+#: ... and per sequence (t_rel, r_rel), same table: one sequence (19) dominates the ICP means
+VOD_SEQUENCES = ("03", "04", "09", "17", "19", "22", "24")
+PUBLISHED_PER_SEQUENCE = {
+    "icp-po2po": ((0.39, 1.00), (0.21, 1.14), (0.15, 0.72), (0.16, 0.53), (1.40, 4.70), (0.44, 0.76), (0.24, 0.77)),
+    "icp-po2pl": ((0.42, 2.19), (0.37, 1.83), (0.50, 1.32), (0.23, 0.68), (3.04, 5.62), (0.42, 1.20), (0.35, 0.67)),
+    "gicp": ((0.46, 0.68), (0.30, 0.39), (0.51, 0.32), (0.40, 0.10), (0.51, 1.23), (0.34, 0.57), (0.15, 0.30)),
+}
 #: notes/model-and-data.md 1.2, 3.5: VoD per-scan facts and the test split's zero-motion floor
 VOD_FACTS = {"points after crop": "181-223 (examples); ~180-300", "range p50 (m)": "18-34", "range p95 (m)": "58-85",
              "zero-motion floor": "0.93 / 1.30"}
@@ -89,7 +96,7 @@ def clip_scans(cfg, c: int):
 
 def evaluate_clip(args):
     """One clip: scans, the three baselines, the zero-motion floor -> a result dict."""
-    cfg, c = args
+    cfg, c, initial_guess = args
     from fourdrvo.baselines import make_baseline, run_baseline
     from fourdrvo.eval.metrics import relative_errors, zero_motion_floor
 
@@ -101,7 +108,7 @@ def evaluate_clip(args):
            "lever_arm": sim.rig.lever_arm, "stats": stats, "zero_motion": (zm.t_rel, zm.r_rel), "methods": {},
            "sim_s_per_frame": t_sim / sim.n_frames}
     for m in METHODS:
-        run = run_baseline(make_baseline(m), frames)
+        run = run_baseline(make_baseline(m), frames, initial_guess=initial_guess)
         P = np.empty((len(frames), 4, 4))
         P[0] = np.eye(4)
         for k in range(len(frames) - 1):
@@ -137,6 +144,15 @@ def report(results) -> dict:
         ok = lambda d: "ok" if abs(d) <= TOLERANCE else "off"
         print(f"{m:10s} {t:6.3f} {pt:5.2f} {dt:+6.0%} {ok(dt):3s} {rr:6.3f} {pr:5.2f} {dr:+6.0%} {ok(dr)}")
         summary["methods"][m] = {"t_rel": t, "r_rel": rr, "published": [pt, pr], "dev_t": dt, "dev_r": dr}
+    # the VoD means hang on one sequence: the medians over clips beside VoD's medians over sequences
+    print("\nmedian over clips beside the median over VoD's 7 test sequences (same table; sequence 19 "
+          "is the ICPs' outlier, 1.40 / 4.70 and 3.04 / 5.62):")
+    for m in METHODS:
+        t = float(np.nanmedian([r["methods"][m][0] for r in results]))
+        rr = float(np.nanmedian([r["methods"][m][1] for r in results]))
+        pt, pr = np.median(np.array(PUBLISHED_PER_SEQUENCE[m]), axis=0)
+        print(f"{m:10s} {t:6.3f} {pt:5.2f} {t / pt - 1:+6.0%}       {rr:6.3f} {pr:5.2f} {rr / pr - 1:+6.0%}")
+        summary["methods"][m].update(median_t_rel=t, median_r_rel=rr, published_median=[float(pt), float(pr)])
     zt = mean([r["zero_motion"][0] for r in results]); zr = mean([r["zero_motion"][1] for r in results])
     print(f"{'zero':10s} {zt:6.3f} {0.93:5.2f} {zt / 0.93 - 1:+6.0%}     {zr:6.3f} {1.30:5.2f} {zr / 1.30 - 1:+6.0%}")
     summary["zero_motion"] = [zt, zr]
@@ -166,6 +182,9 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--write", default=None, help="also write the test set (VoD layout, images) to this folder")
+    ap.add_argument("--initial-guess", choices=("constant-velocity", "identity"), default="constant-velocity",
+                    help="each pair's initial guess: the previous estimate (the default, as fourdrvo baselines) "
+                         "or the identity (no motion prior)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a field of the base radar profile (calibration runs), e.g. --set sigma_el_deg=1.0")
     args = ap.parse_args()
@@ -204,7 +223,7 @@ def main() -> int:
     if overrides:
         print("radar profile overrides:", ", ".join(f"{k}={v}" for k, v in overrides.items()))
     t0 = time.perf_counter()
-    tasks = [(cfg, c) for c in range(cfg.n_clips)]
+    tasks = [(cfg, c, args.initial_guess) for c in range(cfg.n_clips)]
     if args.workers > 1:
         with ProcessPoolExecutor(args.workers) as ex:
             results = list(ex.map(evaluate_clip, tasks))

@@ -230,6 +230,11 @@ def test_runner_uses_constant_velocity_guess(clip):
     assert np.array_equal(seen[0], np.eye(4))
     for k in range(1, 4):
         assert np.array_equal(seen[k], run.rel[k - 1])
+    seen.clear()
+    B.run_baseline(Recorder(), frames[:5], initial_guess="identity")
+    assert len(seen) == 4 and all(np.array_equal(s, np.eye(4)) for s in seen)
+    with pytest.raises(ValueError, match="initial_guess"):
+        B.run_baseline(Recorder(), frames[:5], initial_guess="previous")
 
 
 # ------------------------------------------------------------------------------------------------

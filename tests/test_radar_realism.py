@@ -226,3 +226,17 @@ def test_synth_writes_a_seeds_file_as_a_test_split(tmp_path):
     path.write_text(json.dumps(spec))
     with pytest.raises(ValueError, match="below TEST_SEED_BASE"):
         load_clip_specs(str(path))
+
+
+def test_calibration_targets_are_the_papers_table():
+    """The calibration script's published means are the means of its per-sequence VoD table (both
+    transcribed from 4DRVO-Net's Table I)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("radar_realism", os.path.join(ROOT, "benchmarks", "radar_realism.py"))
+    rr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rr)
+    assert set(rr.PUBLISHED) == set(rr.PUBLISHED_PER_SEQUENCE) == set(rr.METHODS)
+    for m, per_seq in rr.PUBLISHED_PER_SEQUENCE.items():
+        assert len(per_seq) == len(rr.VOD_SEQUENCES)
+        assert np.allclose(np.mean(per_seq, axis=0), rr.PUBLISHED[m], atol=0.006), m

@@ -2,7 +2,8 @@
 :func:`runtime_summary`.
 
 Each pair gets the previous estimate as a constant-velocity initial guess (identity for the first
-pair); every ``estimate`` call is timed with ``time.perf_counter``.
+pair; ``initial_guess="identity"`` gives every pair the identity, the protocol of scan-matching
+results that assume no motion prior); every ``estimate`` call is timed with ``time.perf_counter``.
 """
 from __future__ import annotations
 
@@ -30,16 +31,20 @@ class BaselineRun:
 
 def run_baseline(baseline: Baseline, frames: Sequence[np.ndarray], dt: Union[float, Sequence[float]] = DEFAULT_DT,
                  progress: bool = False, desc: Optional[str] = None,
-                 rig: Optional[Mapping[str, float]] = None) -> BaselineRun:
+                 rig: Optional[Mapping[str, float]] = None,
+                 initial_guess: str = "constant-velocity") -> BaselineRun:
     """Run ``baseline`` over consecutive pairs of ``frames`` (each ``[N_k, 5] = x, y, z, v_r, RCS``).
 
     The initial guess of pair k is the estimate of pair k-1 (constant velocity; identity for the
     first pair). ``dt`` is one interval (s) or ``n-1`` of them. ``rig`` holds the sequence's
     sensor-rig facts (e.g. ``{"lever_arm": 1.2}`` for ``doppler-ackermann``), handed to
     :meth:`Baseline.configure_rig` after ``reset``; None restores the baseline's own settings.
+    ``initial_guess``: ``"constant-velocity"`` (the default, above) or ``"identity"`` (every pair).
     Raises ``ValueError`` for fewer than two frames or a malformed frame (the message names
     ``frames[i]``).
     """
+    if initial_guess not in ("constant-velocity", "identity"):
+        raise ValueError(f"initial_guess: expected 'constant-velocity' or 'identity', got {initial_guess!r}")
     n = len(frames)
     if n < 2:
         raise ValueError(f"frames: need at least 2 frames to estimate motion, got {n}")
@@ -64,7 +69,7 @@ def run_baseline(baseline: Baseline, frames: Sequence[np.ndarray], dt: Union[flo
         times[k] = time.perf_counter() - t0
         rel[k] = T
         conv[k] = bool(getattr(baseline, "last_converged", True))
-        init = T
+        init = T if initial_guess == "constant-velocity" else np.eye(4)
     return BaselineRun(baseline.name, rel, times, conv, baseline.settings())
 
 
