@@ -6,11 +6,14 @@
   is visible); MAX_JOBS is honoured by torch's ninja build. DEBUG=1 builds with -O0 -g.
 * Build with ``pip install --no-build-isolation .`` so the extension is compiled against the torch
   that is installed (torch is not a build requirement on purpose).
-* The compiled ops load only into the torch minor they were built against, so the package's
-  metadata says so: the dependencies pin ``torch>=X.Y.Z,<X.(Y+1)`` of the building torch and the
-  version carries a local segment naming torch and CUDA (``0.1.0+pt213cpu``, ``0.1.0+pt211cu130``),
-  as torch_cluster's and pytorch3d's per-build wheels do. FOURDRVO_NO_LOCAL_VERSION=1 gives the
-  plain version (an index that refuses local versions); the torch pin stays.
+* The compiled ops use only the LibTorch stable ABI of torch STABLE_ABI_MIN (TORCH_TARGET_VERSION)
+  and the limited Python C API (an abi3 module), so one build loads into that torch and every later
+  one, on every CPython from 3.10. The metadata allows exactly the torch range the wheel was tested
+  with (tools/cross_torch_check.sh): ``torch>=STABLE_ABI_MIN,<TESTED_MAX+1``, whatever torch (at
+  least STABLE_ABI_MIN) builds it. The version carries a local segment naming the kind of build,
+  ``0.1.0+cpu`` or ``0.1.0+cu130`` (the CUDA the kernels were compiled for: a CUDA build needs a
+  CUDA torch of that CUDA major). FOURDRVO_NO_LOCAL_VERSION=1 gives the plain version (an index that
+  refuses local versions); the torch pin stays.
 * Release builds (no DEBUG) strip the compiled library: the debug info is most of its size.
 """
 import glob
@@ -39,6 +42,14 @@ except ImportError as exc:  # fail loudly: a wheel must never silently lack its 
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 BASE_VERSION = "0.1.0"
+# The oldest torch the compiled ops load into: the LibTorch stable ABI version they target
+# (TORCH_TARGET_VERSION, torch/csrc/stable/version.h: major << 56 | minor << 48).
+STABLE_ABI_MIN = (2, 11)
+STABLE_ABI_TARGET = f"0x{(STABLE_ABI_MIN[0] << 56) | (STABLE_ABI_MIN[1] << 48):016x}"
+# The newest torch minor the wheel was tested with (tools/cross_torch_check.sh): the pin's upper bound.
+TESTED_MAX = (2, 14)
+# CPython 3.10 (pyproject's requires-python), as Py_LIMITED_API spells it.
+PY_LIMITED_API = "0x030A0000"
 
 
 def _requirements() -> dict:
@@ -70,18 +81,25 @@ def _release(version: str) -> tuple:
     return int(m.group(1)), int(m.group(2)), int(m.group(3) or 0)
 
 
-def torch_pin(version: str) -> str:
-    """``torch>=X.Y.Z,<X.(Y+1)`` for the building torch ``version`` (local part dropped): the minor
-    whose C++ ABI the compiled ops need, the same rule as fourdrvo_ops._loader's import check."""
-    major, minor, patch = _release(version)
-    return f"torch>={major}.{minor}.{patch},<{major}.{minor + 1}"
+def torch_pin() -> str:
+    """``torch>=2.11,<2.15``: from the stable ABI release the ops target (the oldest torch they load
+    into, the lower bound of fourdrvo_ops._loader's import check) to the newest minor they were
+    tested with."""
+    return (f"torch>={STABLE_ABI_MIN[0]}.{STABLE_ABI_MIN[1]},"
+            f"<{TESTED_MAX[0]}.{TESTED_MAX[1] + 1}")
 
 
-def local_tag(version: str, cuda) -> str:
-    """``pt213cpu`` / ``pt211cu130``: torch major+minor and the CUDA the kernels were compiled for
+def local_tag(cuda) -> str:
+    """``cpu`` / ``cu130``: the kind of build, named by the CUDA the kernels were compiled for
     (``cuda`` as torch.version.cuda, e.g. "13.0", or None for a CPU-only build)."""
-    major, minor, _ = _release(version)
-    return f"pt{major}{minor}" + (("cu" + cuda.replace(".", "")) if cuda else "cpu")
+    return ("cu" + cuda.replace(".", "")) if cuda else "cpu"
+
+
+def _check_building_torch(version: str) -> None:
+    """The stable ABI headers of an older torch lack the release the sources target."""
+    if _release(version)[:2] < STABLE_ABI_MIN:
+        sys.exit(f"fourdrvo: building needs torch >= {STABLE_ABI_MIN[0]}.{STABLE_ABI_MIN[1]} (the LibTorch "
+                 f"stable ABI the ops target); this is torch {version}")
 
 
 def _flag(name: str) -> bool:
@@ -101,22 +119,23 @@ def _want_cuda() -> bool:
 
 
 def main() -> None:
+    _check_building_torch(torch.__version__)
     debug = _flag("DEBUG")
     use_cuda = _want_cuda()
     sources = sorted(glob.glob(os.path.join("csrc", "*.cpp")) + glob.glob(os.path.join("csrc", "cpu", "*.cpp")))
     cxx = ["-O0", "-g"] if debug else ["-O3"]
     # No FMA contraction: CPU and CUDA must compute bit-identical distances so that FPS/KNN indices agree.
     cxx += ["-std=c++20", "-ffp-contract=off", "-fvisibility=hidden"]
-    # at::parallel_for is an inline `#pragma omp parallel` (ATen/ParallelOpenMP.h): without -fopenmp
-    # the pragma is ignored and every CPU kernel runs on one thread whatever torch.set_num_threads
-    # says. Linking with -fopenmp resolves libgomp.so.1 to the copy torch has already loaded (same
-    # soname), so the kernels share torch's OpenMP thread pool.
-    openmp = [] if sys.platform == "darwin" else ["-fopenmp"]
-    cxx += openmp
+    # The CPU kernels parallelise through the stable ABI's torch_parallel_for, i.e. on torch's own
+    # intra-op thread pool, so the library needs no OpenMP of its own.
     # The linker drops the debug info and local symbols (the library's own exports stay): without it
     # the CPU library is mostly DWARF. macOS's ld has no -s; DEBUG=1 keeps everything.
-    link = openmp + ([] if debug or sys.platform == "darwin" else ["-s"])
-    define_macros = [("TORCH_VERSION_BUILT", f'"{torch.__version__}"')]
+    link = [] if debug or sys.platform == "darwin" else ["-s"]
+    define_macros = [("TORCH_VERSION_BUILT", f'"{torch.__version__}"'),
+                     # the stable ABI of this release and nothing newer: the oldest torch the build loads into
+                     ("TORCH_TARGET_VERSION", STABLE_ABI_TARGET),
+                     # the limited Python C API: one abi3 module for every CPython from PY_LIMITED_API on
+                     ("Py_LIMITED_API", PY_LIMITED_API)]
     if use_cuda:
         if not os.environ.get("TORCH_CUDA_ARCH_LIST") and not torch.cuda.is_available():
             os.environ["TORCH_CUDA_ARCH_LIST"] = "9.0"
@@ -128,10 +147,11 @@ def main() -> None:
             # CUDA 13 gives __global__ functions hidden visibility by default; torch's op
             # registration needs the templates' stubs visible across the shared object.
             nvcc += ["--device-entity-has-hidden-visibility=false", "-static-global-template-stub=false"]
-        define_macros += [("FOURDRVO_WITH_CUDA", None),
+        # USE_CUDA: the CUDA part of the C shim (aoti_torch_get_current_cuda_stream)
+        define_macros += [("FOURDRVO_WITH_CUDA", None), ("USE_CUDA", None),
                           ("FOURDRVO_CUDA_ARCHS", f'"{os.environ.get("TORCH_CUDA_ARCH_LIST", "")}"')]
         ext = CUDAExtension(
-            "fourdrvo_ops._C", sources,
+            "fourdrvo_ops._C", sources, py_limited_api=True,
             include_dirs=[os.path.join(ROOT, "csrc")],
             define_macros=define_macros,
             extra_compile_args={"cxx": cxx, "nvcc": nvcc},
@@ -139,7 +159,7 @@ def main() -> None:
         )
     else:
         ext = CppExtension(
-            "fourdrvo_ops._C", sources,
+            "fourdrvo_ops._C", sources, py_limited_api=True,
             include_dirs=[os.path.join(ROOT, "csrc")],
             define_macros=define_macros,
             extra_compile_args={"cxx": cxx},
@@ -150,12 +170,13 @@ def main() -> None:
     reqs = _requirements()
     version = BASE_VERSION
     if not _flag("FOURDRVO_NO_LOCAL_VERSION"):
-        version += "+" + local_tag(torch.__version__, torch.version.cuda if use_cuda else None)
+        version += "+" + local_tag(torch.version.cuda if use_cuda else None)
     setup(
         version=version,
-        install_requires=[torch_pin(torch.__version__)] + reqs["runtime"],
+        install_requires=[torch_pin()] + reqs["runtime"],
         extras_require={"test": reqs["test"]},
         ext_modules=[ext],
+        options={"bdist_wheel": {"py_limited_api": "cp" + PY_LIMITED_API[3] + str(int(PY_LIMITED_API[4:6], 16))}},
         cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
     )
 

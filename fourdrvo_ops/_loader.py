@@ -1,8 +1,13 @@
-"""Loading of the compiled extension, with one clear sentence when it cannot work here."""
+"""Loading of the compiled extension, with one clear sentence when it cannot work here.
+
+The op library is built on the LibTorch stable ABI for a target release (``build_info()["abi"]``,
+e.g. "2.11"): one build loads into that torch and every later one, CPU or CUDA kind alike for its
+CPU ops. What can still go wrong is a torch older than the target, or a CUDA build of the library
+beside a torch without CUDA (its CUDA runtime libraries are missing).
+"""
 from __future__ import annotations
 
 import functools
-import re
 from pathlib import Path
 from typing import Dict, Optional
 
@@ -10,97 +15,89 @@ import torch
 
 
 class BuildMismatchError(ImportError):
-    """The compiled fourdrvo_ops._C does not fit the installed torch (another wheel, torch or a rebuild)."""
+    """The compiled fourdrvo_ops._C does not fit the installed torch (too old, or another kind)."""
 
 
 _REBUILD = "rebuild it against this torch: pip install --no-build-isolation --force-reinstall --no-deps ."
 _SOURCE_TREE = Path(__file__).resolve().parent.parent / "setup.py"
 
 
+def _release(version: str) -> tuple:
+    """(major, minor) of a torch version: "2.13.0+cpu" -> (2, 13), "2.14.0rc1" -> (2, 14)."""
+    parts = version.split("+")[0].split(".")
+    return int(parts[0]), int("".join(ch for ch in parts[1] if ch.isdigit()) or 0)
+
+
 def _minor(version: str) -> str:
     """"2.13" of "2.13.0+cpu"."""
-    return ".".join(version.split("+")[0].split(".")[:2])
+    return "%d.%d" % _release(version)
 
 
-def _variant(version: str) -> str:
-    """"CPU" / "CUDA 13.0" from a torch version's local part ("+cpu", "+cu130"); "" when it has none."""
-    local = version.partition("+")[2]
-    if local == "cpu":
-        return "CPU"
-    if local.startswith("cu") and local[2:].isdigit() and len(local) >= 4:
-        return f"CUDA {local[2:-1]}.{local[-1]}"
-    return ""
-
-
-def built_for_from_package_version(version: str) -> Optional[str]:
-    """The torch a wheel was built for, from its local version (``0.1.0+pt213cpu`` -> ``"2.13+cpu"``,
-    ``0.1.0+pt211cu130`` -> ``"2.11+cu130"``), or None for a version without that segment."""
-    m = re.fullmatch(r"[^+]+\+pt(\d)(\d+)(cpu|cu\d+)", version)
-    return f"{m.group(1)}.{m.group(2)}+{m.group(3)}" if m else None
-
-
-def mismatch_message(built: str, installed: str, from_source_tree: bool) -> Optional[str]:
-    """One sentence saying what to install or rebuild when ops built for torch ``built`` (e.g.
-    "2.13.0+cpu"; "unknown" when not even that can be read) meet torch ``installed``; None when
-    they fit (same major.minor: the C++ ABI the ops are compiled against).
+def mismatch_message(abi: str, installed: str, from_source_tree: bool) -> Optional[str]:
+    """One sentence saying what to install or rebuild when ops built on the stable ABI of torch
+    ``abi`` (e.g. "2.11") meet torch ``installed``; None when they fit (``installed`` is that release
+    or a later one: the stable ABI only grows).
 
     ``from_source_tree``: the package runs from a checkout (in-place or editable build), so the
-    remedy is a rebuild; otherwise it is a wheel, and the remedy is the matching torch or wheel.
+    remedy names the checkout; otherwise it is a wheel, and the remedy is a newer torch.
     """
-    if built != "unknown" and _minor(built) == _minor(installed):
+    if abi == "unknown":
+        return (f"fourdrvo_ops' compiled ops do not name the torch they target (an older build); "
+                + (_REBUILD if from_source_tree else "reinstall the fourdrvo wheel"))
+    if _release(installed) >= _release(abi):
         return None
-    what = f"torch {_minor(built)}" + (f" ({_variant(built)})" if _variant(built) else "")
-    head = (f"fourdrvo_ops was built for {what}; this is torch {installed}" if built != "unknown" else
-            f"fourdrvo_ops' compiled ops could not be loaded into torch {installed}")
+    head = f"fourdrvo_ops needs torch >= {abi} (the LibTorch stable ABI it is built on); this is torch {installed}"
     if from_source_tree:
-        return f"{head}: {_REBUILD} (from the source tree {_SOURCE_TREE.parent})"
-    fix = f"pip install torch=={_minor(built)}.* or " if built != "unknown" else ""
-    return (f"{head}: {fix}install the fourdrvo wheel built for torch {_minor(installed)} "
-            f"(version ending +pt{_minor(installed).replace('.', '')}cpu or +pt{_minor(installed).replace('.', '')}cu<CUDA>), "
-            f"or build one from source with pip install --no-build-isolation <fourdrvo source>")
+        return f"{head}: pip install 'torch>={abi}' (from the source tree {_SOURCE_TREE.parent})"
+    return f"{head}: pip install 'torch>={abi}', or install the fourdrvo wheel's own torch requirement"
 
 
-def _installed_build() -> str:
-    """The torch the installed wheel names in its version, "unknown" where there is none."""
+def _wheel_torch_requirement() -> str:
+    """The torch requirement of the installed fourdrvo distribution ("torch<2.15,>=2.11"), "" when none."""
     try:
-        from importlib.metadata import PackageNotFoundError, version
-        return built_for_from_package_version(version("fourdrvo")) or "unknown"
+        from importlib.metadata import PackageNotFoundError, requires
+        reqs = requires("fourdrvo") or []
     except PackageNotFoundError:
-        return "unknown"
+        return ""
+    return next((r for r in reqs if r.replace(" ", "").startswith("torch") and
+                 not r.replace(" ", "").startswith("torchvision")), "")
 
 
 def load_extension() -> None:
     from_source = _SOURCE_TREE.is_file()
     try:
-        from . import _C  # noqa: F401  (runs the TORCH_LIBRARY registrations)
+        from . import _C  # noqa: F401  (runs the STABLE_TORCH_LIBRARY registrations)
     except (ImportError, OSError) as exc:
         msg = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
-        built = "unknown" if from_source else _installed_build()
-        sentence = (mismatch_message(built, torch.__version__, from_source) or
-                    f"fourdrvo_ops' compiled ops could not be loaded into torch {torch.__version__}; "
-                    + (_REBUILD if from_source else "reinstall the fourdrvo wheel"))
+        head = f"fourdrvo_ops' compiled ops could not be loaded into torch {torch.__version__}"
+        if from_source:
+            sentence = f"{head}: {_REBUILD} (from the source tree {_SOURCE_TREE.parent})"
+        else:
+            req = _wheel_torch_requirement()
+            sentence = (f"{head}: the fourdrvo wheel needs {req or 'a newer torch'} of its own kind (a CUDA "
+                        "build of fourdrvo needs a CUDA build of torch); reinstall the wheel that matches")
         raise BuildMismatchError(f"{sentence} (loader said: {msg})") from exc
     global _HAS_CUDA_KERNELS
     _HAS_CUDA_KERNELS = bool(build_info()["cuda"])
-    sentence = mismatch_message(build_info()["torch_built"], torch.__version__, from_source)
+    sentence = mismatch_message(build_info()["abi"], torch.__version__, from_source)
     if sentence is not None:
         raise BuildMismatchError(sentence)
 
 
 @functools.lru_cache(maxsize=None)
 def build_info() -> Dict[str, object]:
-    """What the binary was compiled with: torch version, CUDA kernels and their archs.
+    """What the binary was compiled with: torch version, stable ABI target, CUDA kernels and their archs.
 
-    Returns a dict with ``torch_built`` (str), ``cuda`` (bool: CUDA kernels compiled in),
-    ``cuda_archs`` (str, e.g. "9.0"; empty without CUDA), ``openmp`` (bool: the CPU kernels run
-    on torch's thread pool; False means one thread), ``torch_installed`` (str).
+    Returns a dict with ``torch_built`` (str: the torch whose headers compiled it), ``abi`` (str, e.g.
+    "2.11": the stable ABI release targeted, the oldest torch it loads into), ``cuda`` (bool: CUDA
+    kernels compiled in), ``cuda_archs`` (str, e.g. "9.0"; empty without CUDA), ``torch_installed`` (str).
     """
     fields = dict(kv.split("=", 1) for kv in torch.ops.fourdrvo._build_info().split(";"))
     return {
         "torch_built": fields.get("torch", "unknown"),
+        "abi": fields.get("abi", "unknown"),
         "cuda": fields.get("cuda") == "1",
         "cuda_archs": fields.get("archs", ""),
-        "openmp": fields.get("openmp") == "1",
         "torch_installed": torch.__version__,
     }
 

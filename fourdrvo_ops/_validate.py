@@ -1,6 +1,6 @@
 """Argument validation shared by the fake kernels, the reference and the Python wrappers.
 
-The C++ kernels check the same things with TORCH_CHECK (so direct ``torch.ops.fourdrvo.*`` calls
+The C++ kernels check the same things (csrc/common/checks.h; so direct ``torch.ops.fourdrvo.*`` calls
 are safe too); these Python checks make ``torch.compile`` / ``torch.export`` and the reference fail
 with the same messages before any kernel runs. Every message names the argument, what it got and
 what was expected. Value checks that would need a device synchronisation (index ranges, NaN) are

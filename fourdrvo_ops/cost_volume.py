@@ -19,6 +19,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import _validate as V
+from ._autocast import autocast_off
+from ._errors import call
 from ._loader import require_kernels
 
 __all__ = ["cost_volume_preact", "cost_volume_first_layer", "softmax_aggregate", "geometric_code",
@@ -62,7 +64,7 @@ def cost_volume_preact(feat1: torch.Tensor, feat2: torch.Tensor, xyz1: torch.Ten
     on every path (bitwise reproducible). Double backward is not supported.
     """
     require_kernels(feat1, "cost_volume_preact")
-    return torch.ops.fourdrvo.cost_volume_preact.default(feat1, feat2, xyz1, xyz2, idx, geo_weight, bias)
+    return call(torch.ops.fourdrvo.cost_volume_preact.default, feat1, feat2, xyz1, xyz2, idx, geo_weight, bias)
 
 
 def _contiguous_empty(t: torch.Tensor, shape=None) -> torch.Tensor:
@@ -126,11 +128,12 @@ def cost_volume_first_layer(feat1: torch.Tensor, feat2: torch.Tensor, xyz1: torc
         floating input; the same values and gradients as ``fourdrvo_ops.reference.cost_volume_first_layer``
         (the projections are the same matmuls; the CUDA backward's atomics as in ``cost_volume_preact``).
 
-    Why an op: forward and backward are one autograd node in C++ (``csrc/cost_volume_first_layer.cpp``)
-    instead of ~12 Python-visible ones; at radar scale the layer is bound by host time.
+    Why an op: forward and backward are one autograd node whose backward is one op
+    (``_cost_volume_first_layer_backward``, ``csrc/cost_volume_first_layer.cpp``) instead of ~12
+    autograd nodes; at radar scale the layer is bound by host time.
     """
     require_kernels(feat1, "cost_volume_first_layer")
-    return torch.ops.fourdrvo.cost_volume_first_layer.default(feat1, feat2, xyz1, xyz2, idx, weight1, weight2,
+    return call(torch.ops.fourdrvo.cost_volume_first_layer.default, feat1, feat2, xyz1, xyz2, idx, weight1, weight2,
                                                               geo_weight, bias)
 
 
@@ -138,6 +141,45 @@ def cost_volume_first_layer(feat1: torch.Tensor, feat2: torch.Tensor, xyz1: torc
 def _cost_volume_first_layer_fake(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias):
     V.cost_volume_first_layer_args(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, bias)
     return feat1.new_empty((feat1.shape[0], feat1.shape[1], idx.shape[2], geo_weight.shape[0]))
+
+
+@torch.library.register_fake("fourdrvo::_cost_volume_first_layer_backward")
+def _cost_volume_first_layer_backward_fake(grad_out, feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight,
+                                           deterministic):
+    return (_contiguous_empty(feat1), _contiguous_empty(feat2), _contiguous_empty(xyz1), _contiguous_empty(xyz2),
+            _contiguous_empty(weight1), _contiguous_empty(weight2), _contiguous_empty(geo_weight),
+            _contiguous_empty(feat1, (geo_weight.shape[0],)))
+
+
+def _cvfl_setup_context(ctx, inputs, output):
+    feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight, _bias = inputs
+    ctx.save_for_backward(feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight)
+
+
+def _cvfl_backward(ctx, grad_out):
+    need = ctx.needs_input_grad
+    if not any(need):
+        return (None,) * 9
+    feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight = ctx.saved_tensors
+    g = torch.ops.fourdrvo._cost_volume_first_layer_backward.default(
+        grad_out, feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight,
+        torch.are_deterministic_algorithms_enabled())
+    # g: feat1, feat2, xyz1, xyz2, weight1, weight2, geo_weight, bias; the op's inputs have idx at 4
+    return (g[0] if need[0] else None, g[1] if need[1] else None, g[2] if need[2] else None,
+            g[3] if need[3] else None, None, g[4] if need[5] else None, g[5] if need[6] else None,
+            g[6] if need[7] else None, g[7] if need[8] else None)
+
+
+def _cvfl_autocast_off(*args):
+    """The op under autocast: run with autocast off (it computes in its inputs' dtype; its nested
+    matmuls would otherwise be cast to float16 / bfloat16)."""
+    with autocast_off(args[0]):
+        return torch.ops.fourdrvo.cost_volume_first_layer.default(*args)
+
+
+_LIB = torch.library.Library("fourdrvo", "IMPL")
+for _key in ("AutocastCPU", "AutocastCUDA"):
+    _LIB.impl("cost_volume_first_layer", _cvfl_autocast_off, _key)
 
 
 # --------------------------------------------------------------------------------------------
@@ -163,7 +205,7 @@ def softmax_aggregate(scores: torch.Tensor, values: torch.Tensor, idx: Optional[
     (deterministic). Double backward is not supported.
     """
     require_kernels(scores, "softmax_aggregate")
-    return torch.ops.fourdrvo.softmax_aggregate.default(scores, values, idx)
+    return call(torch.ops.fourdrvo.softmax_aggregate.default, scores, values, idx)
 
 
 @torch.library.register_fake("fourdrvo::softmax_aggregate")
@@ -203,18 +245,20 @@ def _save_nothing(ctx, inputs, output):
     pass
 
 
-# The autograd of cost_volume_preact and softmax_aggregate themselves is registered in C++
-# (csrc/cost_volume_autograd.cpp: the Python autograd path costs more host time than the kernels
-# at radar scale); _cv_backward / _sa_backward above are the same formulas, kept for reference and
-# as the registration to fall back to if the C++ one is absent (a build without it).
-if not torch._C._dispatch_has_kernel_for_dispatch_key("fourdrvo::cost_volume_preact", "Autograd"):
-    torch.library.register_autograd("fourdrvo::cost_volume_preact", _cv_backward, setup_context=_cv_setup_context)
-if not torch._C._dispatch_has_kernel_for_dispatch_key("fourdrvo::softmax_aggregate", "Autograd"):
-    torch.library.register_autograd("fourdrvo::softmax_aggregate", _sa_backward, setup_context=_sa_setup_context)
-# The backward ops: the C++ backward records them under create_graph, and these raise.
+def _no_double_backward_cvfl(ctx, *grads):
+    raise RuntimeError("fourdrvo::cost_volume_first_layer: double backward (gradients of gradients) is not supported")
+
+
+torch.library.register_autograd("fourdrvo::cost_volume_preact", _cv_backward, setup_context=_cv_setup_context)
+torch.library.register_autograd("fourdrvo::softmax_aggregate", _sa_backward, setup_context=_sa_setup_context)
+torch.library.register_autograd("fourdrvo::cost_volume_first_layer", _cvfl_backward,
+                                setup_context=_cvfl_setup_context)
+# The backward ops: under create_graph the backward records them, and these raise.
 torch.library.register_autograd("fourdrvo::_cost_volume_preact_backward", _no_double_backward_cv,
                                 setup_context=_save_nothing)
 torch.library.register_autograd("fourdrvo::_softmax_aggregate_backward", _no_double_backward_sa,
+                                setup_context=_save_nothing)
+torch.library.register_autograd("fourdrvo::_cost_volume_first_layer_backward", _no_double_backward_cvfl,
                                 setup_context=_save_nothing)
 
 

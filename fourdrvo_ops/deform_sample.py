@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from . import _validate as V
+from ._errors import call
 from ._loader import require_kernels
 
 __all__ = ["deform_sample"]
@@ -53,7 +54,7 @@ def deform_sample(value: torch.Tensor, spatial_shapes: torch.Tensor, level_start
     S on the device.
     """
     require_kernels(value, "deform_sample")
-    return torch.ops.fourdrvo.deform_sample.default(value, spatial_shapes, level_start_index, loc, weight)
+    return call(torch.ops.fourdrvo.deform_sample.default, value, spatial_shapes, level_start_index, loc, weight)
 
 
 @torch.library.register_fake("fourdrvo::deform_sample")

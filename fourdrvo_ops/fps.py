@@ -6,6 +6,7 @@ from typing import Optional
 import torch
 
 from . import _validate as V
+from ._errors import call
 from ._loader import require_kernels
 
 __all__ = ["furthest_point_sample"]
@@ -39,7 +40,7 @@ def furthest_point_sample(points: torch.Tensor, k: int, lengths: Optional[torch.
     Not differentiable (indices); gather the points with ``fourdrvo_ops.gather`` for gradients.
     """
     require_kernels(points, "furthest_point_sample")
-    return torch.ops.fourdrvo.furthest_point_sample.default(points, k, lengths, start_idx)
+    return call(torch.ops.fourdrvo.furthest_point_sample.default, points, k, lengths, start_idx)
 
 
 @torch.library.register_fake("fourdrvo::furthest_point_sample")

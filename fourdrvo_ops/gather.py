@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _validate as V
+from ._errors import call
 from ._loader import require_kernels
 
 __all__ = ["gather", "weighted_gather_sum"]
@@ -33,7 +34,7 @@ def gather(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     (bitwise reproducible). The CPU backward is deterministic.
     """
     require_kernels(features, "gather")
-    return torch.ops.fourdrvo.gather.default(features, idx)
+    return call(torch.ops.fourdrvo.gather.default, features, idx)
 
 
 def weighted_gather_sum(features: torch.Tensor, idx: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -58,7 +59,7 @@ def weighted_gather_sum(features: torch.Tensor, idx: torch.Tensor, weights: torc
     deterministic path under ``torch.use_deterministic_algorithms(True)``; CPU: deterministic).
     """
     require_kernels(features, "weighted_gather_sum")
-    return torch.ops.fourdrvo.weighted_gather_sum.default(features, idx, weights)
+    return call(torch.ops.fourdrvo.weighted_gather_sum.default, features, idx, weights)
 
 
 # ---- fake kernels (torch.compile / export) ----------------------------------------------------------

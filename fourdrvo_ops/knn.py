@@ -6,6 +6,7 @@ from typing import Optional, Tuple
 import torch
 
 from . import _validate as V
+from ._errors import call
 from ._loader import require_kernels
 
 __all__ = ["knn"]
@@ -36,7 +37,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int, query_lengths: Optional[
     ``torch.use_deterministic_algorithms(True)`` is set, which selects a sort-based deterministic path.
     """
     require_kernels(query, "knn")
-    return torch.ops.fourdrvo.knn.default(query, ref, k, query_lengths, ref_lengths)
+    return call(torch.ops.fourdrvo.knn.default, query, ref, k, query_lengths, ref_lengths)
 
 
 @torch.library.register_fake("fourdrvo::knn")

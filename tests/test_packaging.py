@@ -38,36 +38,37 @@ def _requirement_lines(text):
 # ---- the torch pin and the local version ---------------------------------------------------------
 
 
-@pytest.mark.parametrize("built, pin, tag_cpu, tag_cuda", [
-    ("2.13.0+cpu", "torch>=2.13.0,<2.14", "pt213cpu", "pt213cu130"),
-    ("2.11.0+cu130", "torch>=2.11.0,<2.12", "pt211cpu", "pt211cu130"),
-    ("2.14.1", "torch>=2.14.1,<2.15", "pt214cpu", "pt214cu130"),
-    ("2.10.0a0+git1234", "torch>=2.10.0,<2.11", "pt210cpu", "pt210cu130"),
-])
-def test_torch_pin_and_local_tag(built, pin, tag_cpu, tag_cuda):
+def test_torch_pin_spans_the_stable_abi_target_to_the_tested_release():
     setup = _setup_module()
-    assert setup.torch_pin(built) == pin
-    assert setup.local_tag(built, None) == tag_cpu and setup.local_tag(built, "13.0") == tag_cuda
-    # the loader reads back what the tag says
-    assert _loader.built_for_from_package_version(f"0.1.0+{tag_cuda}") == _loader._minor(built) + "+cu130"
+    assert setup.torch_pin() == (f"torch>={setup.STABLE_ABI_MIN[0]}.{setup.STABLE_ABI_MIN[1]},"
+                                 f"<{setup.TESTED_MAX[0]}.{setup.TESTED_MAX[1] + 1}")
+    # the compiled library reports the same target: the loader's lower bound is the pin's
+    assert _loader.build_info()["abi"] == "%d.%d" % setup.STABLE_ABI_MIN
+    assert setup.STABLE_ABI_TARGET == "0x%02x%02x000000000000" % setup.STABLE_ABI_MIN
+    assert setup.local_tag(None) == "cpu" and setup.local_tag("13.0") == "cu130"
 
 
-@pytest.mark.parametrize("installed", ["2.12.9", "2.13.0", "2.13.0+cpu", "2.13.4+cu130", "2.14.0", "2.14.0rc1", "3.13.0"])
-def test_pin_and_loader_accept_the_same_torch(installed):
-    """The wheel's metadata and the import-time check agree on which torch fits a build."""
-    built = "2.13.0+cpu"
-    pin = Requirement(_setup_module().torch_pin(built)).specifier
-    pin_ok = pin.contains(Version(installed).base_version if "rc" not in installed else installed, prereleases=True)
-    loader_ok = _loader.mismatch_message(built, installed, from_source_tree=False) is None
-    assert pin_ok == loader_ok, (installed, pin_ok, loader_ok)
+@pytest.mark.parametrize("installed", ["2.10.2", "2.11.0", "2.12.1", "2.13.0+cpu", "2.13.4+cu130", "2.14.1",
+                                       "2.14.0rc1", "2.15.0", "3.13.0"])
+def test_pin_and_loader_agree_on_the_lower_bound(installed):
+    """The wheel's metadata and the import-time check agree that the stable-ABI target is the oldest
+    torch that fits; above the tested range the loader still loads (the stable ABI only grows) while
+    the metadata does not promise it."""
+    setup = _setup_module()
+    pin = Requirement(setup.torch_pin()).specifier
+    version = Version(installed)
+    pin_ok = pin.contains(version.base_version if version.is_prerelease else installed)
+    loader_ok = _loader.mismatch_message(_loader.build_info()["abi"], installed, from_source_tree=False) is None
+    above = version.release[:2] > setup.TESTED_MAX
+    assert loader_ok == (version.release[:2] >= setup.STABLE_ABI_MIN), installed
+    assert pin_ok == (loader_ok and not above), (installed, pin_ok, loader_ok)
 
 
-def test_setup_version_names_this_torch_unless_asked_not_to():
-    tag = _setup_module().local_tag(torch.__version__, None)
+def test_setup_version_names_the_kind_of_build_unless_asked_not_to():
     env = dict(os.environ, FOURDRVO_CPU_ONLY="1")
     out = subprocess.run([sys.executable, "setup.py", "--version"], cwd=ROOT, env=env, capture_output=True,
                          text=True, check=True).stdout.strip().splitlines()[-1]
-    assert out == f"0.1.0+{tag}"
+    assert out == "0.1.0+cpu"
     env["FOURDRVO_NO_LOCAL_VERSION"] = "1"
     out = subprocess.run([sys.executable, "setup.py", "--version"], cwd=ROOT, env=env, capture_output=True,
                          text=True, check=True).stdout.strip().splitlines()[-1]
@@ -77,43 +78,32 @@ def test_setup_version_names_this_torch_unless_asked_not_to():
 # ---- the mismatch sentence ------------------------------------------------------------------------
 
 
-def test_wheel_user_is_told_which_torch_or_wheel_to_install():
-    msg = _loader.mismatch_message("2.13.0+cpu", "2.14.1", from_source_tree=False)
-    assert msg.startswith("fourdrvo_ops was built for torch 2.13 (CPU); this is torch 2.14.1:")
-    assert "pip install torch==2.13.*" in msg and "wheel built for torch 2.14" in msg and "+pt214" in msg
-    assert "--force-reinstall" not in msg  # a wheel user has no source tree to rebuild
-    cuda = _loader.mismatch_message("2.11.0+cu130", "2.13.0+cpu", from_source_tree=False)
-    assert cuda.startswith("fourdrvo_ops was built for torch 2.11 (CUDA 13.0); this is torch 2.13.0+cpu:")
-    assert "\n" not in msg and "\n" not in cuda
+def test_wheel_user_is_told_which_torch_to_install():
+    msg = _loader.mismatch_message("2.11", "2.10.2", from_source_tree=False)
+    assert msg.startswith("fourdrvo_ops needs torch >= 2.11 (the LibTorch stable ABI it is built on); "
+                          "this is torch 2.10.2:")
+    assert "pip install 'torch>=2.11'" in msg and "\n" not in msg
 
 
-def test_source_tree_user_is_told_how_to_rebuild():
-    msg = _loader.mismatch_message("2.13.0+cpu", "2.14.1", from_source_tree=True)
-    assert "rebuild it against this torch: pip install --no-build-isolation --force-reinstall --no-deps ." in msg
-    assert "pip install torch==" not in msg
+def test_source_tree_user_is_told_the_same_torch():
+    msg = _loader.mismatch_message("2.11", "2.10.2", from_source_tree=True)
+    assert "pip install 'torch>=2.11'" in msg and "source tree" in msg
 
 
-def test_same_minor_fits_and_unknown_build_does_not():
-    assert _loader.mismatch_message("2.13.0+cpu", "2.13.1+cu130", from_source_tree=False) is None
+def test_later_torch_fits_and_unknown_build_does_not():
+    assert _loader.mismatch_message("2.11", "2.11.0", from_source_tree=False) is None
+    assert _loader.mismatch_message("2.11", "2.14.1+cu130", from_source_tree=False) is None
     unknown = _loader.mismatch_message("unknown", "2.14.1", from_source_tree=False)
-    assert unknown.startswith("fourdrvo_ops' compiled ops could not be loaded into torch 2.14.1")
-    assert "wheel built for torch 2.14" in unknown
+    assert unknown.startswith("fourdrvo_ops' compiled ops do not name the torch they target")
 
 
 def test_load_extension_raises_the_sentence_on_a_fake_mismatch(monkeypatch):
-    """The import-time path: a binary reporting another torch raises BuildMismatchError with the
-    sentence (simulated: build_info reports a fake build, no second torch needed)."""
-    fake = dict(_loader.build_info(), torch_built="2.11.0+cu130")
+    """The import-time path: a binary reporting a newer stable-ABI target than this torch raises
+    BuildMismatchError with the sentence (simulated: build_info reports a fake target)."""
+    fake = dict(_loader.build_info(), abi="9.0")
     monkeypatch.setattr(_loader, "build_info", lambda: fake)
-    with pytest.raises(_loader.BuildMismatchError, match=r"built for torch 2\.11 \(CUDA 13\.0\); this is torch"):
+    with pytest.raises(_loader.BuildMismatchError, match=r"needs torch >= 9\.0 \(the LibTorch stable ABI"):
         _loader.load_extension()
-
-
-def test_package_version_parsing():
-    assert _loader.built_for_from_package_version("0.1.0+pt213cpu") == "2.13+cpu"
-    assert _loader.built_for_from_package_version("0.1.0+pt211cu130") == "2.11+cu130"
-    assert _loader.built_for_from_package_version("0.1.0") is None
-    assert _loader.built_for_from_package_version("0.1.0+local") is None
 
 
 # ---- dependency files -----------------------------------------------------------------------------

@@ -84,9 +84,9 @@ FDR_HD void geo_code_backward_folded(const T* g7, const GeoCode<T>& c, T* dp, T*
   }
 }
 
-inline void check_cost_volume_args(const at::Tensor& feat1, const at::Tensor& feat2, const at::Tensor& xyz1,
-                                   const at::Tensor& xyz2, const at::Tensor& idx, const at::Tensor& geo_weight,
-                                   const at::Tensor* bias) {
+inline void check_cost_volume_args(const Tensor& feat1, const Tensor& feat2, const Tensor& xyz1,
+                                   const Tensor& xyz2, const Tensor& idx, const Tensor& geo_weight,
+                                   const Tensor* bias) {
   check_dim(feat1, 3, "feat1", "[B, N, C]");
   check_dim(feat2, 3, "feat2", "[B, M, C]");
   check_dim(xyz1, 3, "xyz1", "[B, N, 3]");
@@ -109,54 +109,54 @@ inline void check_cost_volume_args(const at::Tensor& feat1, const at::Tensor& fe
   check_same_dtype(feat1, "feat1", xyz2, "xyz2");
   check_same_dtype(feat1, "feat1", geo_weight, "geo_weight");
   const int64_t B = feat1.size(0), N = feat1.size(1), C = feat1.size(2), M = feat2.size(1);
-  TORCH_CHECK_VALUE(feat2.size(0) == B && feat2.size(2) == C, "feat2: expected shape [B=", B, ", M, C=", C,
+  FDR_CHECK_VALUE(feat2.size(0) == B && feat2.size(2) == C, "feat2: expected shape [B=", B, ", M, C=", C,
                     "], got ", describe(feat2));
-  TORCH_CHECK_VALUE(xyz1.size(0) == B && xyz1.size(1) == N && xyz1.size(2) == 3, "xyz1: expected shape [", B,
+  FDR_CHECK_VALUE(xyz1.size(0) == B && xyz1.size(1) == N && xyz1.size(2) == 3, "xyz1: expected shape [", B,
                     ", ", N, ", 3], got ", describe(xyz1));
-  TORCH_CHECK_VALUE(xyz2.size(0) == B && xyz2.size(1) == M && xyz2.size(2) == 3, "xyz2: expected shape [", B,
+  FDR_CHECK_VALUE(xyz2.size(0) == B && xyz2.size(1) == M && xyz2.size(2) == 3, "xyz2: expected shape [", B,
                     ", ", M, ", 3], got ", describe(xyz2));
-  TORCH_CHECK_VALUE(idx.size(0) == B && idx.size(1) == N, "idx: expected shape [B=", B, ", N=", N, ", K], got ",
+  FDR_CHECK_VALUE(idx.size(0) == B && idx.size(1) == N, "idx: expected shape [B=", B, ", N=", N, ", K], got ",
                     describe(idx));
-  TORCH_CHECK_VALUE(geo_weight.size(0) == C && geo_weight.size(1) == 10, "geo_weight: expected shape [", C,
+  FDR_CHECK_VALUE(geo_weight.size(0) == C && geo_weight.size(1) == 10, "geo_weight: expected shape [", C,
                     ", 10] (Linear weight for the 10-channel geometric code), got ", describe(geo_weight));
   if (bias) {
     check_dim(*bias, 1, "bias", "[C]");
     check_float(*bias, "bias");
     check_same_device(feat1, "feat1", *bias, "bias");
     check_same_dtype(feat1, "feat1", *bias, "bias");
-    TORCH_CHECK_VALUE(bias->size(0) == C, "bias: expected shape [", C, "], got ", describe(*bias));
+    FDR_CHECK_VALUE(bias->size(0) == C, "bias: expected shape [", C, "], got ", describe(*bias));
   }
   check_fits_int32(M, "feat2: M");
 }
 
-inline void check_cost_volume_backward_args(const at::Tensor& grad, const at::Tensor& feat1, const at::Tensor& feat2,
-                                            const at::Tensor& xyz1, const at::Tensor& xyz2, const at::Tensor& idx,
-                                            const at::Tensor& geo_weight) {
+inline void check_cost_volume_backward_args(const Tensor& grad, const Tensor& feat1, const Tensor& feat2,
+                                            const Tensor& xyz1, const Tensor& xyz2, const Tensor& idx,
+                                            const Tensor& geo_weight) {
   check_cost_volume_args(feat1, feat2, xyz1, xyz2, idx, geo_weight, nullptr);
   check_float(grad, "grad_out");
   check_same_device(feat1, "feat1", grad, "grad_out");
   check_same_dtype(feat1, "feat1", grad, "grad_out");
-  TORCH_CHECK_VALUE(grad.dim() == 4 && grad.size(0) == idx.size(0) && grad.size(1) == idx.size(1) &&
+  FDR_CHECK_VALUE(grad.dim() == 4 && grad.size(0) == idx.size(0) && grad.size(1) == idx.size(1) &&
                         grad.size(2) == idx.size(2) && grad.size(3) == feat1.size(2),
                     "grad_out: expected shape [B, N, K, C] = [", idx.size(0), ", ", idx.size(1), ", ", idx.size(2),
                     ", ", feat1.size(2), "], got ", describe(grad));
 }
 
-inline void check_softmax_aggregate_args(const at::Tensor& scores, const at::Tensor& values,
-                                         const c10::optional<at::Tensor>& idx) {
+inline void check_softmax_aggregate_args(const Tensor& scores, const Tensor& values,
+                                         const std::optional<Tensor>& idx) {
   check_dim(scores, 4, "scores", "[B, N, K, C]");
   check_dim(values, 4, "values", "[B, N, K, C]");
   check_float(scores, "scores");
   check_float(values, "values");
   check_same_device(scores, "scores", values, "values");
   check_same_dtype(scores, "scores", values, "values");
-  TORCH_CHECK_VALUE(scores.sizes() == values.sizes(), "values: expected the shape of scores ", describe(scores),
+  FDR_CHECK_VALUE(scores.sizes() == values.sizes(), "values: expected the shape of scores ", describe(scores),
                     ", got ", describe(values));
   if (idx.has_value()) {
     check_dim(*idx, 3, "idx", "[B, N, K]");
     check_index(*idx, "idx");
     check_same_device(scores, "scores", *idx, "idx");
-    TORCH_CHECK_VALUE(idx->size(0) == scores.size(0) && idx->size(1) == scores.size(1) &&
+    FDR_CHECK_VALUE(idx->size(0) == scores.size(0) && idx->size(1) == scores.size(1) &&
                           idx->size(2) == scores.size(2),
                       "idx: expected shape [", scores.size(0), ", ", scores.size(1), ", ", scores.size(2), "], got ",
                       describe(*idx));

@@ -9,8 +9,8 @@
 
 namespace fourdrvo {
 
-inline void check_deform_args(const at::Tensor& value, const at::Tensor& shapes, const at::Tensor& starts,
-                              const at::Tensor& loc, const at::Tensor& weight) {
+inline void check_deform_args(const Tensor& value, const Tensor& shapes, const Tensor& starts,
+                              const Tensor& loc, const Tensor& weight) {
   check_dim(value, 4, "value", "[B, S, H, D]");
   check_float(value, "value");
   check_dim(shapes, 2, "spatial_shapes", "[L, 2]");
@@ -28,50 +28,50 @@ inline void check_deform_args(const at::Tensor& value, const at::Tensor& shapes,
   check_same_dtype(value, "value", loc, "loc");
   check_same_dtype(value, "value", weight, "weight");
   const int64_t B = value.size(0), H = value.size(2), L = shapes.size(0);
-  TORCH_CHECK_VALUE(shapes.size(1) == 2, "spatial_shapes: expected shape [L, 2] (H, W per level), got ",
+  FDR_CHECK_VALUE(shapes.size(1) == 2, "spatial_shapes: expected shape [L, 2] (H, W per level), got ",
                     describe(shapes));
-  TORCH_CHECK_VALUE(starts.size(0) == L, "level_start_index: expected shape [", L, "] (one start per level), got ",
+  FDR_CHECK_VALUE(starts.size(0) == L, "level_start_index: expected shape [", L, "] (one start per level), got ",
                     describe(starts));
-  TORCH_CHECK_VALUE(loc.size(0) == B && loc.size(2) == H && loc.size(3) == L && loc.size(5) == 2,
+  FDR_CHECK_VALUE(loc.size(0) == B && loc.size(2) == H && loc.size(3) == L && loc.size(5) == 2,
                     "loc: expected shape [B=", B, ", Q, H=", H, ", L=", L, ", P, 2], got ", describe(loc));
   const int64_t Q = loc.size(1), P = loc.size(4);
-  TORCH_CHECK_VALUE(weight.size(0) == B && weight.size(1) == Q && weight.size(2) == H && weight.size(3) == L &&
+  FDR_CHECK_VALUE(weight.size(0) == B && weight.size(1) == Q && weight.size(2) == H && weight.size(3) == L &&
                         weight.size(4) == P,
                     "weight: expected shape [", B, ", ", Q, ", ", H, ", ", L, ", ", P, "], got ", describe(weight));
   // Pixel indices are int32 inside the kernels; offsets that include the batch are int64.
   check_fits_int32(value.size(1), "value: S");
 }
 
-inline void check_deform_backward_args(const at::Tensor& grad_out, const at::Tensor& value, const at::Tensor& shapes,
-                                       const at::Tensor& starts, const at::Tensor& loc, const at::Tensor& weight) {
+inline void check_deform_backward_args(const Tensor& grad_out, const Tensor& value, const Tensor& shapes,
+                                       const Tensor& starts, const Tensor& loc, const Tensor& weight) {
   check_deform_args(value, shapes, starts, loc, weight);
   check_same_device(value, "value", grad_out, "grad_out");
   check_float(grad_out, "grad_out");
   const int64_t B = value.size(0), H = value.size(2), D = value.size(3), Q = loc.size(1);
-  TORCH_CHECK_VALUE(grad_out.dim() == 3 && grad_out.size(0) == B && grad_out.size(1) == Q &&
+  FDR_CHECK_VALUE(grad_out.dim() == 3 && grad_out.size(0) == B && grad_out.size(1) == Q &&
                         grad_out.size(2) == H * D,
                     "grad_out: expected shape [", B, ", ", Q, ", ", H * D, "] (the output's), got ", describe(grad_out));
 }
 
 // CPU only: the levels must tile value's S axis in order (the CUDA path does not look, see above).
-inline void check_deform_levels_cpu(const at::Tensor& shapes_in, const at::Tensor& starts_in, int64_t S) {
-  const at::Tensor shapes = shapes_in.contiguous();
-  const at::Tensor starts = starts_in.contiguous();
+inline void check_deform_levels_cpu(const Tensor& shapes_in, const Tensor& starts_in, int64_t S) {
+  const Tensor shapes = contig(shapes_in);
+  const Tensor starts = contig(starts_in);
   const int64_t L = shapes.size(0);
-  const int64_t* sp = shapes.data_ptr<int64_t>();
-  const int64_t* st = starts.data_ptr<int64_t>();
+  const int64_t* sp = shapes.const_data_ptr<int64_t>();
+  const int64_t* st = starts.const_data_ptr<int64_t>();
   int64_t total = 0;
   for (int64_t l = 0; l < L; ++l) {
     const int64_t h = sp[2 * l], w = sp[2 * l + 1];
-    TORCH_CHECK_VALUE(h >= 1 && w >= 1 && h <= S && w <= S, "spatial_shapes: every level needs 1 <= H, W <= S=", S,
+    FDR_CHECK_VALUE(h >= 1 && w >= 1 && h <= S && w <= S, "spatial_shapes: every level needs 1 <= H, W <= S=", S,
                       ", level ", l, " is (", h, ", ", w, ")");
     total += h * w;  // h, w <= S < 2^31 and total <= S before the add: no overflow
-    TORCH_CHECK_VALUE(total <= S, "spatial_shapes: the levels hold more pixels than value has (S=", S, ")");
+    FDR_CHECK_VALUE(total <= S, "spatial_shapes: the levels hold more pixels than value has (S=", S, ")");
   }
-  TORCH_CHECK_VALUE(total == S, "spatial_shapes: levels hold ", total, " pixels in total but value has S=", S);
+  FDR_CHECK_VALUE(total == S, "spatial_shapes: levels hold ", total, " pixels in total but value has S=", S);
   int64_t expect = 0;
   for (int64_t l = 0; l < L; ++l) {
-    TORCH_CHECK_VALUE(st[l] == expect, "level_start_index: entry ", l, " must be ", expect,
+    FDR_CHECK_VALUE(st[l] == expect, "level_start_index: entry ", l, " must be ", expect,
                       " (the cumulative size of the levels before it), got ", st[l]);
     expect += sp[2 * l] * sp[2 * l + 1];
   }

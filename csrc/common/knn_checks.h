@@ -5,8 +5,8 @@
 
 namespace fourdrvo {
 
-inline void check_knn_args(const at::Tensor& query, const at::Tensor& ref, int64_t k,
-                           const c10::optional<at::Tensor>& qlen, const c10::optional<at::Tensor>& rlen) {
+inline void check_knn_args(const Tensor& query, const Tensor& ref, int64_t k,
+                           const std::optional<Tensor>& qlen, const std::optional<Tensor>& rlen) {
   check_dim(query, 3, "query", "[B, M, D]");
   check_dim(ref, 3, "ref", "[B, N, D]");
   check_float(query, "query");
@@ -16,9 +16,9 @@ inline void check_knn_args(const at::Tensor& query, const at::Tensor& ref, int64
   check_positive(k, "k");
   check_same_device(query, "query", ref, "ref");
   check_same_dtype(query, "query", ref, "ref");
-  TORCH_CHECK_VALUE(query.size(0) == ref.size(0), "ref: batch size ", ref.size(0), " does not match query's ",
+  FDR_CHECK_VALUE(query.size(0) == ref.size(0), "ref: batch size ", ref.size(0), " does not match query's ",
                     query.size(0));
-  TORCH_CHECK_VALUE(query.size(2) == ref.size(2), "ref: point dimension D=", ref.size(2),
+  FDR_CHECK_VALUE(query.size(2) == ref.size(2), "ref: point dimension D=", ref.size(2),
                     " does not match query's D=", query.size(2));
   check_fits_int32(ref.size(1), "ref: N");
   check_fits_int32(query.size(1), "query: M");
@@ -27,12 +27,12 @@ inline void check_knn_args(const at::Tensor& query, const at::Tensor& ref, int64
   check_lengths(rlen, "ref_lengths", query.size(0), ref.size(1), query);
 }
 
-inline void check_knn_backward_args(const at::Tensor& grad, const at::Tensor& query, const at::Tensor& ref,
-                                    const at::Tensor& idx) {
+inline void check_knn_backward_args(const Tensor& grad, const Tensor& query, const Tensor& ref,
+                                    const Tensor& idx) {
   check_dim(idx, 3, "idx", "[B, M, k]");
   check_index(idx, "idx");
-  TORCH_CHECK_VALUE(grad.sizes() == idx.sizes(), "grad_dist2: expected the shape of idx, got ", describe(grad));
-  TORCH_CHECK_VALUE(idx.size(0) == query.size(0) && idx.size(1) == query.size(1), "idx: expected shape [B=",
+  FDR_CHECK_VALUE(grad.sizes() == idx.sizes(), "grad_dist2: expected the shape of idx, got ", describe(grad));
+  FDR_CHECK_VALUE(idx.size(0) == query.size(0) && idx.size(1) == query.size(1), "idx: expected shape [B=",
                     query.size(0), ", M=", query.size(1), ", k], got ", describe(idx));
   check_same_device(query, "query", idx, "idx");
   check_same_device(query, "query", grad, "grad_dist2");

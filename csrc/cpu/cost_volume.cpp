@@ -19,12 +19,6 @@
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("no-trapping-math")
 #endif
-#include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/empty_like.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
 
 #include <bit>
 #include <cstring>
@@ -36,6 +30,7 @@
 #include <vector>
 
 #include "common/cost_volume_checks.h"
+#include "common/cost_volume_kernels.h"
 #include "common/vec.h"
 
 
@@ -43,33 +38,36 @@ namespace fourdrvo {
 namespace {
 
 [[noreturn]] void bad_index(int64_t j, int64_t M) {
-  TORCH_CHECK_INDEX(false, "idx: values must lie in [-1, ", M, ") (M = feat2.shape[1]; -1 marks padding), got ", j);
+  FDR_CHECK_INDEX(false, "idx: values must lie in [-1, ", M, ") (M = feat2.shape[1]; -1 marks padding), got ", j);
 }
 
-at::Tensor cost_volume_preact_cpu(const at::Tensor& feat1_in, const at::Tensor& feat2_in, const at::Tensor& xyz1_in,
-                                  const at::Tensor& xyz2_in, const at::Tensor& idx_in, const at::Tensor& w_in,
-                                  const at::Tensor& bias_in) {
+}  // namespace
+
+// The device entries of cost_volume_preact (common/cost_volume_kernels.h): cost_volume_first_layer calls them too.
+Tensor cost_volume_preact_cpu(const Tensor& feat1_in, const Tensor& feat2_in, const Tensor& xyz1_in,
+                                  const Tensor& xyz2_in, const Tensor& idx_in, const Tensor& w_in,
+                                  const Tensor& bias_in) {
   check_cost_volume_args(feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in, &bias_in);
   const int64_t B = feat1_in.size(0), N = feat1_in.size(1), C = feat1_in.size(2), M = feat2_in.size(1);
   const int64_t K = idx_in.size(2);
-  at::Tensor out = at::empty({B, N, K, C}, feat1_in.options());
+  Tensor out = empty({B, N, K, C}, options(feat1_in));
   if (out.numel() == 0) return out;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat1_in.scalar_type(), "cost_volume_preact_cpu", [&] {
+  FDR_DISPATCH_FLOATING(feat1_in.scalar_type(), "cost_volume_preact_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto at_acc = c10::CppTypeToScalarType<acc_t>::value;
+    const auto at_acc = scalar_type_v<acc_t>;
     // One conversion pass each (also makes strided inputs contiguous); these are per-point
     // tensors, small next to the [B, N, K, C] output.
-    const at::Tensor f1 = feat1_in.to(at_acc).contiguous(), f2 = feat2_in.to(at_acc).contiguous();
-    const at::Tensor x1 = xyz1_in.to(at_acc).contiguous(), x2 = xyz2_in.to(at_acc).contiguous();
-    const at::Tensor wt = w_in.to(at_acc).t().contiguous();  // [10, C]
-    const at::Tensor bs = bias_in.to(at_acc).contiguous();
-    const at::Tensor idx = idx_in.contiguous();
-    const acc_t *f1p = f1.data_ptr<acc_t>(), *f2p = f2.data_ptr<acc_t>(), *x1p = x1.data_ptr<acc_t>(),
-                *x2p = x2.data_ptr<acc_t>(), *wp = wt.data_ptr<acc_t>(), *bp = bs.data_ptr<acc_t>();
-    const int64_t* ip = idx.data_ptr<int64_t>();
-    scalar_t* op = out.data_ptr<scalar_t>();
+    const Tensor f1 = to_contiguous(feat1_in, at_acc), f2 = to_contiguous(feat2_in, at_acc);
+    const Tensor x1 = to_contiguous(xyz1_in, at_acc), x2 = to_contiguous(xyz2_in, at_acc);
+    const Tensor wt = contig(torch::stable::transpose(to_dtype(w_in, at_acc), 0, 1));  // [10, C]
+    const Tensor bs = to_contiguous(bias_in, at_acc);
+    const Tensor idx = contig(idx_in);
+    const acc_t *f1p = f1.const_data_ptr<acc_t>(), *f2p = f2.const_data_ptr<acc_t>(), *x1p = x1.const_data_ptr<acc_t>(),
+                *x2p = x2.mutable_data_ptr<acc_t>(), *wp = wt.mutable_data_ptr<acc_t>(), *bp = bs.mutable_data_ptr<acc_t>();
+    const int64_t* ip = idx.const_data_ptr<int64_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
-    at::parallel_for(0, B * N, grain, [&](int64_t p0, int64_t p1) {
+    parallel_for(0, B * N, grain, [&](int64_t p0, int64_t p1) {
       std::vector<acc_t> tmp(C);
       for (int64_t bn = p0; bn < p1; ++bn) {
         const int64_t b = bn / N;
@@ -100,33 +98,33 @@ at::Tensor cost_volume_preact_cpu(const at::Tensor& feat1_in, const at::Tensor& 
   return out;
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> cost_volume_preact_backward_cpu(
-    const at::Tensor& grad_in, const at::Tensor& feat1_in, const at::Tensor& feat2_in, const at::Tensor& xyz1_in,
-    const at::Tensor& xyz2_in, const at::Tensor& idx_in, const at::Tensor& w_in, bool /*deterministic: always*/) {
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_backward_cpu(
+    const Tensor& grad_in, const Tensor& feat1_in, const Tensor& feat2_in, const Tensor& xyz1_in,
+    const Tensor& xyz2_in, const Tensor& idx_in, const Tensor& w_in, bool /*deterministic: always*/) {
   check_cost_volume_backward_args(grad_in, feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in);
   const int64_t B = feat1_in.size(0), N = feat1_in.size(1), C = feat1_in.size(2), M = feat2_in.size(1);
   const int64_t K = idx_in.size(2);
-  at::Tensor g_f1, g_f2, g_x1, g_x2, g_w, g_b;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat1_in.scalar_type(), "cost_volume_backward_cpu", [&] {
+  Tensor g_f1, g_f2, g_x1, g_x2, g_w, g_b;
+  FDR_DISPATCH_FLOATING(feat1_in.scalar_type(), "cost_volume_backward_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto at_acc = c10::CppTypeToScalarType<acc_t>::value;
-    const auto opts = feat1_in.options().dtype(at_acc);
-    const at::Tensor g = grad_in.to(at_acc).contiguous();
-    const at::Tensor x1 = xyz1_in.to(at_acc).contiguous(), x2 = xyz2_in.to(at_acc).contiguous();
+    const auto at_acc = scalar_type_v<acc_t>;
+    const auto opts = options(feat1_in).dtype(at_acc);
+    const Tensor g = to_contiguous(grad_in, at_acc);
+    const Tensor x1 = to_contiguous(xyz1_in, at_acc), x2 = to_contiguous(xyz2_in, at_acc);
     // [C, 7]: the geo weight folded to the 7 combinations the chain rule needs (geo_weight_fold)
-    const at::Tensor w10 = w_in.to(at_acc).contiguous();
-    at::Tensor wr = at::empty({C, 7}, opts);
-    for (int64_t c = 0; c < C; ++c) geo_weight_fold(w10.data_ptr<acc_t>() + c * 10, wr.data_ptr<acc_t>() + c * 7);
-    const at::Tensor idx = idx_in.contiguous();
-    at::Tensor gf1 = at::zeros({B, N, C}, opts), gf2 = at::zeros({B, M, C}, opts);
-    at::Tensor gx1 = at::zeros({B, N, 3}, opts), gx2 = at::zeros({B, M, 3}, opts);
-    at::Tensor part = at::zeros({B, 11, C}, opts);  // per cloud: rows 0..9 grad_geo_weight^T, row 10 grad_bias
-    const acc_t *gp = g.data_ptr<acc_t>(), *x1p = x1.data_ptr<acc_t>(), *x2p = x2.data_ptr<acc_t>(),
-                *wrp = wr.data_ptr<acc_t>();
-    const int64_t* ip = idx.data_ptr<int64_t>();
-    acc_t *gf1p = gf1.data_ptr<acc_t>(), *gf2p = gf2.data_ptr<acc_t>(), *gx1p = gx1.data_ptr<acc_t>(),
-          *gx2p = gx2.data_ptr<acc_t>(), *pp = part.data_ptr<acc_t>();
-    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+    const Tensor w10 = to_contiguous(w_in, at_acc);
+    Tensor wr = empty({C, 7}, opts);
+    for (int64_t c = 0; c < C; ++c) geo_weight_fold(w10.mutable_data_ptr<acc_t>() + c * 10, wr.mutable_data_ptr<acc_t>() + c * 7);
+    const Tensor idx = contig(idx_in);
+    Tensor gf1 = zeros({B, N, C}, opts), gf2 = zeros({B, M, C}, opts);
+    Tensor gx1 = zeros({B, N, 3}, opts), gx2 = zeros({B, M, 3}, opts);
+    Tensor part = zeros({B, 11, C}, opts);  // per cloud: rows 0..9 grad_geo_weight^T, row 10 grad_bias
+    const acc_t *gp = g.const_data_ptr<acc_t>(), *x1p = x1.const_data_ptr<acc_t>(), *x2p = x2.const_data_ptr<acc_t>(),
+                *wrp = wr.mutable_data_ptr<acc_t>();
+    const int64_t* ip = idx.const_data_ptr<int64_t>();
+    acc_t *gf1p = gf1.mutable_data_ptr<acc_t>(), *gf2p = gf2.mutable_data_ptr<acc_t>(), *gx1p = gx1.mutable_data_ptr<acc_t>(),
+          *gx2p = gx2.mutable_data_ptr<acc_t>(), *pp = part.mutable_data_ptr<acc_t>();
+    parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
       for (int64_t b = b0; b < b1; ++b) {
         acc_t* pw = pp + b * 11 * C;
         acc_t* pb = pw + 10 * C;
@@ -173,8 +171,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
       }
     });
     // Fixed-order sum of the per-cloud partials.
-    at::Tensor gw = at::empty({C, 10}, opts), gb = at::empty({C}, opts);
-    acc_t *gwp = gw.data_ptr<acc_t>(), *gbp = gb.data_ptr<acc_t>();
+    Tensor gw = empty({C, 10}, opts), gb = empty({C}, opts);
+    acc_t *gwp = gw.mutable_data_ptr<acc_t>(), *gbp = gb.mutable_data_ptr<acc_t>();
     for (int64_t c = 0; c < C; ++c) {
       for (int m = 0; m < 11; ++m) {
         acc_t s = acc_t(0);
@@ -187,15 +185,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tenso
       }
     }
     const auto st = feat1_in.scalar_type();
-    g_f1 = gf1.to(st);
-    g_f2 = gf2.to(st);
-    g_x1 = gx1.to(st);
-    g_x2 = gx2.to(st);
-    g_w = gw.to(st);
-    g_b = gb.to(st);
+    g_f1 = to_dtype(gf1, st);
+    g_f2 = to_dtype(gf2, st);
+    g_x1 = to_dtype(gx1, st);
+    g_x2 = to_dtype(gx2, st);
+    g_w = to_dtype(gw, st);
+    g_b = to_dtype(gb, st);
   });
   return {g_f1, g_f2, g_x1, g_x2, g_w, g_b};
 }
+
+namespace {
 
 
 // float exp for the softmax loops, written so that GCC vectorises the channel loops it sits in
@@ -467,22 +467,22 @@ bool softmax_backward_row(const acc_t* s, const acc_t* v, const int64_t* ik, con
   }
 }
 
-at::Tensor softmax_aggregate_cpu(const at::Tensor& scores_in, const at::Tensor& values_in,
-                                 const c10::optional<at::Tensor>& idx_in) {
+Tensor softmax_aggregate_cpu(const Tensor& scores_in, const Tensor& values_in,
+                                 const std::optional<Tensor>& idx_in) {
   check_softmax_aggregate_args(scores_in, values_in, idx_in);
   const int64_t B = scores_in.size(0), N = scores_in.size(1), K = scores_in.size(2), C = scores_in.size(3);
-  at::Tensor out = at::empty({B, N, C}, scores_in.options());
+  Tensor out = empty({B, N, C}, options(scores_in));
   if (out.numel() == 0) return out;
-  const at::Tensor scores = scores_in.contiguous(), values = values_in.contiguous();
-  const at::Tensor idx = idx_in.has_value() ? idx_in->contiguous() : at::Tensor();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, scores.scalar_type(), "softmax_aggregate_cpu", [&] {
+  const Tensor scores = contig(scores_in), values = contig(values_in);
+  const Tensor idx = idx_in.has_value() ? contig(*idx_in) : Tensor();
+  FDR_DISPATCH_FLOATING(scores.scalar_type(), "softmax_aggregate_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const scalar_t *sp = scores.data_ptr<scalar_t>(), *vp = values.data_ptr<scalar_t>();
-    const int64_t* ip = idx.defined() ? idx.data_ptr<int64_t>() : nullptr;
-    scalar_t* op = out.data_ptr<scalar_t>();
+    const scalar_t *sp = scores.const_data_ptr<scalar_t>(), *vp = values.const_data_ptr<scalar_t>();
+    const int64_t* ip = idx.defined() ? idx.const_data_ptr<int64_t>() : nullptr;
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
     constexpr bool convert = !std::is_same<scalar_t, acc_t>::value;
-    at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
+    parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
       std::vector<acc_t> buf(3 * C + (convert ? 2 * K * C : 0));
       acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *ts = acc + C, *tv = ts + K * C;
       for (int64_t bn = r0; bn < r1; ++bn) {
@@ -497,31 +497,31 @@ at::Tensor softmax_aggregate_cpu(const at::Tensor& scores_in, const at::Tensor& 
   return out;
 }
 
-std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tensor& grad_in,
-                                                                  const at::Tensor& scores_in,
-                                                                  const at::Tensor& values_in,
-                                                                  const c10::optional<at::Tensor>& idx_in) {
+std::tuple<Tensor, Tensor> softmax_aggregate_backward_cpu(const Tensor& grad_in,
+                                                                  const Tensor& scores_in,
+                                                                  const Tensor& values_in,
+                                                                  const std::optional<Tensor>& idx_in) {
   check_softmax_aggregate_args(scores_in, values_in, idx_in);
   const int64_t B = scores_in.size(0), N = scores_in.size(1), K = scores_in.size(2), C = scores_in.size(3);
   check_float(grad_in, "grad_out");
   check_same_device(scores_in, "scores", grad_in, "grad_out");
   check_same_dtype(scores_in, "scores", grad_in, "grad_out");
-  TORCH_CHECK_VALUE(grad_in.dim() == 3 && grad_in.size(0) == B && grad_in.size(1) == N && grad_in.size(2) == C,
+  FDR_CHECK_VALUE(grad_in.dim() == 3 && grad_in.size(0) == B && grad_in.size(1) == N && grad_in.size(2) == C,
                     "grad_out: expected shape [", B, ", ", N, ", ", C, "], got ", describe(grad_in));
-  at::Tensor gs = at::empty_like(scores_in, at::MemoryFormat::Contiguous);
-  at::Tensor gv = at::empty_like(values_in, at::MemoryFormat::Contiguous);
+  Tensor gs = empty(scores_in.sizes(), options(scores_in));
+  Tensor gv = empty(values_in.sizes(), options(values_in));
   if (gs.numel() == 0) return {gs, gv};
-  const at::Tensor scores = scores_in.contiguous(), values = values_in.contiguous(), grad = grad_in.contiguous();
-  const at::Tensor idx = idx_in.has_value() ? idx_in->contiguous() : at::Tensor();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, scores.scalar_type(), "softmax_aggregate_bwd_cpu", [&] {
+  const Tensor scores = contig(scores_in), values = contig(values_in), grad = contig(grad_in);
+  const Tensor idx = idx_in.has_value() ? contig(*idx_in) : Tensor();
+  FDR_DISPATCH_FLOATING(scores.scalar_type(), "softmax_aggregate_bwd_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const scalar_t *sp = scores.data_ptr<scalar_t>(), *vp = values.data_ptr<scalar_t>(),
-                   *gp = grad.data_ptr<scalar_t>();
-    const int64_t* ip = idx.defined() ? idx.data_ptr<int64_t>() : nullptr;
-    scalar_t *gsp = gs.data_ptr<scalar_t>(), *gvp = gv.data_ptr<scalar_t>();
+    const scalar_t *sp = scores.const_data_ptr<scalar_t>(), *vp = values.const_data_ptr<scalar_t>(),
+                   *gp = grad.mutable_data_ptr<scalar_t>();
+    const int64_t* ip = idx.defined() ? idx.const_data_ptr<int64_t>() : nullptr;
+    scalar_t *gsp = gs.mutable_data_ptr<scalar_t>(), *gvp = gv.mutable_data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
     constexpr bool convert = !std::is_same<scalar_t, acc_t>::value;
-    at::parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
+    parallel_for(0, B * N, grain, [&](int64_t r0, int64_t r1) {
       std::vector<acc_t> buf((4 + K) * C + (convert ? 4 * K * C : 0));
       acc_t *mx = buf.data(), *l = mx + C, *acc = l + C, *go = acc + C, *ex = go + C;
       acc_t *ts = ex + K * C, *tv = ts + K * C, *tgs = tv + K * C, *tgv = tgs + K * C;
@@ -558,11 +558,11 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cpu(const at::Tens
 
 }  // namespace
 
-TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
-  m.impl("cost_volume_preact", &cost_volume_preact_cpu);
-  m.impl("_cost_volume_preact_backward", &cost_volume_preact_backward_cpu);
-  m.impl("softmax_aggregate", &softmax_aggregate_cpu);
-  m.impl("_softmax_aggregate_backward", &softmax_aggregate_backward_cpu);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
+  m.impl("cost_volume_preact", TORCH_BOX(&cost_volume_preact_cpu));
+  m.impl("_cost_volume_preact_backward", TORCH_BOX(&cost_volume_preact_backward_cpu));
+  m.impl("softmax_aggregate", TORCH_BOX(&softmax_aggregate_cpu));
+  m.impl("_softmax_aggregate_backward", TORCH_BOX(&softmax_aggregate_backward_cpu));
 }
 
 }  // namespace fourdrvo

@@ -9,11 +9,6 @@
 // written by the pair's queries only, so each thread owns its slice of the scatter and sums into it
 // in a fixed order (q, l, p, corner): deterministic by construction, no atomics; grad_loc and
 // grad_weight rows (b, q, h) are owned by the pair too.
-#include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
 
 #include <algorithm>
 #include <tuple>
@@ -26,30 +21,30 @@
 namespace fourdrvo {
 namespace {
 
-at::Tensor deform_sample_cpu(const at::Tensor& value_in, const at::Tensor& shapes_in, const at::Tensor& starts_in,
-                             const at::Tensor& loc_in, const at::Tensor& weight_in) {
+Tensor deform_sample_cpu(const Tensor& value_in, const Tensor& shapes_in, const Tensor& starts_in,
+                             const Tensor& loc_in, const Tensor& weight_in) {
   check_deform_args(value_in, shapes_in, starts_in, loc_in, weight_in);
   const int64_t B = value_in.size(0), S = value_in.size(1), H = value_in.size(2), D = value_in.size(3);
   const int64_t L = shapes_in.size(0), Q = loc_in.size(1), P = loc_in.size(4);
   check_deform_levels_cpu(shapes_in, starts_in, S);
-  at::Tensor out = at::empty({B, Q, H * D}, value_in.options());
+  Tensor out = empty({B, Q, H * D}, options(value_in));
   const int64_t rows = B * Q * H;
   if (rows == 0 || D == 0) return out;
-  const at::Tensor shapes = shapes_in.contiguous(), starts = starts_in.contiguous();
-  const int64_t* shp = shapes.data_ptr<int64_t>();
-  const int64_t* stp = starts.data_ptr<int64_t>();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value_in.scalar_type(), "deform_sample_cpu", [&] {
+  const Tensor shapes = contig(shapes_in), starts = contig(starts_in);
+  const int64_t* shp = shapes.const_data_ptr<int64_t>();
+  const int64_t* stp = starts.const_data_ptr<int64_t>();
+  FDR_DISPATCH_FLOATING(value_in.scalar_type(), "deform_sample_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto acc = c10::CppTypeToScalarType<acc_t>::value;
-    const at::Tensor value = value_in.to(acc).contiguous();
-    const at::Tensor loc = loc_in.to(acc).contiguous();
-    const at::Tensor weight = weight_in.to(acc).contiguous();
-    const acc_t* vp = value.data_ptr<acc_t>();
-    const acc_t* lp = loc.data_ptr<acc_t>();
-    const acc_t* wp = weight.data_ptr<acc_t>();
-    scalar_t* op = out.data_ptr<scalar_t>();
+    const auto acc = scalar_type_v<acc_t>;
+    const Tensor value = to_contiguous(value_in, acc);
+    const Tensor loc = to_contiguous(loc_in, acc);
+    const Tensor weight = to_contiguous(weight_in, acc);
+    const acc_t* vp = value.const_data_ptr<acc_t>();
+    const acc_t* lp = loc.const_data_ptr<acc_t>();
+    const acc_t* wp = weight.const_data_ptr<acc_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, L * P * 4 * D));
-    at::parallel_for(0, rows, grain, [&](int64_t r0, int64_t r1) {
+    parallel_for(0, rows, grain, [&](int64_t r0, int64_t r1) {
       std::vector<acc_t> accum(D);
       for (int64_t row = r0; row < r1; ++row) {
         const int64_t b = row / (Q * H), h = row % H;
@@ -78,37 +73,37 @@ at::Tensor deform_sample_cpu(const at::Tensor& value_in, const at::Tensor& shape
   return out;
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> deform_sample_backward_cpu(
-    const at::Tensor& grad_in, const at::Tensor& value_in, const at::Tensor& shapes_in, const at::Tensor& starts_in,
-    const at::Tensor& loc_in, const at::Tensor& weight_in, bool /*deterministic: always*/) {
+std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cpu(
+    const Tensor& grad_in, const Tensor& value_in, const Tensor& shapes_in, const Tensor& starts_in,
+    const Tensor& loc_in, const Tensor& weight_in, bool /*deterministic: always*/) {
   check_deform_backward_args(grad_in, value_in, shapes_in, starts_in, loc_in, weight_in);
   const int64_t B = value_in.size(0), S = value_in.size(1), H = value_in.size(2), D = value_in.size(3);
   const int64_t L = shapes_in.size(0), Q = loc_in.size(1), P = loc_in.size(4);
   check_deform_levels_cpu(shapes_in, starts_in, S);
-  const at::Tensor shapes = shapes_in.contiguous(), starts = starts_in.contiguous();
-  const int64_t* shp = shapes.data_ptr<int64_t>();
-  const int64_t* stp = starts.data_ptr<int64_t>();
-  at::Tensor grad_value, grad_loc, grad_weight;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value_in.scalar_type(), "deform_sample_backward_cpu",
+  const Tensor shapes = contig(shapes_in), starts = contig(starts_in);
+  const int64_t* shp = shapes.const_data_ptr<int64_t>();
+  const int64_t* stp = starts.const_data_ptr<int64_t>();
+  Tensor grad_value, grad_loc, grad_weight;
+  FDR_DISPATCH_FLOATING(value_in.scalar_type(), "deform_sample_backward_cpu",
                                   [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto acc = c10::CppTypeToScalarType<acc_t>::value;
-    const at::Tensor value = value_in.to(acc).contiguous();
-    const at::Tensor loc = loc_in.to(acc).contiguous();
-    const at::Tensor weight = weight_in.to(acc).contiguous();
-    const at::Tensor grad = grad_in.to(acc).contiguous();
-    at::Tensor gv = at::zeros({B, S, H, D}, value.options());
-    at::Tensor gl = at::zeros({B, Q, H, L, P, 2}, value.options());
-    at::Tensor gw = at::zeros({B, Q, H, L, P}, value.options());
-    const acc_t* vp = value.data_ptr<acc_t>();
-    const acc_t* lp = loc.data_ptr<acc_t>();
-    const acc_t* wp = weight.data_ptr<acc_t>();
-    const acc_t* gp = grad.data_ptr<acc_t>();
-    acc_t* gvp = gv.data_ptr<acc_t>();
-    acc_t* glp = gl.data_ptr<acc_t>();
-    acc_t* gwp = gw.data_ptr<acc_t>();
+    const auto acc = scalar_type_v<acc_t>;
+    const Tensor value = to_contiguous(value_in, acc);
+    const Tensor loc = to_contiguous(loc_in, acc);
+    const Tensor weight = to_contiguous(weight_in, acc);
+    const Tensor grad = to_contiguous(grad_in, acc);
+    Tensor gv = zeros({B, S, H, D}, options(value));
+    Tensor gl = zeros({B, Q, H, L, P, 2}, options(value));
+    Tensor gw = zeros({B, Q, H, L, P}, options(value));
+    const acc_t* vp = value.const_data_ptr<acc_t>();
+    const acc_t* lp = loc.const_data_ptr<acc_t>();
+    const acc_t* wp = weight.const_data_ptr<acc_t>();
+    const acc_t* gp = grad.const_data_ptr<acc_t>();
+    acc_t* gvp = gv.mutable_data_ptr<acc_t>();
+    acc_t* glp = gl.mutable_data_ptr<acc_t>();
+    acc_t* gwp = gw.mutable_data_ptr<acc_t>();
     if (B * H > 0 && Q > 0) {
-      at::parallel_for(0, B * H, 1, [&](int64_t p0, int64_t p1) {
+      parallel_for(0, B * H, 1, [&](int64_t p0, int64_t p1) {
         std::vector<BilinearCorners<acc_t>> corners(L * P);
         std::vector<char> inside(L * P);
         for (int64_t bh = p0; bh < p1; ++bh) {
@@ -166,18 +161,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> deform_sample_backward_cpu(
         }
       });
     }
-    grad_value = gv.to(value_in.scalar_type());
-    grad_loc = gl.to(loc_in.scalar_type());
-    grad_weight = gw.to(weight_in.scalar_type());
+    grad_value = to_dtype(gv, value_in.scalar_type());
+    grad_loc = to_dtype(gl, loc_in.scalar_type());
+    grad_weight = to_dtype(gw, weight_in.scalar_type());
   });
   return {grad_value, grad_loc, grad_weight};
 }
 
 }  // namespace
 
-TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
-  m.impl("deform_sample", &deform_sample_cpu);
-  m.impl("_deform_sample_backward", &deform_sample_backward_cpu);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
+  m.impl("deform_sample", TORCH_BOX(&deform_sample_cpu));
+  m.impl("_deform_sample_backward", TORCH_BOX(&deform_sample_backward_cpu));
 }
 
 }  // namespace fourdrvo

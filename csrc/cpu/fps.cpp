@@ -1,6 +1,6 @@
 // furthest_point_sample on the CPU.
 //
-// Clouds are independent, so the batch is split across threads (at::parallel_for). Each cloud is
+// Clouds are independent, so the batch is split across threads (torch::stable::parallel_for). Each cloud is
 // first converted to the accumulation dtype in one contiguous buffer; nothing is allocated inside
 // the k iterations. Two exact paths, chosen by the size of the cloud:
 //  * the plain scan: one running min-distance array, every point updated every iteration;
@@ -15,10 +15,6 @@
 // rounding, so every min-distance, and so every index, is the one of the plain scan, cuda/fps.cu
 // and fourdrvo_ops.reference (first maximum wins ties; NaN/Inf points never chosen while a
 // finite point exists).
-#include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
-#include <ATen/ops/empty.h>
-#include <torch/library.h>
 
 #include <algorithm>
 #include <cstdint>
@@ -234,26 +230,26 @@ void fps_cloud(const scalar_t* pts, int64_t n, int64_t D, int64_t k, int64_t sta
   for (int64_t it = std::min(k, n); it < k; ++it) out[it] = -1;
 }
 
-at::Tensor fps_cpu(const at::Tensor& points_in, int64_t k, const c10::optional<at::Tensor>& lengths,
-                   const c10::optional<at::Tensor>& start_idx) {
+Tensor fps_cpu(const Tensor& points_in, int64_t k, const std::optional<Tensor>& lengths,
+                   const std::optional<Tensor>& start_idx) {
   check_fps_args(points_in, k, lengths, start_idx);
-  const at::Tensor points = points_in.contiguous();
+  const Tensor points = contig(points_in);
   const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
-  at::Tensor out = empty_k_output({B, k}, points.options().dtype(at::kLong), k);
-  at::Tensor len_c = lengths.has_value() ? lengths->contiguous() : at::Tensor();
-  at::Tensor start_c = start_idx.has_value() ? start_idx->contiguous() : at::Tensor();
-  const int64_t* lp = len_c.defined() ? len_c.data_ptr<int64_t>() : nullptr;
-  const int64_t* sp = start_c.defined() ? start_c.data_ptr<int64_t>() : nullptr;
+  Tensor out = empty_k_output({B, k}, options(points).dtype(kLong), k);
+  Tensor len_c = lengths.has_value() ? contig(*lengths) : Tensor();
+  Tensor start_c = start_idx.has_value() ? contig(*start_idx) : Tensor();
+  const int64_t* lp = len_c.defined() ? len_c.const_data_ptr<int64_t>() : nullptr;
+  const int64_t* sp = start_c.defined() ? start_c.const_data_ptr<int64_t>() : nullptr;
   for (int64_t b = 0; sp && b < B; ++b) {
     const int64_t n = lp ? lp[b] : N;
-    TORCH_CHECK_VALUE(n == 0 || (sp[b] >= 0 && sp[b] < n), "start_idx: entry ", b, " is ", sp[b],
+    FDR_CHECK_VALUE(n == 0 || (sp[b] >= 0 && sp[b] < n), "start_idx: entry ", b, " is ", sp[b],
                       ", outside the valid points [0, ", n, ")");
   }
-  int64_t* op = out.data_ptr<int64_t>();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "furthest_point_sample_cpu", [&] {
+  int64_t* op = out.mutable_data_ptr<int64_t>();
+  FDR_DISPATCH_FLOATING(points.scalar_type(), "furthest_point_sample_cpu", [&] {
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
-    const scalar_t* pp = points.data_ptr<scalar_t>();
-    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+    const scalar_t* pp = points.const_data_ptr<scalar_t>();
+    parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
       std::vector<acc_t> buf, mind;  // per thread, reused across the clouds of this chunk
       FpsTree<acc_t> tree;
       for (int64_t b = b0; b < b1; ++b) {
@@ -272,8 +268,8 @@ at::Tensor fps_cpu(const at::Tensor& points_in, int64_t k, const c10::optional<a
 
 }  // namespace
 
-TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
-  m.impl("furthest_point_sample", &fps_cpu);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
+  m.impl("furthest_point_sample", TORCH_BOX(&fps_cpu));
 }
 
 }  // namespace fourdrvo

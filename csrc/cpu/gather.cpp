@@ -9,11 +9,6 @@
 //
 // Index values are checked here (IndexError naming idx for values outside [-1, N)); on CUDA they
 // cannot be checked without a device sync and out-of-range indices are treated as padding.
-#include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
 
 #include <algorithm>
 #include <cstring>
@@ -30,7 +25,7 @@ namespace {
 // Channel slab of the scatter tasks: enough tasks to keep every thread busy even for B = 1, but
 // slabs of at least 16 channels so each inner loop still vectorises.
 int64_t scatter_slab(int64_t B, int64_t C) {
-  const int64_t want = std::max<int64_t>(1, (2 * at::get_num_threads() + B - 1) / std::max<int64_t>(1, B));
+  const int64_t want = std::max<int64_t>(1, (2 * int64_t(torch::stable::get_num_threads()) + B - 1) / std::max<int64_t>(1, B));
   return std::max<int64_t>(16, (C + want - 1) / want);
 }
 
@@ -48,22 +43,22 @@ void scatter_rows(acc_t* dst, const acc_t* src, const int64_t* ip, int64_t b, in
   }
 }
 
-at::Tensor gather_cpu(const at::Tensor& features_in, const at::Tensor& idx_in) {
+Tensor gather_cpu(const Tensor& features_in, const Tensor& idx_in) {
   check_gather_args(features_in, idx_in);
-  const at::Tensor features = features_in.contiguous();
-  const at::Tensor idx = idx_in.contiguous();
+  const Tensor features = contig(features_in);
+  const Tensor idx = contig(idx_in);
   const int64_t B = features.size(0), N = features.size(1), C = features.size(2);
   std::vector<int64_t> shape(idx.sizes().begin(), idx.sizes().end());
   shape.push_back(C);
-  at::Tensor out = at::empty(shape, features.options());
-  const int64_t* ip = idx.data_ptr<int64_t>();
+  Tensor out = empty(shape, options(features));
+  const int64_t* ip = idx.const_data_ptr<int64_t>();
   check_index_range(ip, idx.numel(), N);
   if (out.numel() == 0) return out;
   const int64_t L = idx.numel() / B;
   const int64_t row_bytes = C * int64_t(features.element_size());
   const char* fp = static_cast<const char*>(features.data_ptr());
   char* op = static_cast<char*>(out.data_ptr());
-  at::parallel_for(0, B * L, std::max<int64_t>(1, 65536 / row_bytes), [&](int64_t r0, int64_t r1) {
+  parallel_for(0, B * L, std::max<int64_t>(1, 65536 / row_bytes), [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t j = ip[r];
       char* dst = op + r * row_bytes;
@@ -77,57 +72,56 @@ at::Tensor gather_cpu(const at::Tensor& features_in, const at::Tensor& idx_in) {
   return out;
 }
 
-at::Tensor gather_backward_cpu(const at::Tensor& grad_in, const at::Tensor& idx_in, c10::SymInt n_sym,
+Tensor gather_backward_cpu(const Tensor& grad_in, const Tensor& idx_in, int64_t n,
                                bool /*deterministic: always*/) {
-  const int64_t n = n_sym.expect_int();
   check_gather_backward_args(grad_in, idx_in, n);
-  const at::Tensor idx = idx_in.contiguous();
+  const Tensor idx = contig(idx_in);
   const int64_t B = idx.size(0), C = grad_in.size(-1);
-  const int64_t* ip = idx.data_ptr<int64_t>();
+  const int64_t* ip = idx.const_data_ptr<int64_t>();
   check_index_range(ip, idx.numel(), n);
-  at::Tensor result;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad_in.scalar_type(), "gather_backward_cpu", [&] {
+  Tensor result;
+  FDR_DISPATCH_FLOATING(grad_in.scalar_type(), "gather_backward_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const at::Tensor g = grad_in.to(c10::CppTypeToScalarType<acc_t>::value).contiguous();
-    at::Tensor out = at::zeros({B, n, C}, g.options());
+    const Tensor g = to_contiguous(grad_in, scalar_type_v<acc_t>);
+    Tensor out = zeros({B, n, C}, options(g));
     if (B > 0 && n > 0 && C > 0 && idx.numel() > 0) {
       const int64_t L = idx.numel() / B;
       const int64_t slab = scatter_slab(B, C);
       const int64_t slabs = (C + slab - 1) / slab;
-      const acc_t* gp = g.data_ptr<acc_t>();
-      acc_t* op = out.data_ptr<acc_t>();
-      at::parallel_for(0, B * slabs, 1, [&](int64_t t0, int64_t t1) {
+      const acc_t* gp = g.const_data_ptr<acc_t>();
+      acc_t* op = out.mutable_data_ptr<acc_t>();
+      parallel_for(0, B * slabs, 1, [&](int64_t t0, int64_t t1) {
         for (int64_t t = t0; t < t1; ++t) {
           const int64_t b = t / slabs, c0 = (t % slabs) * slab;
           scatter_rows<acc_t>(op, gp, ip, b, L, n, C, c0, std::min(C, c0 + slab));
         }
       });
     }
-    result = out.to(grad_in.scalar_type());
+    result = to_dtype(out, grad_in.scalar_type());
   });
   return result;
 }
 
-at::Tensor weighted_gather_sum_cpu(const at::Tensor& features_in, const at::Tensor& idx_in,
-                                   const at::Tensor& weights_in) {
+Tensor weighted_gather_sum_cpu(const Tensor& features_in, const Tensor& idx_in,
+                                   const Tensor& weights_in) {
   check_wgs_args(features_in, idx_in, weights_in);
-  const at::Tensor idx = idx_in.contiguous();
+  const Tensor idx = contig(idx_in);
   const int64_t B = features_in.size(0), N = features_in.size(1), C = features_in.size(2);
   const int64_t M = idx.size(1), K = idx.size(2);
   const bool per_channel = weights_in.dim() == 4;
-  const int64_t* ip = idx.data_ptr<int64_t>();
+  const int64_t* ip = idx.const_data_ptr<int64_t>();
   check_index_range(ip, idx.numel(), N);
-  at::Tensor out = at::empty({B, M, C}, features_in.options());
+  Tensor out = empty({B, M, C}, options(features_in));
   if (out.numel() == 0) return out;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, features_in.scalar_type(), "weighted_gather_sum_cpu", [&] {
+  FDR_DISPATCH_FLOATING(features_in.scalar_type(), "weighted_gather_sum_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto acc_st = c10::CppTypeToScalarType<acc_t>::value;
-    const at::Tensor f = features_in.to(acc_st).contiguous();
-    const at::Tensor w = weights_in.to(acc_st).contiguous();
-    const acc_t* fp = f.data_ptr<acc_t>();
-    const acc_t* wp = w.data_ptr<acc_t>();
-    scalar_t* op = out.data_ptr<scalar_t>();
-    at::parallel_for(0, B * M, std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C)), [&](int64_t r0, int64_t r1) {
+    const auto acc_st = scalar_type_v<acc_t>;
+    const Tensor f = to_contiguous(features_in, acc_st);
+    const Tensor w = to_contiguous(weights_in, acc_st);
+    const acc_t* fp = f.const_data_ptr<acc_t>();
+    const acc_t* wp = w.const_data_ptr<acc_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
+    parallel_for(0, B * M, std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C)), [&](int64_t r0, int64_t r1) {
       std::vector<acc_t> acc(static_cast<size_t>(C));
       for (int64_t row = r0; row < r1; ++row) {
         const int64_t b = row / M;
@@ -154,34 +148,34 @@ at::Tensor weighted_gather_sum_cpu(const at::Tensor& features_in, const at::Tens
   return out;
 }
 
-std::tuple<at::Tensor, at::Tensor> weighted_gather_sum_backward_cpu(const at::Tensor& grad_in,
-                                                                    const at::Tensor& features_in,
-                                                                    const at::Tensor& idx_in,
-                                                                    const at::Tensor& weights_in,
+std::tuple<Tensor, Tensor> weighted_gather_sum_backward_cpu(const Tensor& grad_in,
+                                                                    const Tensor& features_in,
+                                                                    const Tensor& idx_in,
+                                                                    const Tensor& weights_in,
                                                                     bool /*deterministic: always*/) {
   check_wgs_backward_args(grad_in, features_in, idx_in, weights_in);
-  const at::Tensor idx = idx_in.contiguous();
+  const Tensor idx = contig(idx_in);
   const int64_t B = features_in.size(0), N = features_in.size(1), C = features_in.size(2);
   const int64_t M = idx.size(1), K = idx.size(2);
   const bool per_channel = weights_in.dim() == 4;
-  const int64_t* ip = idx.data_ptr<int64_t>();
+  const int64_t* ip = idx.const_data_ptr<int64_t>();
   check_index_range(ip, idx.numel(), N);
-  at::Tensor grad_f, grad_w;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, features_in.scalar_type(), "wgs_backward_cpu", [&] {
+  Tensor grad_f, grad_w;
+  FDR_DISPATCH_FLOATING(features_in.scalar_type(), "wgs_backward_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto acc_st = c10::CppTypeToScalarType<acc_t>::value;
-    const at::Tensor g = grad_in.to(acc_st).contiguous();
-    const at::Tensor f = features_in.to(acc_st).contiguous();
-    const at::Tensor w = weights_in.to(acc_st).contiguous();
-    at::Tensor gf = at::zeros({B, N, C}, f.options());
-    at::Tensor gw = at::empty(w.sizes(), w.options());
-    const acc_t* gp = g.data_ptr<acc_t>();
-    const acc_t* fp = f.data_ptr<acc_t>();
-    const acc_t* wp = w.data_ptr<acc_t>();
-    acc_t* gwp = gw.data_ptr<acc_t>();
-    acc_t* gfp = gf.data_ptr<acc_t>();
+    const auto acc_st = scalar_type_v<acc_t>;
+    const Tensor g = to_contiguous(grad_in, acc_st);
+    const Tensor f = to_contiguous(features_in, acc_st);
+    const Tensor w = to_contiguous(weights_in, acc_st);
+    Tensor gf = zeros({B, N, C}, options(f));
+    Tensor gw = empty(w.sizes(), options(w));
+    const acc_t* gp = g.const_data_ptr<acc_t>();
+    const acc_t* fp = f.const_data_ptr<acc_t>();
+    const acc_t* wp = w.const_data_ptr<acc_t>();
+    acc_t* gwp = gw.mutable_data_ptr<acc_t>();
+    acc_t* gfp = gf.mutable_data_ptr<acc_t>();
     // grad_weights: a dot over C per slot (or an elementwise product for per-channel weights).
-    at::parallel_for(0, B * M, std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C)), [&](int64_t r0, int64_t r1) {
+    parallel_for(0, B * M, std::max<int64_t>(1, 4096 / std::max<int64_t>(1, K * C)), [&](int64_t r0, int64_t r1) {
       for (int64_t row = r0; row < r1; ++row) {
         const int64_t b = row / M;
         const acc_t* go = gp + row * C;
@@ -212,7 +206,7 @@ std::tuple<at::Tensor, at::Tensor> weighted_gather_sum_backward_cpu(const at::Te
     if (B > 0 && N > 0 && C > 0 && M * K > 0) {
       const int64_t slab = scatter_slab(B, C);
       const int64_t slabs = (C + slab - 1) / slab;
-      at::parallel_for(0, B * slabs, 1, [&](int64_t t0, int64_t t1) {
+      parallel_for(0, B * slabs, 1, [&](int64_t t0, int64_t t1) {
         for (int64_t t = t0; t < t1; ++t) {
           const int64_t b = t / slabs, c0 = (t % slabs) * slab, c1 = std::min(C, c0 + slab);
           for (int64_t m = 0; m < M; ++m) {
@@ -235,19 +229,19 @@ std::tuple<at::Tensor, at::Tensor> weighted_gather_sum_backward_cpu(const at::Te
         }
       });
     }
-    grad_f = gf.to(features_in.scalar_type());
-    grad_w = gw.to(weights_in.scalar_type());
+    grad_f = to_dtype(gf, features_in.scalar_type());
+    grad_w = to_dtype(gw, weights_in.scalar_type());
   });
   return {grad_f, grad_w};
 }
 
 }  // namespace
 
-TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
-  m.impl("gather", &gather_cpu);
-  m.impl("_gather_backward", &gather_backward_cpu);
-  m.impl("weighted_gather_sum", &weighted_gather_sum_cpu);
-  m.impl("_weighted_gather_sum_backward", &weighted_gather_sum_backward_cpu);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
+  m.impl("gather", TORCH_BOX(&gather_cpu));
+  m.impl("_gather_backward", TORCH_BOX(&gather_backward_cpu));
+  m.impl("weighted_gather_sum", TORCH_BOX(&weighted_gather_sum_cpu));
+  m.impl("_weighted_gather_sum_backward", TORCH_BOX(&weighted_gather_sum_backward_cpu));
 }
 
 }  // namespace fourdrvo

@@ -1,6 +1,6 @@
 // knn and its backward on the CPU.
 //
-// Forward: parallel over queries with at::parallel_for; each query keeps its k best candidates in
+// Forward: parallel over queries with torch::stable::parallel_for; each query keeps its k best candidates in
 // a max-heap ordered by (distance, index), which holds exactly the k smallest pairs whatever order
 // the candidates come in, so ties go to the smaller index as on CUDA (whose ascending scan keeps
 // the same set). For D = 3 the references of each cloud are also bucketed into a uniform grid of
@@ -19,11 +19,6 @@
 // fourdrvo_ops.reference), so both paths return the brute force's indices and distances.
 // Backward: d(dist2)/dq = 2 (q - r), d(dist2)/dr = -2 (q - r); parallel over the batch so each
 // thread owns its clouds' gradient rows: a fixed summation order, deterministic by construction.
-#include <ATen/Dispatch.h>
-#include <ATen/Parallel.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
 
 #include <algorithm>
 #include <cmath>
@@ -367,30 +362,30 @@ void brute_query(const acc_t* qq, const acc_t* rb, const acc_t* rsoa, int64_t N,
   }
 }
 
-std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at::Tensor& ref_in, int64_t k,
-                                           const c10::optional<at::Tensor>& qlen,
-                                           const c10::optional<at::Tensor>& rlen) {
+std::tuple<Tensor, Tensor> knn_cpu(const Tensor& query_in, const Tensor& ref_in, int64_t k,
+                                           const std::optional<Tensor>& qlen,
+                                           const std::optional<Tensor>& rlen) {
   check_knn_args(query_in, ref_in, k, qlen, rlen);
   const int64_t B = query_in.size(0), M = query_in.size(1), N = ref_in.size(1), D = query_in.size(2);
-  at::Tensor dist = empty_k_output({B, M, k}, query_in.options(), k);
-  at::Tensor idx = empty_k_output({B, M, k}, query_in.options().dtype(at::kLong), k);
-  at::Tensor ql = qlen.has_value() ? qlen->contiguous() : at::Tensor();
-  at::Tensor rl = rlen.has_value() ? rlen->contiguous() : at::Tensor();
-  const int64_t* qlp = ql.defined() ? ql.data_ptr<int64_t>() : nullptr;
-  const int64_t* rlp = rl.defined() ? rl.data_ptr<int64_t>() : nullptr;
+  Tensor dist = empty_k_output({B, M, k}, options(query_in), k);
+  Tensor idx = empty_k_output({B, M, k}, options(query_in).dtype(kLong), k);
+  Tensor ql = qlen.has_value() ? contig(*qlen) : Tensor();
+  Tensor rl = rlen.has_value() ? contig(*rlen) : Tensor();
+  const int64_t* qlp = ql.defined() ? ql.const_data_ptr<int64_t>() : nullptr;
+  const int64_t* rlp = rl.defined() ? rl.const_data_ptr<int64_t>() : nullptr;
   const bool use_grid = D == 3 && N >= kKnnGridMinRefs && k * kKnnGridMaxKShare <= N;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, query_in.scalar_type(), "knn_cpu", [&] {
+  FDR_DISPATCH_FLOATING(query_in.scalar_type(), "knn_cpu", [&] {
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
     // One conversion pass to the accumulation dtype (also makes non-contiguous inputs contiguous).
-    const at::Tensor q = query_in.to(c10::CppTypeToScalarType<acc_t>::value).contiguous();
-    const at::Tensor r = ref_in.to(c10::CppTypeToScalarType<acc_t>::value).contiguous();
-    const acc_t* qp = q.data_ptr<acc_t>();
-    const acc_t* rp = r.data_ptr<acc_t>();
-    scalar_t* dp = dist.data_ptr<scalar_t>();
-    int64_t* ip = idx.data_ptr<int64_t>();
+    const Tensor q = to_contiguous(query_in, scalar_type_v<acc_t>);
+    const Tensor r = to_contiguous(ref_in, scalar_type_v<acc_t>);
+    const acc_t* qp = q.const_data_ptr<acc_t>();
+    const acc_t* rp = r.const_data_ptr<acc_t>();
+    scalar_t* dp = dist.mutable_data_ptr<scalar_t>();
+    int64_t* ip = idx.mutable_data_ptr<int64_t>();
     // Brute force, D = 3: the references as [B, 3, N] so the distance loop reads unit strides.
-    const at::Tensor rsoa = (!use_grid && D == 3) ? r.transpose(1, 2).contiguous() : at::Tensor();
-    const acc_t* rsp = rsoa.defined() ? rsoa.data_ptr<acc_t>() : nullptr;
+    const Tensor rsoa = (!use_grid && D == 3) ? contig(torch::stable::transpose(r, 1, 2)) : Tensor();
+    const acc_t* rsp = rsoa.defined() ? rsoa.const_data_ptr<acc_t>() : nullptr;
     // D = 3 (both paths): a grid per cloud, searched by the grid path and used by both to order
     // the queries.
     const bool spatial = D == 3;
@@ -399,7 +394,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
     // consecutive queries are near each other and each can start from its predecessor's bound.
     std::vector<int64_t> qorder(spatial ? B * M : 0);
     if (spatial) {
-      at::parallel_for(0, B, std::max<int64_t>(1, kKnnMinParallelQueries / std::max<int64_t>(1, M)),
+      parallel_for(0, B, std::max<int64_t>(1, kKnnMinParallelQueries / std::max<int64_t>(1, M)),
                        [&](int64_t b0, int64_t b1) {
         std::vector<std::pair<int64_t, int64_t>> keyed;
         for (int64_t b = b0; b < b1; ++b) {
@@ -423,7 +418,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
     const int64_t grain = std::max<int64_t>(spatial ? kKnnMinParallelQueries : 1, 4096 / std::max<int64_t>(1, N));
     auto run = [&](auto kt_tag) {
       constexpr int KT = decltype(kt_tag)::value;
-      at::parallel_for(0, B * M, grain, [&](int64_t i0, int64_t i1) {
+      parallel_for(0, B * M, grain, [&](int64_t i0, int64_t i1) {
         TopK<KT, acc_t> top(k);
         const acc_t* prev = nullptr;  // the previous query of this chunk with k neighbours ...
         int64_t prev_b = -1;
@@ -486,29 +481,29 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query_in, const at:
   return {dist, idx};
 }
 
-std::tuple<at::Tensor, at::Tensor> knn_backward_cpu(const at::Tensor& grad_in, const at::Tensor& query_in,
-                                                    const at::Tensor& ref_in, const at::Tensor& idx_in,
+std::tuple<Tensor, Tensor> knn_backward_cpu(const Tensor& grad_in, const Tensor& query_in,
+                                                    const Tensor& ref_in, const Tensor& idx_in,
                                                     bool /*deterministic: always*/) {
   check_knn_backward_args(grad_in, query_in, ref_in, idx_in);
   const int64_t B = query_in.size(0), M = query_in.size(1), N = ref_in.size(1), D = query_in.size(2);
   const int64_t k = idx_in.size(2);
-  at::Tensor grad_q, grad_r;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, query_in.scalar_type(), "knn_backward_cpu", [&] {
+  Tensor grad_q, grad_r;
+  FDR_DISPATCH_FLOATING(query_in.scalar_type(), "knn_backward_cpu", [&] {
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
-    const auto acc_type = c10::CppTypeToScalarType<acc_t>::value;
-    const at::Tensor q = query_in.to(acc_type).contiguous();
-    const at::Tensor r = ref_in.to(acc_type).contiguous();
-    const at::Tensor g = grad_in.to(acc_type).contiguous();
-    const at::Tensor idx = idx_in.contiguous();
-    at::Tensor gq = at::zeros({B, M, D}, q.options());
-    at::Tensor gr = at::zeros({B, N, D}, q.options());
-    const acc_t* qp = q.data_ptr<acc_t>();
-    const acc_t* rp = r.data_ptr<acc_t>();
-    const acc_t* gp = g.data_ptr<acc_t>();
-    const int64_t* ip = idx.data_ptr<int64_t>();
-    acc_t* gqp = gq.data_ptr<acc_t>();
-    acc_t* grp = gr.data_ptr<acc_t>();
-    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+    const auto acc_type = scalar_type_v<acc_t>;
+    const Tensor q = to_contiguous(query_in, acc_type);
+    const Tensor r = to_contiguous(ref_in, acc_type);
+    const Tensor g = to_contiguous(grad_in, acc_type);
+    const Tensor idx = contig(idx_in);
+    Tensor gq = zeros({B, M, D}, options(q));
+    Tensor gr = zeros({B, N, D}, options(q));
+    const acc_t* qp = q.const_data_ptr<acc_t>();
+    const acc_t* rp = r.const_data_ptr<acc_t>();
+    const acc_t* gp = g.const_data_ptr<acc_t>();
+    const int64_t* ip = idx.const_data_ptr<int64_t>();
+    acc_t* gqp = gq.mutable_data_ptr<acc_t>();
+    acc_t* grp = gr.mutable_data_ptr<acc_t>();
+    parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
       for (int64_t b = b0; b < b1; ++b) {
         for (int64_t m = 0; m < M; ++m) {
           const int64_t row = b * M + m;
@@ -526,17 +521,17 @@ std::tuple<at::Tensor, at::Tensor> knn_backward_cpu(const at::Tensor& grad_in, c
         }
       }
     });
-    grad_q = gq.to(query_in.scalar_type());
-    grad_r = gr.to(ref_in.scalar_type());
+    grad_q = to_dtype(gq, query_in.scalar_type());
+    grad_r = to_dtype(gr, ref_in.scalar_type());
   });
   return {grad_q, grad_r};
 }
 
 }  // namespace
 
-TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
-  m.impl("knn", &knn_cpu);
-  m.impl("_knn_backward", &knn_backward_cpu);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CPU, m) {
+  m.impl("knn", TORCH_BOX(&knn_cpu));
+  m.impl("_knn_backward", TORCH_BOX(&knn_backward_cpu));
 }
 
 }  // namespace fourdrvo

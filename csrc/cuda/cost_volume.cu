@@ -23,11 +23,6 @@
 // softmax_aggregate: a thread per (b, n, c), online max-subtracted softmax over the K neighbours in
 // the accumulation dtype (one read of scores and values); the backward recomputes the statistics
 // and writes both gradients in one more pass. No atomics, one launch each.
-#include <ATen/Context.h>
-#include <ATen/Dispatch.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
 
 #include <algorithm>
 #include <cstdint>
@@ -36,6 +31,7 @@
 #include <tuple>
 
 #include "common/cost_volume_checks.h"
+#include "common/cost_volume_kernels.h"
 #include "common/vec.h"
 #include "cuda/deterministic_scatter.h"
 #include "cuda/utils.cuh"
@@ -579,7 +575,7 @@ int resident_blocks() {
   static int cached = 0;
   if (cached == 0) {
     int n = 0;
-    C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&n, Kernel, kThreads, 0));
+    FDR_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&n, Kernel, kThreads, 0));
     cached = std::max(1, n);
   }
   return cached;
@@ -593,27 +589,30 @@ int log2_int(int x) {
   return l;
 }
 
-at::Tensor cost_volume_preact_cuda(const at::Tensor& feat1_in, const at::Tensor& feat2_in, const at::Tensor& xyz1_in,
-                                   const at::Tensor& xyz2_in, const at::Tensor& idx_in, const at::Tensor& w_in,
-                                   const at::Tensor& bias_in) {
+}  // namespace
+
+// The device entries of cost_volume_preact (common/cost_volume_kernels.h): cost_volume_first_layer calls them too.
+Tensor cost_volume_preact_cuda(const Tensor& feat1_in, const Tensor& feat2_in, const Tensor& xyz1_in,
+                                   const Tensor& xyz2_in, const Tensor& idx_in, const Tensor& w_in,
+                                   const Tensor& bias_in) {
   check_cost_volume_args(feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in, &bias_in);
-  c10::cuda::CUDAGuard guard(feat1_in.device());
+  DeviceGuard guard(feat1_in);
   const int64_t B = feat1_in.size(0), N = feat1_in.size(1), C = feat1_in.size(2), M = feat2_in.size(1);
   const int64_t K = idx_in.size(2);
   check_fits_int32(N, "feat1: N");
   check_fits_int32(K, "idx: K");
   check_fits_int32(C, "feat1: C");
-  at::Tensor out = at::empty({B, N, K, C}, feat1_in.options());
+  Tensor out = empty({B, N, K, C}, options(feat1_in));
   if (out.numel() == 0) return out;
-  const at::Tensor f1 = feat1_in.contiguous(), f2 = feat2_in.contiguous(), x1 = xyz1_in.contiguous(),
-                   x2 = xyz2_in.contiguous(), idx = idx_in.contiguous(), bias = bias_in.contiguous();
+  const Tensor f1 = contig(feat1_in), f2 = contig(feat2_in), x1 = contig(xyz1_in),
+                   x2 = contig(xyz2_in), idx = contig(idx_in), bias = contig(bias_in);
   // geo_weight is read with its strides: cost_volume_linear passes a column slice of the Linear
   // weight, and a copy would be one more launch per call (the kernel reads it once per thread).
-  const at::Tensor& w = w_in;
+  const Tensor& w = w_in;
   const int64_t rows = B * N * K;
   const int dev = f1.get_device();
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f1.scalar_type(), "cost_volume_preact_cuda", [&] {
+  const cudaStream_t stream = current_stream(feat1_in);
+  FDR_DISPATCH_FLOATING(f1.scalar_type(), "cost_volume_preact_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     constexpr int kVec = sizeof(scalar_t) == 8 ? 2 : 4;  // 16 bytes (float, double) or 8 (half, bf16)
     constexpr size_t kVecBytes = kVec * sizeof(scalar_t);
@@ -625,11 +624,11 @@ at::Tensor cost_volume_preact_cuda(const at::Tensor& feat1_in, const at::Tensor&
     auto launch = [&](auto kernel, int resident) {
       const int64_t cap = int64_t(sm_count(dev)) * resident;
       const unsigned blocks = unsigned(std::max<int64_t>(1, std::min(ntiles, cap)));
-      kernel<<<blocks, kThreads, 0, stream>>>(f1.data_ptr<scalar_t>(), f2.data_ptr<scalar_t>(), x1.data_ptr<scalar_t>(),
-                                              x2.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), w.data_ptr<scalar_t>(),
-                                              bias.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), rows, int(N),
+      kernel<<<blocks, kThreads, 0, stream>>>(f1.mutable_data_ptr<scalar_t>(), f2.mutable_data_ptr<scalar_t>(), x1.mutable_data_ptr<scalar_t>(),
+                                              x2.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), w.mutable_data_ptr<scalar_t>(),
+                                              bias.mutable_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), rows, int(N),
                                               int(M), int(K), int(C), log2_tpr, w.stride(0), w.stride(1));
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if (vec) {
       launch(cv_forward_kernel<scalar_t, acc_t, kVec>, resident_blocks<cv_forward_kernel<scalar_t, acc_t, kVec>>());
@@ -644,21 +643,21 @@ at::Tensor cost_volume_preact_cuda(const at::Tensor& feat1_in, const at::Tensor&
 template <typename scalar_t, typename acc_t, int V, int TPR, int CPT>
 void launch_backward(int dev, cudaStream_t stream, const scalar_t* g, const scalar_t* x1, const scalar_t* x2,
                      const int64_t* idx, const scalar_t* w, acc_t* gf1, acc_t* gf2a, acc_t* gx1, acc_t* gx2a,
-                     acc_t* contrib, int64_t* dest, const at::TensorOptions& opts, acc_t* gw, acc_t* gb, int64_t BN,
+                     acc_t* contrib, int64_t* dest, const TensorOptions& opts, acc_t* gw, acc_t* gb, int64_t BN,
                      int N, int M, int K, int C, int64_t w_s0, int64_t w_s1) {
   constexpr int CH = TPR * CPT * V;
   constexpr auto kernel = cv_backward_kernel<scalar_t, acc_t, V, TPR, CPT>;
   const int64_t cap = int64_t(sm_count(dev)) * resident_blocks<kernel>();
   const unsigned blocks = unsigned(std::max<int64_t>(1, std::min(ceil_div<int64_t>(BN, kWarps), cap)));
-  at::Tensor partial = at::empty({int64_t(blocks), 11, std::min(CH, C)}, opts);
+  Tensor partial = empty({int64_t(blocks), 11, std::min(CH, C)}, opts);
   for (int c0 = 0; c0 < C; c0 += CH) {
     const int cn = std::min(CH, C - c0);
     kernel<<<blocks, kThreads, 0, stream>>>(g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, dest,
-                                            partial.data_ptr<acc_t>(), BN, N, M, K, C, c0, cn, c0 > 0, w_s0, w_s1);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+                                            partial.mutable_data_ptr<acc_t>(), BN, N, M, K, C, c0, cn, c0 > 0, w_s0, w_s1);
+    FDR_CUDA_KERNEL_LAUNCH_CHECK();
     cv_reduce_partials_kernel<acc_t><<<unsigned(ceil_div(11 * cn * 32, 256)), 256, 0, stream>>>(
-        partial.data_ptr<acc_t>(), int(blocks), c0, cn, gw, gb);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+        partial.mutable_data_ptr<acc_t>(), int(blocks), c0, cn, gw, gb);
+    FDR_CUDA_KERNEL_LAUNCH_CHECK();
   }
 }
 
@@ -668,7 +667,7 @@ void launch_backward(int dev, cudaStream_t stream, const scalar_t* g, const scal
 template <typename scalar_t, typename acc_t>
 void dispatch_backward(int dev, cudaStream_t stream, const scalar_t* g, const scalar_t* x1, const scalar_t* x2,
                        const int64_t* idx, const scalar_t* w, acc_t* gf1, acc_t* gf2a, acc_t* gx1, acc_t* gx2a,
-                       acc_t* contrib, int64_t* dest, const at::TensorOptions& opts, acc_t* gw, acc_t* gb, int64_t BN,
+                       acc_t* contrib, int64_t* dest, const TensorOptions& opts, acc_t* gw, acc_t* gb, int64_t BN,
                        int N, int M, int K, int C, int64_t w_s0, int64_t w_s1) {
 #define FDR_CV_BWD(V, TPR, CPT)                                                                                \
   launch_backward<scalar_t, acc_t, V, TPR, CPT>(dev, stream, g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, \
@@ -695,131 +694,132 @@ void dispatch_backward(int dev, cudaStream_t stream, const scalar_t* g, const sc
 #undef FDR_CV_BWD
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> cost_volume_preact_backward_cuda(
-    const at::Tensor& grad_in, const at::Tensor& feat1_in, const at::Tensor& feat2_in, const at::Tensor& xyz1_in,
-    const at::Tensor& xyz2_in, const at::Tensor& idx_in, const at::Tensor& w_in, bool deterministic) {
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_backward_cuda(
+    const Tensor& grad_in, const Tensor& feat1_in, const Tensor& feat2_in, const Tensor& xyz1_in,
+    const Tensor& xyz2_in, const Tensor& idx_in, const Tensor& w_in, bool deterministic) {
   check_cost_volume_backward_args(grad_in, feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in);
-  c10::cuda::CUDAGuard guard(feat1_in.device());
+  DeviceGuard guard(feat1_in);
   const int64_t B = feat1_in.size(0), N = feat1_in.size(1), C = feat1_in.size(2), M = feat2_in.size(1);
   const int64_t K = idx_in.size(2);
   check_fits_int32(N, "feat1: N");
   check_fits_int32(K, "idx: K");
   check_fits_int32(C, "feat1: C");
-  if (!deterministic) {
-    at::globalContext().alertNotDeterministic("fourdrvo::_cost_volume_preact_backward (CUDA atomicAdd)");
-  }
-  const at::Tensor grad = grad_in.contiguous(), x1 = xyz1_in.contiguous(), x2 = xyz2_in.contiguous(),
-                   idx = idx_in.contiguous();
-  const at::Tensor& w = w_in;  // read with its strides (see the forward)
+  // (No alertNotDeterministic: the stable ABI has none. The autograd backward passes
+  // deterministic = torch.are_deterministic_algorithms_enabled(), so under that mode this path never runs.)
+  const Tensor grad = contig(grad_in), x1 = contig(xyz1_in), x2 = contig(xyz2_in),
+                   idx = contig(idx_in);
+  const Tensor& w = w_in;  // read with its strides (see the forward)
   const int64_t BN = B * N, R = B * N * K;
   const auto st = feat1_in.scalar_type();
-  at::Tensor r_f1, r_f2, r_x1, r_x2, r_w, r_b;
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, st, "cost_volume_backward_cuda", [&] {
+  Tensor r_f1, r_f2, r_x1, r_x2, r_w, r_b;
+  const cudaStream_t stream = current_stream(feat1_in);
+  FDR_DISPATCH_FLOATING(st, "cost_volume_backward_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto opts = grad.options().dtype(c10::CppTypeToScalarType<acc_t>::value);
-    at::Tensor gf1 = at::empty({B, N, C}, opts), gx1 = at::empty({B, N, 3}, opts);
+    const auto opts = options(grad).dtype(scalar_type_v<acc_t>);
+    Tensor gf1 = empty({B, N, C}, opts), gx1 = empty({B, N, 3}, opts);
     // every entry of gw / gb is written by cv_reduce_partials_kernel when BN > 0 and C > 0
-    at::Tensor gw = BN > 0 ? at::empty({C, 10}, opts) : at::zeros({C, 10}, opts);
-    at::Tensor gb = BN > 0 ? at::empty({C}, opts) : at::zeros({C}, opts);
-    at::Tensor gf2, gx2, contrib, dest;
+    Tensor gw = BN > 0 ? empty({C, 10}, opts) : zeros({C, 10}, opts);
+    Tensor gb = BN > 0 ? empty({C}, opts) : zeros({C}, opts);
+    Tensor gf2, gx2, contrib, dest;
     if (deterministic) {
-      contrib = at::empty({R, 3}, opts);
-      dest = at::empty({R}, grad.options().dtype(at::kLong));
+      contrib = empty({R, 3}, opts);
+      dest = empty({R}, options(grad).dtype(kLong));
     } else {
-      gf2 = at::zeros({B, M, C}, opts);
-      gx2 = at::zeros({B, M, 3}, opts);
+      gf2 = zeros({B, M, C}, opts);
+      gx2 = zeros({B, M, 3}, opts);
     }
     if (BN > 0 && C > 0) {
       const int dev = grad.get_device();
-      const scalar_t *gp = grad.data_ptr<scalar_t>(), *x1p = x1.data_ptr<scalar_t>(), *x2p = x2.data_ptr<scalar_t>(),
-                     *wp = w.data_ptr<scalar_t>();
-      const int64_t* ip = idx.data_ptr<int64_t>();
-      acc_t* gf2a = deterministic ? nullptr : gf2.data_ptr<acc_t>();
-      acc_t* gx2a = deterministic ? nullptr : gx2.data_ptr<acc_t>();
-      acc_t* cp = deterministic ? contrib.data_ptr<acc_t>() : nullptr;
-      int64_t* dp = deterministic ? dest.data_ptr<int64_t>() : nullptr;
-      acc_t *gf1p = gf1.data_ptr<acc_t>(), *gx1p = gx1.data_ptr<acc_t>(), *gwp = gw.data_ptr<acc_t>(),
-            *gbp = gb.data_ptr<acc_t>();
+      const scalar_t *gp = grad.const_data_ptr<scalar_t>(), *x1p = x1.const_data_ptr<scalar_t>(), *x2p = x2.const_data_ptr<scalar_t>(),
+                     *wp = w.mutable_data_ptr<scalar_t>();
+      const int64_t* ip = idx.const_data_ptr<int64_t>();
+      acc_t* gf2a = deterministic ? nullptr : gf2.mutable_data_ptr<acc_t>();
+      acc_t* gx2a = deterministic ? nullptr : gx2.mutable_data_ptr<acc_t>();
+      acc_t* cp = deterministic ? contrib.mutable_data_ptr<acc_t>() : nullptr;
+      int64_t* dp = deterministic ? dest.mutable_data_ptr<int64_t>() : nullptr;
+      acc_t *gf1p = gf1.mutable_data_ptr<acc_t>(), *gx1p = gx1.mutable_data_ptr<acc_t>(), *gwp = gw.mutable_data_ptr<acc_t>(),
+            *gbp = gb.mutable_data_ptr<acc_t>();
       dispatch_backward<scalar_t, acc_t>(dev, stream, gp, x1p, x2p, ip, wp, gf1p, gf2a, gx1p, gx2a, cp, dp, opts,
                                          gwp, gbp, BN, int(N), int(M), int(K), int(C), w.stride(0), w.stride(1));
     } else if (BN > 0) {
-      gx1.zero_();
+      torch::stable::zero_(gx1);
     }
     if (deterministic) {
       // grad_out rows are the feat2 contributions; dest (-1 for padding) was written by the kernel.
-      const at::Tensor src = grad.view({R, C}).to(opts.dtype());
+      const Tensor src = to_dtype(torch::stable::view(grad, {R, C}), opts.dtype());
       if (BN > 0 && C > 0) {
-        gf2 = deterministic_scatter_add(dest, src, B * M).view({B, M, C});
-        gx2 = deterministic_scatter_add(dest, contrib, B * M).view({B, M, 3});
+        gf2 = torch::stable::view(deterministic_scatter_add(dest, src, B * M), {B, M, C});
+        gx2 = torch::stable::view(deterministic_scatter_add(dest, contrib, B * M), {B, M, 3});
       } else {
-        gf2 = at::zeros({B, M, C}, opts);
-        gx2 = at::zeros({B, M, 3}, opts);
+        gf2 = zeros({B, M, C}, opts);
+        gx2 = zeros({B, M, 3}, opts);
       }
     }
-    r_f1 = gf1.to(st);
-    r_f2 = gf2.to(st);
-    r_x1 = gx1.to(st);
-    r_x2 = gx2.to(st);
-    r_w = gw.to(st);
-    r_b = gb.to(st);
+    r_f1 = to_dtype(gf1, st);
+    r_f2 = to_dtype(gf2, st);
+    r_x1 = to_dtype(gx1, st);
+    r_x2 = to_dtype(gx2, st);
+    r_w = to_dtype(gw, st);
+    r_b = to_dtype(gb, st);
   });
   return {r_f1, r_f2, r_x1, r_x2, r_w, r_b};
 }
 
-at::Tensor softmax_aggregate_cuda(const at::Tensor& scores_in, const at::Tensor& values_in,
-                                  const c10::optional<at::Tensor>& idx_in) {
+namespace {
+
+Tensor softmax_aggregate_cuda(const Tensor& scores_in, const Tensor& values_in,
+                                  const std::optional<Tensor>& idx_in) {
   check_softmax_aggregate_args(scores_in, values_in, idx_in);
-  c10::cuda::CUDAGuard guard(scores_in.device());
+  DeviceGuard guard(scores_in);
   const int64_t B = scores_in.size(0), N = scores_in.size(1), K = scores_in.size(2), C = scores_in.size(3);
   check_fits_int32(K, "scores: K");
   check_fits_int32(C, "scores: C");
-  at::Tensor out = at::empty({B, N, C}, scores_in.options());
+  Tensor out = empty({B, N, C}, options(scores_in));
   if (out.numel() == 0) return out;
-  const at::Tensor s = scores_in.contiguous(), v = values_in.contiguous();
-  const at::Tensor idx = idx_in.has_value() ? idx_in->contiguous() : at::Tensor();
+  const Tensor s = contig(scores_in), v = contig(values_in);
+  const Tensor idx = idx_in.has_value() ? contig(*idx_in) : Tensor();
   const int64_t total = B * N * C;
   const unsigned blocks = grid_for(total, kThreads, s.get_device(), 32);
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, s.scalar_type(), "softmax_aggregate_cuda", [&] {
+  const cudaStream_t stream = current_stream(scores_in);
+  FDR_DISPATCH_FLOATING(s.scalar_type(), "softmax_aggregate_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     softmax_aggregate_kernel<scalar_t, acc_t><<<blocks, kThreads, 0, stream>>>(
-        s.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(), idx.defined() ? idx.data_ptr<int64_t>() : nullptr,
-        out.data_ptr<scalar_t>(), total, int(K), int(C));
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+        s.mutable_data_ptr<scalar_t>(), v.mutable_data_ptr<scalar_t>(), idx.defined() ? idx.mutable_data_ptr<int64_t>() : nullptr,
+        out.mutable_data_ptr<scalar_t>(), total, int(K), int(C));
+    FDR_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return out;
 }
 
-std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cuda(const at::Tensor& grad_in,
-                                                                   const at::Tensor& scores_in,
-                                                                   const at::Tensor& values_in,
-                                                                   const c10::optional<at::Tensor>& idx_in) {
+std::tuple<Tensor, Tensor> softmax_aggregate_backward_cuda(const Tensor& grad_in,
+                                                                   const Tensor& scores_in,
+                                                                   const Tensor& values_in,
+                                                                   const std::optional<Tensor>& idx_in) {
   check_softmax_aggregate_args(scores_in, values_in, idx_in);
-  c10::cuda::CUDAGuard guard(scores_in.device());
+  DeviceGuard guard(scores_in);
   const int64_t B = scores_in.size(0), N = scores_in.size(1), K = scores_in.size(2), C = scores_in.size(3);
   check_float(grad_in, "grad_out");
   check_same_device(scores_in, "scores", grad_in, "grad_out");
   check_same_dtype(scores_in, "scores", grad_in, "grad_out");
-  TORCH_CHECK_VALUE(grad_in.dim() == 3 && grad_in.size(0) == B && grad_in.size(1) == N && grad_in.size(2) == C,
+  FDR_CHECK_VALUE(grad_in.dim() == 3 && grad_in.size(0) == B && grad_in.size(1) == N && grad_in.size(2) == C,
                     "grad_out: expected shape [", B, ", ", N, ", ", C, "], got ", describe(grad_in));
   check_fits_int32(K, "scores: K");
   check_fits_int32(C, "scores: C");
-  at::Tensor gs = at::empty({B, N, K, C}, scores_in.options());
-  at::Tensor gv = at::empty({B, N, K, C}, scores_in.options());
+  Tensor gs = empty({B, N, K, C}, options(scores_in));
+  Tensor gv = empty({B, N, K, C}, options(scores_in));
   if (gs.numel() == 0) return {gs, gv};
-  const at::Tensor s = scores_in.contiguous(), v = values_in.contiguous(), g = grad_in.contiguous();
-  const at::Tensor idx = idx_in.has_value() ? idx_in->contiguous() : at::Tensor();
+  const Tensor s = contig(scores_in), v = contig(values_in), g = contig(grad_in);
+  const Tensor idx = idx_in.has_value() ? contig(*idx_in) : Tensor();
   const int64_t total = B * N * C;
   const unsigned blocks = grid_for(total, kThreads, s.get_device(), 32);
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, s.scalar_type(), "softmax_aggregate_bwd_cuda", [&] {
+  const cudaStream_t stream = current_stream(scores_in);
+  FDR_DISPATCH_FLOATING(s.scalar_type(), "softmax_aggregate_bwd_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     softmax_aggregate_backward_kernel<scalar_t, acc_t><<<blocks, kThreads, 0, stream>>>(
-        g.data_ptr<scalar_t>(), s.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
-        idx.defined() ? idx.data_ptr<int64_t>() : nullptr, gs.data_ptr<scalar_t>(), gv.data_ptr<scalar_t>(), total,
+        g.mutable_data_ptr<scalar_t>(), s.mutable_data_ptr<scalar_t>(), v.mutable_data_ptr<scalar_t>(),
+        idx.defined() ? idx.mutable_data_ptr<int64_t>() : nullptr, gs.mutable_data_ptr<scalar_t>(), gv.mutable_data_ptr<scalar_t>(), total,
         int(K), int(C));
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    FDR_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return {gs, gv};
 }
@@ -827,11 +827,11 @@ std::tuple<at::Tensor, at::Tensor> softmax_aggregate_backward_cuda(const at::Ten
 }  // namespace
 }  // namespace cuda
 
-TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
-  m.impl("cost_volume_preact", &cuda::cost_volume_preact_cuda);
-  m.impl("_cost_volume_preact_backward", &cuda::cost_volume_preact_backward_cuda);
-  m.impl("softmax_aggregate", &cuda::softmax_aggregate_cuda);
-  m.impl("_softmax_aggregate_backward", &cuda::softmax_aggregate_backward_cuda);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("cost_volume_preact", TORCH_BOX(&cuda::cost_volume_preact_cuda));
+  m.impl("_cost_volume_preact_backward", TORCH_BOX(&cuda::cost_volume_preact_backward_cuda));
+  m.impl("softmax_aggregate", TORCH_BOX(&cuda::softmax_aggregate_cuda));
+  m.impl("_softmax_aggregate_backward", TORCH_BOX(&cuda::softmax_aggregate_backward_cuda));
 }
 
 }  // namespace fourdrvo

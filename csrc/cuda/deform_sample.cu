@@ -31,16 +31,6 @@
 //   keeps D-wide data out of the sort: its memory is 4 scalars per sample corner instead of D
 //   (cuda/deterministic_scatter's per-contribution rows would take B*Q*H*L*P*4*D floats, 5 GB at
 //   Deformable-DETR size).
-#include <ATen/Context.h>
-#include <ATen/Dispatch.h>
-#include <ATen/ops/arange.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/empty_like.h>
-#include <ATen/ops/searchsorted.h>
-#include <ATen/ops/sort.h>
-#include <ATen/ops/zeros.h>
-#include <ATen/ops/zeros_like.h>
-#include <torch/library.h>
 
 #include <cstdint>
 #include <cstring>
@@ -51,6 +41,7 @@
 #include "common/bilinear.h"
 #include "common/deform_sample_checks.h"
 #include "common/vec.h"
+#include "cuda/deterministic_scatter.h"
 #include "cuda/utils.cuh"
 
 namespace fourdrvo {
@@ -410,92 +401,88 @@ void check_dims_fit(int64_t H, int64_t D, int64_t L, int64_t P) {
   check_fits_int32(P, "loc: P");
 }
 
-at::Tensor deform_sample_cuda(const at::Tensor& value_in, const at::Tensor& shapes_in, const at::Tensor& starts_in,
-                              const at::Tensor& loc_in, const at::Tensor& weight_in) {
+Tensor deform_sample_cuda(const Tensor& value_in, const Tensor& shapes_in, const Tensor& starts_in,
+                              const Tensor& loc_in, const Tensor& weight_in) {
   check_deform_args(value_in, shapes_in, starts_in, loc_in, weight_in);
-  c10::cuda::CUDAGuard guard(value_in.device());
+  DeviceGuard guard(value_in);
   const int64_t B = value_in.size(0), S = value_in.size(1), H = value_in.size(2), D = value_in.size(3);
   const int64_t L = shapes_in.size(0), Q = loc_in.size(1), P = loc_in.size(4);
   check_dims_fit(H, D, L, P);
-  at::Tensor out = at::empty({B, Q, H * D}, value_in.options());
+  Tensor out = empty({B, Q, H * D}, options(value_in));
   if (B * Q * H == 0 || D == 0) return out;
-  if (L == 0 || P == 0 || S == 0) return out.zero_();
-  const at::Tensor value = value_in.contiguous(), loc = loc_in.contiguous(), weight = weight_in.contiguous();
-  const at::Tensor shapes = shapes_in.contiguous(), starts = starts_in.contiguous();
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value.scalar_type(), "deform_sample_cuda", [&] {
+  if (L == 0 || P == 0 || S == 0) return torch::stable::zero_(out);
+  const Tensor value = contig(value_in), loc = contig(loc_in), weight = contig(weight_in);
+  const Tensor shapes = contig(shapes_in), starts = contig(starts_in);
+  const cudaStream_t stream = current_stream(value_in);
+  FDR_DISPATCH_FLOATING(value.scalar_type(), "deform_sample_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     constexpr int kVecMax = 16 / sizeof(scalar_t);
     const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax, aligned16(value.data_ptr()) && aligned16(out.data_ptr()));
     FDR_DEFORM_SWITCH(kVecMax, [&] {
       deform_fwd_kernel<scalar_t, acc_t, VEC, NCH><<<grid_for(cfg.d), kThreads, 0, stream>>>(
-          value.data_ptr<scalar_t>(), shapes.data_ptr<int64_t>(), starts.data_ptr<int64_t>(), loc.data_ptr<scalar_t>(),
-          weight.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), cfg.d);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          value.mutable_data_ptr<scalar_t>(), shapes.mutable_data_ptr<int64_t>(), starts.mutable_data_ptr<int64_t>(), loc.mutable_data_ptr<scalar_t>(),
+          weight.mutable_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), cfg.d);
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
   return out;
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> deform_sample_backward_cuda(
-    const at::Tensor& grad_in, const at::Tensor& value_in, const at::Tensor& shapes_in, const at::Tensor& starts_in,
-    const at::Tensor& loc_in, const at::Tensor& weight_in, bool deterministic) {
+std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cuda(
+    const Tensor& grad_in, const Tensor& value_in, const Tensor& shapes_in, const Tensor& starts_in,
+    const Tensor& loc_in, const Tensor& weight_in, bool deterministic) {
   check_deform_backward_args(grad_in, value_in, shapes_in, starts_in, loc_in, weight_in);
-  c10::cuda::CUDAGuard guard(value_in.device());
+  DeviceGuard guard(value_in);
   const int64_t B = value_in.size(0), S = value_in.size(1), H = value_in.size(2), D = value_in.size(3);
   const int64_t L = shapes_in.size(0), Q = loc_in.size(1), P = loc_in.size(4);
   check_dims_fit(H, D, L, P);
-  if (!deterministic) {
-    at::globalContext().alertNotDeterministic("fourdrvo::_deform_sample_backward (CUDA atomicAdd into grad_value)");
-  }
-  const at::Tensor value = value_in.contiguous(), loc = loc_in.contiguous(), weight = weight_in.contiguous();
-  const at::Tensor grad = grad_in.to(value.scalar_type()).contiguous();
-  const at::Tensor shapes = shapes_in.contiguous(), starts = starts_in.contiguous();
-  at::Tensor grad_loc = at::empty_like(loc);
-  at::Tensor grad_weight = at::empty_like(weight);
-  at::Tensor grad_value;
+  // (No alertNotDeterministic: the stable ABI has none. The autograd backward passes
+  // deterministic = torch.are_deterministic_algorithms_enabled(), so under that mode this path never runs.)
+  const Tensor value = contig(value_in), loc = contig(loc_in), weight = contig(weight_in);
+  const Tensor grad = to_contiguous(grad_in, value.scalar_type());
+  const Tensor shapes = contig(shapes_in), starts = contig(starts_in);
+  Tensor grad_loc = torch::stable::empty_like(loc);
+  Tensor grad_weight = torch::stable::empty_like(weight);
+  Tensor grad_value;
   const int64_t rows = B * Q * H;
   if (rows == 0 || L == 0 || P == 0 || D == 0 || S == 0) {
-    return {at::zeros_like(value), grad_loc.zero_(), grad_weight.zero_()};
+    return {zeros_like(value), torch::stable::zero_(grad_loc), torch::stable::zero_(grad_weight)};
   }
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, value.scalar_type(), "deform_sample_backward_cuda", [&] {
+  const cudaStream_t stream = current_stream(value_in);
+  FDR_DISPATCH_FLOATING(value.scalar_type(), "deform_sample_backward_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto acc_type = c10::CppTypeToScalarType<acc_t>::value;
+    const auto acc_type = scalar_type_v<acc_t>;
     constexpr int kVecMax = 16 / sizeof(scalar_t);
     const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax, aligned16(value.data_ptr()) && aligned16(grad.data_ptr()));
-    at::Tensor gv_acc, coef, keys;
+    Tensor gv_acc, coef, keys;
     const int64_t num_pix_rows = B * S * H;
     const bool key32 = num_pix_rows < int64_t(std::numeric_limits<int32_t>::max());
     if (deterministic) {
-      coef = at::empty({rows * L * P * 4}, value.options().dtype(acc_type));
-      keys = at::empty({rows * L * P * 4}, value.options().dtype(key32 ? at::kInt : at::kLong));
+      coef = empty({rows * L * P * 4}, options(value).dtype(acc_type));
+      keys = empty({rows * L * P * 4}, options(value).dtype(key32 ? kInt : kLong));
     } else {
-      gv_acc = at::zeros({B, S, H, D}, value.options().dtype(acc_type));
+      gv_acc = zeros({B, S, H, D}, options(value).dtype(acc_type));
     }
     FDR_DEFORM_SWITCH(kVecMax, [&] {
       deform_bwd_kernel<scalar_t, acc_t, VEC, NCH><<<grid_for(cfg.d), kThreads, 0, stream>>>(
-          grad.data_ptr<scalar_t>(), value.data_ptr<scalar_t>(), shapes.data_ptr<int64_t>(), starts.data_ptr<int64_t>(),
-          loc.data_ptr<scalar_t>(), weight.data_ptr<scalar_t>(), deterministic ? nullptr : gv_acc.data_ptr<acc_t>(),
-          deterministic ? coef.data_ptr<acc_t>() : nullptr, deterministic ? keys.data_ptr() : nullptr, key32,
-          grad_loc.data_ptr<scalar_t>(), grad_weight.data_ptr<scalar_t>(), cfg.d);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          grad.mutable_data_ptr<scalar_t>(), value.mutable_data_ptr<scalar_t>(), shapes.mutable_data_ptr<int64_t>(), starts.mutable_data_ptr<int64_t>(),
+          loc.mutable_data_ptr<scalar_t>(), weight.mutable_data_ptr<scalar_t>(), deterministic ? nullptr : gv_acc.mutable_data_ptr<acc_t>(),
+          deterministic ? coef.mutable_data_ptr<acc_t>() : nullptr, deterministic ? keys.data_ptr() : nullptr, key32,
+          grad_loc.mutable_data_ptr<scalar_t>(), grad_weight.mutable_data_ptr<scalar_t>(), cfg.d);
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
     });
     if (deterministic) {
-      auto sorted = at::sort(keys, /*stable=*/true, /*dim=*/0, /*descending=*/false);
-      const at::Tensor& skeys = std::get<0>(sorted);
-      const at::Tensor perm = std::get<1>(sorted).contiguous();
-      const at::Tensor bounds =
-          at::searchsorted(skeys, at::arange(num_pix_rows + 1, keys.options())).contiguous();
-      grad_value = at::empty({B, S, H, D}, value.options());
+      const auto [skeys, perm] = stable_sort(keys);
+      const Tensor bounds = segment_bounds(skeys, num_pix_rows);
+      grad_value = empty({B, S, H, D}, options(value));
       const int64_t total = num_pix_rows * D;
       deform_gather_grad_value_kernel<scalar_t, acc_t><<<unsigned(ceil_div<int64_t>(total, kThreads)), kThreads, 0,
                                                          stream>>>(
-          grad.data_ptr<scalar_t>(), perm.data_ptr<int64_t>(), bounds.data_ptr<int64_t>(), coef.data_ptr<acc_t>(),
-          grad_value.data_ptr<scalar_t>(), num_pix_rows, int(D), L * P * 4);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          grad.mutable_data_ptr<scalar_t>(), perm.mutable_data_ptr<int64_t>(), bounds.mutable_data_ptr<int64_t>(), coef.mutable_data_ptr<acc_t>(),
+          grad_value.mutable_data_ptr<scalar_t>(), num_pix_rows, int(D), L * P * 4);
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
     } else {
-      grad_value = gv_acc.to(value.scalar_type());
+      grad_value = to_dtype(gv_acc, value.scalar_type());
     }
   });
   return {grad_value, grad_loc, grad_weight};
@@ -506,9 +493,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> deform_sample_backward_cuda(
 }  // namespace
 }  // namespace cuda
 
-TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
-  m.impl("deform_sample", &cuda::deform_sample_cuda);
-  m.impl("_deform_sample_backward", &cuda::deform_sample_backward_cuda);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("deform_sample", TORCH_BOX(&cuda::deform_sample_cuda));
+  m.impl("_deform_sample_backward", TORCH_BOX(&cuda::deform_sample_backward_cuda));
 }
 
 }  // namespace fourdrvo

@@ -14,10 +14,7 @@
 // the register capacity: 16 CTAs x 512 threads x 16 points = 131072 points without any memory
 // traffic. Clouds beyond that, or D != 3, take a generic kernel (coordinates from global memory,
 // min-distances in a global scratch buffer).
-#include <ATen/Dispatch.h>
-#include <ATen/ops/empty.h>
 #include <cooperative_groups.h>
-#include <torch/library.h>
 
 #include <limits>
 
@@ -310,7 +307,7 @@ bool launch_reg(const FpsPlan& p, const scalar_t* pts, const int64_t* lp, const 
   cfg.numAttrs = 0;
   if (p.csize > 1) {
     if (p.csize > 8) {
-      C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeNonPortableClusterSizeAllowed, 1));
+      FDR_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeNonPortableClusterSizeAllowed, 1));
     }
     attr[0].id = cudaLaunchAttributeClusterDimension;
     attr[0].val.clusterDim.x = unsigned(p.csize);
@@ -325,28 +322,28 @@ bool launch_reg(const FpsPlan& p, const scalar_t* pts, const int64_t* lp, const 
       }
     }
   }
-  C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, pts, lp, sp, op, N, k, p.csize, p.per_cta));
+  FDR_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, pts, lp, sp, op, N, k, p.csize, p.per_cta));
   return true;
 }
 
-at::Tensor fps_cuda(const at::Tensor& points_in, int64_t k, const c10::optional<at::Tensor>& lengths,
-                    const c10::optional<at::Tensor>& start_idx) {
+Tensor fps_cuda(const Tensor& points_in, int64_t k, const std::optional<Tensor>& lengths,
+                    const std::optional<Tensor>& start_idx) {
   check_fps_args(points_in, k, lengths, start_idx);
-  c10::cuda::CUDAGuard guard(points_in.device());
-  const at::Tensor points = points_in.contiguous();
+  DeviceGuard guard(points_in);
+  const Tensor points = contig(points_in);
   const int64_t B = points.size(0), N = points.size(1), D = points.size(2);
-  at::Tensor out = empty_k_output({B, k}, points.options().dtype(at::kLong), k);
+  Tensor out = empty_k_output({B, k}, options(points).dtype(kLong), k);
   if (B == 0) return out;
-  at::Tensor lc = lengths.has_value() ? lengths->contiguous() : at::Tensor();
-  at::Tensor sc = start_idx.has_value() ? start_idx->contiguous() : at::Tensor();
-  const int64_t* lp = lc.defined() ? lc.data_ptr<int64_t>() : nullptr;
-  const int64_t* sp = sc.defined() ? sc.data_ptr<int64_t>() : nullptr;
-  int64_t* op = out.data_ptr<int64_t>();
-  auto stream = c10::cuda::getCurrentCUDAStream();
+  Tensor lc = lengths.has_value() ? contig(*lengths) : Tensor();
+  Tensor sc = start_idx.has_value() ? contig(*start_idx) : Tensor();
+  const int64_t* lp = lc.defined() ? lc.const_data_ptr<int64_t>() : nullptr;
+  const int64_t* sp = sc.defined() ? sc.const_data_ptr<int64_t>() : nullptr;
+  int64_t* op = out.mutable_data_ptr<int64_t>();
+  const cudaStream_t stream = current_stream(points_in);
   FpsPlan plan = plan_fps(B, N, D, points.get_device());
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, points.scalar_type(), "furthest_point_sample_cuda", [&] {
+  FDR_DISPATCH_FLOATING(points.scalar_type(), "furthest_point_sample_cuda", [&] {
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
-    const scalar_t* pp = points.data_ptr<scalar_t>();
+    const scalar_t* pp = points.const_data_ptr<scalar_t>();
     bool done = false;
     if (!plan.generic && N > 0) {
       switch (plan.ppt) {
@@ -358,11 +355,11 @@ at::Tensor fps_cuda(const at::Tensor& points_in, int64_t k, const c10::optional<
       }
     }
     if (!done) {
-      at::Tensor scratch = at::empty({B, std::max<int64_t>(N, 1)}, points.options().dtype(
-                                                                       c10::CppTypeToScalarType<acc_t>::value));
+      Tensor scratch = empty({B, std::max<int64_t>(N, 1)}, options(points).dtype(
+                                                                       scalar_type_v<acc_t>));
       fps_generic_kernel<scalar_t, acc_t><<<unsigned(B), 1024, 0, stream>>>(
-          pp, lp, sp, scratch.data_ptr<acc_t>(), op, int(N), int(D), int(k));
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          pp, lp, sp, scratch.mutable_data_ptr<acc_t>(), op, int(N), int(D), int(k));
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
     }
   });
   return out;
@@ -371,8 +368,8 @@ at::Tensor fps_cuda(const at::Tensor& points_in, int64_t k, const c10::optional<
 }  // namespace
 }  // namespace cuda
 
-TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
-  m.impl("furthest_point_sample", &cuda::fps_cuda);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("furthest_point_sample", TORCH_BOX(&cuda::fps_cuda));
 }
 
 }  // namespace fourdrvo

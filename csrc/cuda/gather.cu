@@ -18,11 +18,6 @@
 //
 // Index values are never checked here (that would need a host sync): indices outside [0, N) are
 // padding (zero rows, no gradient), so a bad index cannot read or write out of bounds.
-#include <ATen/Context.h>
-#include <ATen/Dispatch.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
 
 #include <cstring>
 #include <tuple>
@@ -114,7 +109,7 @@ RowLaunch row_launch(int64_t rows_per_batch, int64_t B, int64_t nvec) {
   while ((1 << logG) < G) ++logG;
   const int64_t rpb = kThreads >> logG;
   const int64_t gx = ceil_div<int64_t>(rows_per_batch, rpb);
-  TORCH_CHECK_VALUE(gx < (int64_t(1) << 31), "too many rows per batch element for one launch: ", rows_per_batch);
+  FDR_CHECK_VALUE(gx < (int64_t(1) << 31), "too many rows per batch element for one launch: ", rows_per_batch);
   return {dim3(unsigned(gx), unsigned(std::min<int64_t>(B, kMaxGridY))), logG};
 }
 
@@ -144,33 +139,33 @@ __global__ void __launch_bounds__(kThreads) gather_kernel(const R* __restrict__ 
 }
 
 template <int W>
-void launch_gather(const at::Tensor& features, const at::Tensor& idx, at::Tensor& out, int64_t B, int64_t L,
+void launch_gather(const Tensor& features, const Tensor& idx, Tensor& out, int64_t B, int64_t L,
                    int64_t N, int64_t row_bytes, cudaStream_t stream) {
   using R = typename RawWord<W>::type;
   const int64_t nvec = row_bytes / W;
   const RowLaunch rl = row_launch(L, B, nvec);
   gather_kernel<R><<<rl.grid, kThreads, 0, stream>>>(static_cast<const R*>(features.data_ptr()),
-                                                     idx.data_ptr<int64_t>(), static_cast<R*>(out.data_ptr()), B,
+                                                     idx.mutable_data_ptr<int64_t>(), static_cast<R*>(out.data_ptr()), B,
                                                      L, N, int(nvec), rl.logG);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  FDR_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-at::Tensor gather_cuda(const at::Tensor& features_in, const at::Tensor& idx_in) {
+Tensor gather_cuda(const Tensor& features_in, const Tensor& idx_in) {
   check_gather_args(features_in, idx_in);
-  c10::cuda::CUDAGuard guard(features_in.device());
-  const at::Tensor features = features_in.contiguous();
-  const at::Tensor idx = idx_in.contiguous();
+  DeviceGuard guard(features_in);
+  const Tensor features = contig(features_in);
+  const Tensor idx = contig(idx_in);
   const int64_t B = features.size(0), N = features.size(1), C = features.size(2);
   std::vector<int64_t> shape(idx.sizes().begin(), idx.sizes().end());
   shape.push_back(C);
-  at::Tensor out = at::empty(shape, features.options());
+  Tensor out = empty(shape, options(features));
   if (out.numel() == 0) return out;
   const int64_t L = idx.numel() / B;
   const int64_t row_bytes = C * int64_t(features.element_size());
   check_fits_int32(row_bytes, "features: C * element size");
   int W = 16;  // element sizes are >= 2 bytes, so W = 2 always fits
   while (W > 2 && (row_bytes % W || !aligned(features.data_ptr(), W) || !aligned(out.data_ptr(), W))) W >>= 1;
-  auto stream = c10::cuda::getCurrentCUDAStream();
+  const cudaStream_t stream = current_stream(features_in);
   switch (W) {
     case 16: launch_gather<16>(features, idx, out, B, L, N, row_bytes, stream); break;
     case 8: launch_gather<8>(features, idx, out, B, L, N, row_bytes, stream); break;
@@ -265,30 +260,30 @@ __global__ void scatter_dest_kernel(const int64_t* __restrict__ idx, int64_t* __
   dest[t] = (j >= 0 && j < n) ? (t / L) * n + j : -1;
 }
 
-at::Tensor gather_backward_cuda(const at::Tensor& grad_in, const at::Tensor& idx_in, c10::SymInt n_sym,
+Tensor gather_backward_cuda(const Tensor& grad_in, const Tensor& idx_in, int64_t n,
                                 bool deterministic) {
-  const int64_t n = n_sym.expect_int();
   check_gather_backward_args(grad_in, idx_in, n);
-  c10::cuda::CUDAGuard guard(grad_in.device());
-  const at::Tensor grad = grad_in.contiguous();
-  const at::Tensor idx = idx_in.contiguous();
+  DeviceGuard guard(grad_in);
+  const Tensor grad = contig(grad_in);
+  const Tensor idx = contig(idx_in);
   const int64_t B = idx.size(0), C = grad.size(-1);
   const auto st = grad.scalar_type();
-  if (!deterministic) at::globalContext().alertNotDeterministic("fourdrvo::_gather_backward (CUDA atomicAdd)");
-  if (B == 0 || n == 0 || C == 0 || idx.numel() == 0) return at::zeros({B, n, C}, grad.options());
+  // (No alertNotDeterministic: the stable ABI has none. The autograd backward passes
+  // deterministic = torch.are_deterministic_algorithms_enabled(), so under that mode this path never runs.)
+  if (B == 0 || n == 0 || C == 0 || idx.numel() == 0) return zeros({B, n, C}, options(grad));
   const int64_t L = idx.numel() / B;
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  at::Tensor result;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, st, "gather_backward_cuda", [&] {
+  const cudaStream_t stream = current_stream(grad_in);
+  Tensor result;
+  FDR_DISPATCH_FLOATING(st, "gather_backward_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto acc_st = c10::CppTypeToScalarType<acc_t>::value;
+    const auto acc_st = scalar_type_v<acc_t>;
     if (deterministic) {
-      at::Tensor dest = at::empty({B * L}, idx.options());
+      Tensor dest = empty({B * L}, options(idx));
       const int64_t total = B * L;
       scatter_dest_kernel<<<unsigned(ceil_div<int64_t>(total, 256)), 256, 0, stream>>>(
-          idx.data_ptr<int64_t>(), dest.data_ptr<int64_t>(), L, n, total);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      result = deterministic_scatter_add(dest, grad.reshape({B * L, C}).to(acc_st), B * n).view({B, n, C}).to(st);
+          idx.mutable_data_ptr<int64_t>(), dest.mutable_data_ptr<int64_t>(), L, n, total);
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
+      result = to_dtype(torch::stable::view(deterministic_scatter_add(dest, to_dtype(torch::stable::reshape(grad, {B * L, C}), acc_st), B * n), {B, n, C}), st);
       return;
     }
     // Shared-memory path: the widest channel slab (<= 32) whose [n, CS] block fits, narrowed while
@@ -304,27 +299,27 @@ at::Tensor gather_backward_cuda(const at::Tensor& grad_in, const at::Tensor& idx
       int logCS = 0;
       while ((1 << logCS) < CS) ++logCS;
       const int slabs = int(ceil_div<int64_t>(C, CS));
-      at::Tensor out = at::empty({B, n, C}, grad.options());
+      Tensor out = empty({B, n, C}, options(grad));
       gather_backward_smem_kernel<scalar_t, acc_t>
           <<<unsigned(B * slabs), kSmemThreads, size_t(n * CS * int64_t(sizeof(acc_t))), stream>>>(
-              grad.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), out.data_ptr<scalar_t>(), L, n, C, logCS, slabs);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+              grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), out.mutable_data_ptr<scalar_t>(), L, n, C, logCS, slabs);
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
       result = out;
       return;
     }
-    at::Tensor acc = at::zeros({B, n, C}, grad.options().dtype(acc_st));
+    Tensor acc = zeros({B, n, C}, options(grad).dtype(acc_st));
     constexpr int VEC = 16 / int(sizeof(scalar_t));
     if (C % VEC == 0 && aligned(grad.data_ptr(), 16)) {
       const RowLaunch rl = row_launch(L, B, C / VEC);
       gather_backward_atomic_kernel<scalar_t, acc_t, VEC><<<rl.grid, kThreads, 0, stream>>>(
-          grad.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), acc.data_ptr<acc_t>(), B, L, n, int(C / VEC), rl.logG);
+          grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), acc.mutable_data_ptr<acc_t>(), B, L, n, int(C / VEC), rl.logG);
     } else {
       const RowLaunch rl = row_launch(L, B, C);
       gather_backward_atomic_kernel<scalar_t, acc_t, 1><<<rl.grid, kThreads, 0, stream>>>(
-          grad.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), acc.data_ptr<acc_t>(), B, L, n, int(C), rl.logG);
+          grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), acc.mutable_data_ptr<acc_t>(), B, L, n, int(C), rl.logG);
     }
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-    result = acc.to(st);
+    FDR_CUDA_KERNEL_LAUNCH_CHECK();
+    result = to_dtype(acc, st);
   });
   return result;
 }
@@ -378,32 +373,32 @@ __global__ void __launch_bounds__(kThreads) wgs_forward_kernel(const scalar_t* _
 }
 
 template <typename scalar_t, int VEC, bool PER_CH>
-void launch_wgs_forward(const at::Tensor& f, const at::Tensor& idx, const at::Tensor& w, at::Tensor& out, int64_t B,
+void launch_wgs_forward(const Tensor& f, const Tensor& idx, const Tensor& w, Tensor& out, int64_t B,
                         int64_t M, int64_t N, int64_t K, int64_t C, cudaStream_t stream) {
   using acc_t = acc_type_t<scalar_t>;
   const RowLaunch rl = row_launch(M, B, C / VEC);
   wgs_forward_kernel<scalar_t, acc_t, VEC, PER_CH><<<rl.grid, kThreads, 0, stream>>>(
-      f.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), w.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), B, M, N,
+      f.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), w.mutable_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), B, M, N,
       int(K), int(C / VEC), rl.logG);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  FDR_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-at::Tensor weighted_gather_sum_cuda(const at::Tensor& features_in, const at::Tensor& idx_in,
-                                    const at::Tensor& weights_in) {
+Tensor weighted_gather_sum_cuda(const Tensor& features_in, const Tensor& idx_in,
+                                    const Tensor& weights_in) {
   check_wgs_args(features_in, idx_in, weights_in);
-  c10::cuda::CUDAGuard guard(features_in.device());
-  const at::Tensor f = features_in.contiguous();
-  const at::Tensor idx = idx_in.contiguous();
-  const at::Tensor w = weights_in.contiguous();
+  DeviceGuard guard(features_in);
+  const Tensor f = contig(features_in);
+  const Tensor idx = contig(idx_in);
+  const Tensor w = contig(weights_in);
   const int64_t B = f.size(0), N = f.size(1), C = f.size(2), M = idx.size(1), K = idx.size(2);
   const bool per_ch = w.dim() == 4;
   check_fits_int32(K, "idx: K");
   check_fits_int32(C, "features: C");
-  if (B * M * C == 0) return at::empty({B, M, C}, f.options());
-  if (N == 0 || K == 0) return at::zeros({B, M, C}, f.options());  // only padding: nothing to read
-  at::Tensor out = at::empty({B, M, C}, f.options());
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, f.scalar_type(), "weighted_gather_sum_cuda", [&] {
+  if (B * M * C == 0) return empty({B, M, C}, options(f));
+  if (N == 0 || K == 0) return zeros({B, M, C}, options(f));  // only padding: nothing to read
+  Tensor out = empty({B, M, C}, options(f));
+  const cudaStream_t stream = current_stream(features_in);
+  FDR_DISPATCH_FLOATING(f.scalar_type(), "weighted_gather_sum_cuda", [&] {
     constexpr int VEC = 16 / int(sizeof(scalar_t));
     const bool vec = C % VEC == 0 && aligned(f.data_ptr(), 16) && aligned(out.data_ptr(), 16) &&
                      (!per_ch || aligned(w.data_ptr(), 16));
@@ -489,53 +484,52 @@ __global__ void __launch_bounds__(kThreads) wgs_backward_kernel(
 }
 
 template <typename scalar_t, int VEC, bool PER_CH>
-void launch_wgs_backward(const at::Tensor& g, const at::Tensor& f, const at::Tensor& idx, const at::Tensor& w,
-                         acc_type_t<scalar_t>* gf, acc_type_t<scalar_t>* contrib, int64_t* dest, at::Tensor& gw,
+void launch_wgs_backward(const Tensor& g, const Tensor& f, const Tensor& idx, const Tensor& w,
+                         acc_type_t<scalar_t>* gf, acc_type_t<scalar_t>* contrib, int64_t* dest, Tensor& gw,
                          int64_t B, int64_t M, int64_t N, int64_t K, int64_t C, cudaStream_t stream) {
   using acc_t = acc_type_t<scalar_t>;
   const RowLaunch rl = row_launch(M, B, C / VEC);
   wgs_backward_kernel<scalar_t, acc_t, VEC, PER_CH><<<rl.grid, kThreads, 0, stream>>>(
-      g.data_ptr<scalar_t>(), f.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), w.data_ptr<scalar_t>(), gf, contrib,
-      dest, gw.data_ptr<scalar_t>(), B, M, N, int(K), int(C / VEC), rl.logG);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+      g.mutable_data_ptr<scalar_t>(), f.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), w.mutable_data_ptr<scalar_t>(), gf, contrib,
+      dest, gw.mutable_data_ptr<scalar_t>(), B, M, N, int(K), int(C / VEC), rl.logG);
+  FDR_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-std::tuple<at::Tensor, at::Tensor> weighted_gather_sum_backward_cuda(const at::Tensor& grad_in,
-                                                                     const at::Tensor& features_in,
-                                                                     const at::Tensor& idx_in,
-                                                                     const at::Tensor& weights_in,
+std::tuple<Tensor, Tensor> weighted_gather_sum_backward_cuda(const Tensor& grad_in,
+                                                                     const Tensor& features_in,
+                                                                     const Tensor& idx_in,
+                                                                     const Tensor& weights_in,
                                                                      bool deterministic) {
   check_wgs_backward_args(grad_in, features_in, idx_in, weights_in);
-  c10::cuda::CUDAGuard guard(features_in.device());
-  const at::Tensor g = grad_in.contiguous();
-  const at::Tensor f = features_in.contiguous();
-  const at::Tensor idx = idx_in.contiguous();
-  const at::Tensor w = weights_in.contiguous();
+  DeviceGuard guard(features_in);
+  const Tensor g = contig(grad_in);
+  const Tensor f = contig(features_in);
+  const Tensor idx = contig(idx_in);
+  const Tensor w = contig(weights_in);
   const int64_t B = f.size(0), N = f.size(1), C = f.size(2), M = idx.size(1), K = idx.size(2);
   const bool per_ch = w.dim() == 4;
   check_fits_int32(K, "idx: K");
   check_fits_int32(C, "features: C");
-  if (!deterministic) {
-    at::globalContext().alertNotDeterministic("fourdrvo::_weighted_gather_sum_backward (CUDA atomicAdd)");
-  }
+  // (No alertNotDeterministic: the stable ABI has none. The autograd backward passes
+  // deterministic = torch.are_deterministic_algorithms_enabled(), so under that mode this path never runs.)
   const auto st = f.scalar_type();
-  if (B * M * K == 0 || C == 0) return {at::zeros({B, N, C}, f.options()), at::zeros(w.sizes(), w.options())};
-  at::Tensor grad_f;
-  at::Tensor gw = at::empty(w.sizes(), w.options());
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, st, "weighted_gather_sum_backward_cuda", [&] {
+  if (B * M * K == 0 || C == 0) return {zeros({B, N, C}, options(f)), zeros(w.sizes(), options(w))};
+  Tensor grad_f;
+  Tensor gw = empty(w.sizes(), options(w));
+  const cudaStream_t stream = current_stream(features_in);
+  FDR_DISPATCH_FLOATING(st, "weighted_gather_sum_backward_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
-    const auto acc_st = c10::CppTypeToScalarType<acc_t>::value;
-    at::Tensor acc, contrib, dest;
+    const auto acc_st = scalar_type_v<acc_t>;
+    Tensor acc, contrib, dest;
     if (deterministic) {
-      contrib = at::empty({B * M * K, C}, f.options().dtype(acc_st));
-      dest = at::empty({B * M * K}, idx.options());
+      contrib = empty({B * M * K, C}, options(f).dtype(acc_st));
+      dest = empty({B * M * K}, options(idx));
     } else {
-      acc = at::zeros({B, N, C}, f.options().dtype(acc_st));
+      acc = zeros({B, N, C}, options(f).dtype(acc_st));
     }
-    acc_t* gfp = deterministic ? nullptr : acc.data_ptr<acc_t>();
-    acc_t* cp = deterministic ? contrib.data_ptr<acc_t>() : nullptr;
-    int64_t* dp = deterministic ? dest.data_ptr<int64_t>() : nullptr;
+    acc_t* gfp = deterministic ? nullptr : acc.mutable_data_ptr<acc_t>();
+    acc_t* cp = deterministic ? contrib.mutable_data_ptr<acc_t>() : nullptr;
+    int64_t* dp = deterministic ? dest.mutable_data_ptr<int64_t>() : nullptr;
     constexpr int VEC = 16 / int(sizeof(scalar_t));
     const bool vec = C % VEC == 0 && aligned(g.data_ptr(), 16) && aligned(f.data_ptr(), 16) &&
                      (!per_ch || (aligned(w.data_ptr(), 16) && aligned(gw.data_ptr(), 16)));
@@ -546,8 +540,8 @@ std::tuple<at::Tensor, at::Tensor> weighted_gather_sum_backward_cuda(const at::T
       if (per_ch) launch_wgs_backward<scalar_t, 1, true>(g, f, idx, w, gfp, cp, dp, gw, B, M, N, K, C, stream);
       else launch_wgs_backward<scalar_t, 1, false>(g, f, idx, w, gfp, cp, dp, gw, B, M, N, K, C, stream);
     }
-    if (deterministic) acc = deterministic_scatter_add(dest, contrib, B * N).view({B, N, C});
-    grad_f = acc.to(st);
+    if (deterministic) acc = torch::stable::view(deterministic_scatter_add(dest, contrib, B * N), {B, N, C});
+    grad_f = to_dtype(acc, st);
   });
   return {grad_f, gw};
 }
@@ -555,11 +549,11 @@ std::tuple<at::Tensor, at::Tensor> weighted_gather_sum_backward_cuda(const at::T
 }  // namespace
 }  // namespace cuda
 
-TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
-  m.impl("gather", &cuda::gather_cuda);
-  m.impl("_gather_backward", &cuda::gather_backward_cuda);
-  m.impl("weighted_gather_sum", &cuda::weighted_gather_sum_cuda);
-  m.impl("_weighted_gather_sum_backward", &cuda::weighted_gather_sum_backward_cuda);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("gather", TORCH_BOX(&cuda::gather_cuda));
+  m.impl("_gather_backward", TORCH_BOX(&cuda::gather_backward_cuda));
+  m.impl("weighted_gather_sum", TORCH_BOX(&cuda::weighted_gather_sum_cuda));
+  m.impl("_weighted_gather_sum_backward", TORCH_BOX(&cuda::weighted_gather_sum_backward_cuda));
 }
 
 }  // namespace fourdrvo

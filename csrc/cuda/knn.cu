@@ -10,11 +10,6 @@
 // Backward: a thread per query accumulates its own grad_query row; grad_ref is a scatter. The default
 // path uses atomicAdd (flagged with alertNotDeterministic); under torch.use_deterministic_algorithms
 // the contributions are reduced in a fixed order by cuda/deterministic_scatter.
-#include <ATen/Context.h>
-#include <ATen/Dispatch.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
 
 #include <limits>
 #include <tuple>
@@ -169,7 +164,7 @@ void launch_reg(int kt, unsigned blocks, cudaStream_t stream, const scalar_t* q,
     FDR_KNN_CASE(32)
   }
 #undef FDR_KNN_CASE
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  FDR_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
 int register_k(int64_t k) {
@@ -178,46 +173,46 @@ int register_k(int64_t k) {
   return 0;
 }
 
-std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query_in, const at::Tensor& ref_in, int64_t k,
-                                            const c10::optional<at::Tensor>& qlen,
-                                            const c10::optional<at::Tensor>& rlen) {
+std::tuple<Tensor, Tensor> knn_cuda(const Tensor& query_in, const Tensor& ref_in, int64_t k,
+                                            const std::optional<Tensor>& qlen,
+                                            const std::optional<Tensor>& rlen) {
   check_knn_args(query_in, ref_in, k, qlen, rlen);
-  c10::cuda::CUDAGuard guard(query_in.device());
-  const at::Tensor query = query_in.contiguous();
-  const at::Tensor ref = ref_in.contiguous();
+  DeviceGuard guard(query_in);
+  const Tensor query = contig(query_in);
+  const Tensor ref = contig(ref_in);
   const int64_t B = query.size(0), M = query.size(1), N = ref.size(1), D = query.size(2);
-  at::Tensor dist = empty_k_output({B, M, k}, query.options(), k);
-  at::Tensor idx = empty_k_output({B, M, k}, query.options().dtype(at::kLong), k);
+  Tensor dist = empty_k_output({B, M, k}, options(query), k);
+  Tensor idx = empty_k_output({B, M, k}, options(query).dtype(kLong), k);
   if (B == 0 || M == 0) return {dist, idx};
-  at::Tensor ql = qlen.has_value() ? qlen->contiguous() : at::Tensor();
-  at::Tensor rl = rlen.has_value() ? rlen->contiguous() : at::Tensor();
-  const int64_t* qlp = ql.defined() ? ql.data_ptr<int64_t>() : nullptr;
-  const int64_t* rlp = rl.defined() ? rl.data_ptr<int64_t>() : nullptr;
+  Tensor ql = qlen.has_value() ? contig(*qlen) : Tensor();
+  Tensor rl = rlen.has_value() ? contig(*rlen) : Tensor();
+  const int64_t* qlp = ql.defined() ? ql.const_data_ptr<int64_t>() : nullptr;
+  const int64_t* rlp = rl.defined() ? rl.const_data_ptr<int64_t>() : nullptr;
   const int bpb = int(ceil_div<int64_t>(M, kQueriesPerBlock));
   const unsigned blocks = unsigned(B * bpb);
-  auto stream = c10::cuda::getCurrentCUDAStream();
+  const cudaStream_t stream = current_stream(query_in);
   const int kt = register_k(k);
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, query.scalar_type(), "knn_cuda", [&] {
+  FDR_DISPATCH_FLOATING(query.scalar_type(), "knn_cuda", [&] {
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
-    const scalar_t* qp = query.data_ptr<scalar_t>();
-    const scalar_t* rp = ref.data_ptr<scalar_t>();
+    const scalar_t* qp = query.const_data_ptr<scalar_t>();
+    const scalar_t* rp = ref.const_data_ptr<scalar_t>();
     if (kt > 0 && D <= kMaxRegD && D >= 1) {
       if (D == 3) {
-        launch_reg<scalar_t, acc_t, 3>(kt, blocks, stream, qp, rp, qlp, rlp, dist.data_ptr<scalar_t>(),
-                                       idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
+        launch_reg<scalar_t, acc_t, 3>(kt, blocks, stream, qp, rp, qlp, rlp, dist.mutable_data_ptr<scalar_t>(),
+                                       idx.mutable_data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
       } else {
-        launch_reg<scalar_t, acc_t, 0>(kt, blocks, stream, qp, rp, qlp, rlp, dist.data_ptr<scalar_t>(),
-                                       idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
+        launch_reg<scalar_t, acc_t, 0>(kt, blocks, stream, qp, rp, qlp, rlp, dist.mutable_data_ptr<scalar_t>(),
+                                       idx.mutable_data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
       }
     } else {
-      at::Tensor dacc = empty_k_output({B, M, k}, query.options().dtype(c10::CppTypeToScalarType<acc_t>::value), k);
+      Tensor dacc = empty_k_output({B, M, k}, options(query).dtype(scalar_type_v<acc_t>), k);
       knn_generic_kernel<scalar_t, acc_t><<<blocks, kQueriesPerBlock, 0, stream>>>(
-          qp, rp, qlp, rlp, dacc.data_ptr<acc_t>(), idx.data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          qp, rp, qlp, rlp, dacc.mutable_data_ptr<acc_t>(), idx.mutable_data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
       const int64_t total = B * M * k;
       finish_generic_kernel<acc_t, scalar_t><<<unsigned(ceil_div<int64_t>(total, 256)), 256, 0, stream>>>(
-          dacc.data_ptr<acc_t>(), idx.data_ptr<int64_t>(), dist.data_ptr<scalar_t>(), total);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          dacc.mutable_data_ptr<acc_t>(), idx.mutable_data_ptr<int64_t>(), dist.mutable_data_ptr<scalar_t>(), total);
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
     }
   });
   return {dist, idx};
@@ -256,41 +251,42 @@ __global__ void knn_backward_kernel(const scalar_t* __restrict__ grad, const sca
   }
 }
 
-std::tuple<at::Tensor, at::Tensor> knn_backward_cuda(const at::Tensor& grad_in, const at::Tensor& query_in,
-                                                     const at::Tensor& ref_in, const at::Tensor& idx_in,
+std::tuple<Tensor, Tensor> knn_backward_cuda(const Tensor& grad_in, const Tensor& query_in,
+                                                     const Tensor& ref_in, const Tensor& idx_in,
                                                      bool deterministic) {
   check_knn_backward_args(grad_in, query_in, ref_in, idx_in);
-  c10::cuda::CUDAGuard guard(query_in.device());
-  const at::Tensor grad = grad_in.contiguous(), query = query_in.contiguous(), ref = ref_in.contiguous(),
-                   idx = idx_in.contiguous();
+  DeviceGuard guard(query_in);
+  const Tensor grad = contig(grad_in), query = contig(query_in), ref = contig(ref_in),
+                   idx = contig(idx_in);
   const int64_t B = query.size(0), M = query.size(1), N = ref.size(1), D = query.size(2), k = idx.size(2);
-  if (!deterministic) at::globalContext().alertNotDeterministic("fourdrvo::_knn_backward (CUDA atomicAdd)");
-  at::Tensor grad_q, grad_r;
-  auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, query.scalar_type(), "knn_backward_cuda", [&] {
+  // (No alertNotDeterministic: the stable ABI has none. The autograd backward passes
+  // deterministic = torch.are_deterministic_algorithms_enabled(), so under that mode this path never runs.)
+  Tensor grad_q, grad_r;
+  const cudaStream_t stream = current_stream(query_in);
+  FDR_DISPATCH_FLOATING(query.scalar_type(), "knn_backward_cuda", [&] {
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
-    const auto acc_type = c10::CppTypeToScalarType<acc_t>::value;
-    at::Tensor gq = at::zeros({B, M, D}, query.options().dtype(acc_type));
-    at::Tensor gr;
-    at::Tensor contrib, dest;
+    const auto acc_type = scalar_type_v<acc_t>;
+    Tensor gq = zeros({B, M, D}, options(query).dtype(acc_type));
+    Tensor gr;
+    Tensor contrib, dest;
     if (deterministic) {
-      contrib = at::empty({B * M * k, D}, query.options().dtype(acc_type));
-      dest = at::empty({B * M * k}, query.options().dtype(at::kLong));
+      contrib = empty({B * M * k, D}, options(query).dtype(acc_type));
+      dest = empty({B * M * k}, options(query).dtype(kLong));
     } else {
-      gr = at::zeros({B, N, D}, query.options().dtype(acc_type));
+      gr = zeros({B, N, D}, options(query).dtype(acc_type));
     }
     const int64_t rows = B * M;
     if (rows > 0) {
       knn_backward_kernel<scalar_t, acc_t><<<unsigned(ceil_div<int64_t>(rows, 128)), 128, 0, stream>>>(
-          grad.data_ptr<scalar_t>(), query.data_ptr<scalar_t>(), ref.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(),
-          gq.data_ptr<acc_t>(), deterministic ? nullptr : gr.data_ptr<acc_t>(),
-          deterministic ? contrib.data_ptr<acc_t>() : nullptr, deterministic ? dest.data_ptr<int64_t>() : nullptr, B,
+          grad.mutable_data_ptr<scalar_t>(), query.mutable_data_ptr<scalar_t>(), ref.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(),
+          gq.mutable_data_ptr<acc_t>(), deterministic ? nullptr : gr.mutable_data_ptr<acc_t>(),
+          deterministic ? contrib.mutable_data_ptr<acc_t>() : nullptr, deterministic ? dest.mutable_data_ptr<int64_t>() : nullptr, B,
           M, N, int(D), int(k));
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      FDR_CUDA_KERNEL_LAUNCH_CHECK();
     }
-    if (deterministic) gr = deterministic_scatter_add(dest, contrib, B * N).view({B, N, D});
-    grad_q = gq.to(query.scalar_type());
-    grad_r = gr.to(ref.scalar_type());
+    if (deterministic) gr = torch::stable::view(deterministic_scatter_add(dest, contrib, B * N), {B, N, D});
+    grad_q = to_dtype(gq, query.scalar_type());
+    grad_r = to_dtype(gr, ref.scalar_type());
   });
   return {grad_q, grad_r};
 }
@@ -298,9 +294,9 @@ std::tuple<at::Tensor, at::Tensor> knn_backward_cuda(const at::Tensor& grad_in, 
 }  // namespace
 }  // namespace cuda
 
-TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
-  m.impl("knn", &cuda::knn_cuda);
-  m.impl("_knn_backward", &cuda::knn_backward_cuda);
+STABLE_TORCH_LIBRARY_IMPL(fourdrvo, CUDA, m) {
+  m.impl("knn", TORCH_BOX(&cuda::knn_cuda));
+  m.impl("_knn_backward", TORCH_BOX(&cuda::knn_backward_cuda));
 }
 
 }  // namespace fourdrvo

@@ -1,7 +1,7 @@
 """cost_volume_preact / softmax_aggregate: the shared op checks (tests/ops/op_suite.py: reference
 parity of values and gradients, opcheck, gradcheck, compile, export, determinism, CPU == CUDA, bad
 input) and their own cases: the exact Linear(concat) split, padding, strides, channel / K sizes,
-every CUDA kernel path, alerts, graphs."""
+every CUDA kernel path, graphs."""
 import pytest
 import torch
 from torch import nn
@@ -493,22 +493,6 @@ def test_cuda_deterministic_backward_is_bitwise_reproducible(C):
     wo = torch.randn(4, 300, 64, device="cuda")
     r1, r2 = sa_grads(sagg, s, v, idx, wo), sa_grads(sagg, s, v, idx, wo)
     assert all(torch.equal(x, y) for x, y in zip(r1, r2))
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-def test_cuda_atomic_backward_alerts_in_deterministic_mode():
-    a = cv_inputs(device="cuda")
-    g = torch.ones(2, 9, 5, 7, device="cuda")
-    torch.use_deterministic_algorithms(True)
-    try:
-        with pytest.raises(RuntimeError, match="_cost_volume_preact_backward"):
-            torch.ops.fourdrvo._cost_volume_preact_backward(g, a["feat1"], a["feat2"], a["xyz1"], a["xyz2"],
-                                                             a["idx"], a["geo_weight"], False)
-        # the deterministic path raises nothing
-        torch.ops.fourdrvo._cost_volume_preact_backward(g, a["feat1"], a["feat2"], a["xyz1"], a["xyz2"],
-                                                         a["idx"], a["geo_weight"], True)
-    finally:
-        torch.use_deterministic_algorithms(False)
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")

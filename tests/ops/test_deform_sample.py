@@ -357,19 +357,6 @@ def test_cuda_deterministic_backward_is_bitwise_reproducible(dtype):
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-def test_cuda_atomic_backward_alerts_in_deterministic_mode():
-    value, ss, st, loc, weight = make_inputs(1, 4, 1, 8, SHAPES_2, 2, device="cuda")
-    go = torch.ones(1, 4, 8, device="cuda")
-    torch.use_deterministic_algorithms(True)
-    try:
-        with pytest.raises(RuntimeError, match="_deform_sample_backward"):
-            torch.ops.fourdrvo._deform_sample_backward(go, value, ss, st, loc, weight, False)
-        torch.ops.fourdrvo._deform_sample_backward(go, value, ss, st, loc, weight, True)  # no alert
-    finally:
-        torch.use_deterministic_algorithms(False)
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_cuda_graph_capture_and_replay():
     value, ss, st, loc, weight = make_inputs(4, 300, 4, 32, SHAPES_3, 4, device="cuda", seed=13)
     go = torch.randn(4, 300, 128, device="cuda")

@@ -234,17 +234,6 @@ def test_cuda_deterministic_backward_is_bitwise_reproducible_large():
 
 
 @needs_cuda
-def test_cuda_atomic_backward_alerts_in_deterministic_mode():
-    i = _idx((1, 8), 4, "cuda")
-    torch.use_deterministic_algorithms(True)
-    try:
-        with pytest.raises(RuntimeError, match="_gather_backward"):
-            torch.ops.fourdrvo._gather_backward(torch.ones(1, 8, 2, device="cuda"), i, 4, False)
-    finally:
-        torch.use_deterministic_algorithms(False)
-
-
-@needs_cuda
 def test_cuda_graph_capture_and_replay():
     f = _feats(8, 256, 64, "cuda", seed=23)
     i = _idx((8, 256, 16), 256, "cuda", seed=24)

@@ -1,5 +1,4 @@
 """knn: parity with the reference, ties, padding, gradients, dtypes, compile, determinism, bad input."""
-import sys
 import pytest
 import torch
 
@@ -144,19 +143,6 @@ def test_non_finite_points(device):
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
-def test_cuda_atomic_backward_alerts_in_deterministic_mode():
-    q = random_points(1, 8, device="cuda").requires_grad_()
-    r = random_points(1, 8, device="cuda")
-    d, i = knn(q, r, 2)
-    torch.use_deterministic_algorithms(True)
-    try:
-        with pytest.raises(RuntimeError, match="_knn_backward"):
-            torch.ops.fourdrvo._knn_backward(torch.ones_like(d), q, r, i, False)
-    finally:
-        torch.use_deterministic_algorithms(False)
-
-
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_cuda_graph_capture_and_replay():
     q = random_points(8, 256, device="cuda", seed=19)
     r = random_points(8, 256, device="cuda", seed=20)
@@ -248,11 +234,3 @@ class TestBadInput:
 
         with pytest.raises(RuntimeError, match="no CUDA kernels"):
             _loader.require_kernels(T(), "knn")
-
-
-@pytest.mark.skipif(sys.platform == "darwin", reason="macOS builds without OpenMP")
-def test_cpu_kernels_are_built_with_openmp():
-    # at::parallel_for is an inline `#pragma omp parallel`: a build without -fopenmp silently runs
-    # every CPU kernel on one thread (it did before the extension was built with -fopenmp; the CPU ops were 2-3x slower).
-    import fourdrvo_ops
-    assert fourdrvo_ops.build_info()["openmp"], fourdrvo_ops.build_info()

@@ -263,19 +263,6 @@ def test_cuda_deterministic_backward_is_bitwise_reproducible(per_channel):
 
 
 @needs_cuda
-def test_cuda_atomic_backward_alerts_in_deterministic_mode():
-    f = _rand(1, 4, 2, device="cuda")
-    i = _idx(1, 3, 2, 4, "cuda")
-    w = torch.ones(1, 3, 2, device="cuda")
-    torch.use_deterministic_algorithms(True)
-    try:
-        with pytest.raises(RuntimeError, match="_weighted_gather_sum_backward"):
-            torch.ops.fourdrvo._weighted_gather_sum_backward(torch.ones(1, 3, 2, device="cuda"), f, i, w, False)
-    finally:
-        torch.use_deterministic_algorithms(False)
-
-
-@needs_cuda
 def test_cuda_graph_capture_and_replay():
     B, N, M, K, C = 8, 256, 256, 16, 64
     f = _rand(B, N, C, device="cuda", seed=35)

@@ -1,0 +1,215 @@
+// The LibTorch stable-ABI vocabulary of the op library: the tensor type, dtypes, tensor creation,
+// dtype dispatch and typed argument errors, for the CPU and CUDA kernels alike.
+//
+// Why the stable ABI: the compiled library then calls only the C shim of libtorch (aoti_torch_* /
+// torch_* functions, versioned by TORCH_TARGET_VERSION) and loads into every torch from the target
+// release on, instead of only into the minor it was built against. Everything here is header-only.
+//
+// Errors: the stable ABI has no c10::ValueError / TypeError / IndexError, so the checks throw the
+// standard exceptions that Python's binding layer maps to the same Python types: std::invalid_argument
+// -> ValueError, std::out_of_range -> IndexError. No standard exception maps to TypeError, so a type
+// error is a std::runtime_error whose message starts with FDR_TYPE_ERROR_TAG; the Python wrappers
+// (fourdrvo_ops/_errors.py) re-raise it as TypeError without the tag.
+#pragma once
+
+#ifndef TORCH_TARGET_VERSION
+#error "fourdrvo: build with -DTORCH_TARGET_VERSION=... (setup.py sets it): the stable ABI release the library targets"
+#endif
+
+#include <torch/csrc/stable/library.h>
+#include <torch/csrc/stable/ops.h>
+#include <torch/csrc/stable/tensor.h>
+#include <torch/headeronly/core/ScalarType.h>
+#include <torch/headeronly/util/BFloat16.h>
+#include <torch/headeronly/util/Half.h>
+
+#include <array>
+#include <atomic>
+#include <exception>
+#include <cstdint>
+#include <optional>
+#include <sstream>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace fourdrvo {
+
+using Tensor = torch::stable::Tensor;
+using Device = torch::stable::Device;
+using ScalarType = torch::headeronly::ScalarType;
+using IntArrayRef = torch::headeronly::IntHeaderOnlyArrayRef;
+using Half = torch::headeronly::Half;
+using BFloat16 = torch::headeronly::BFloat16;
+
+inline constexpr ScalarType kFloat = ScalarType::Float;
+inline constexpr ScalarType kDouble = ScalarType::Double;
+inline constexpr ScalarType kHalf = ScalarType::Half;
+inline constexpr ScalarType kBFloat16 = ScalarType::BFloat16;
+inline constexpr ScalarType kLong = ScalarType::Long;
+inline constexpr ScalarType kInt = ScalarType::Int;
+
+// The ScalarType of a C++ scalar (the accumulation types and the index types the kernels allocate).
+template <typename T>
+struct scalar_type_of;
+template <> struct scalar_type_of<float> { static constexpr ScalarType value = kFloat; };
+template <> struct scalar_type_of<double> { static constexpr ScalarType value = kDouble; };
+template <> struct scalar_type_of<Half> { static constexpr ScalarType value = kHalf; };
+template <> struct scalar_type_of<BFloat16> { static constexpr ScalarType value = kBFloat16; };
+template <> struct scalar_type_of<int64_t> { static constexpr ScalarType value = kLong; };
+template <> struct scalar_type_of<int32_t> { static constexpr ScalarType value = kInt; };
+template <typename T>
+inline constexpr ScalarType scalar_type_v = scalar_type_of<T>::value;
+
+// ---- messages ----------------------------------------------------------------------------------
+
+// "[2, 3]", as c10 prints a shape.
+inline std::ostream& operator<<(std::ostream& os, IntArrayRef shape) {
+  os << "[";
+  for (size_t i = 0; i < shape.size(); ++i) os << (i ? ", " : "") << shape[i];
+  return os << "]";
+}
+
+template <typename... A>
+std::string str_cat(const A&... a) {
+  std::ostringstream s;
+  (s << ... << a);
+  return s.str();
+}
+
+inline const char* dtype_name(ScalarType st) { return torch::headeronly::toString(st); }
+
+// "cpu", "cuda:0": the way torch.device prints.
+inline std::string device_str(const Device& d) {
+  std::string s = d.is_cpu() ? "cpu" : d.is_cuda() ? "cuda" : "device";
+  if (!d.is_cpu() && d.index() >= 0) s += ":" + std::to_string(d.index());
+  return s;
+}
+
+#define FDR_TYPE_ERROR_TAG "TypeError: "
+
+// Every check names the argument in its message (see common/checks.h).
+#define FDR_CHECK_VALUE(cond, ...) \
+  do {                             \
+    if (!(cond)) [[unlikely]]      \
+      throw std::invalid_argument(::fourdrvo::str_cat(__VA_ARGS__)); \
+  } while (0)
+#define FDR_CHECK_INDEX(cond, ...) \
+  do {                             \
+    if (!(cond)) [[unlikely]]      \
+      throw std::out_of_range(::fourdrvo::str_cat(__VA_ARGS__)); \
+  } while (0)
+#define FDR_CHECK_TYPE(cond, ...) \
+  do {                            \
+    if (!(cond)) [[unlikely]]     \
+      throw std::runtime_error(::fourdrvo::str_cat(FDR_TYPE_ERROR_TAG, __VA_ARGS__)); \
+  } while (0)
+#define FDR_CHECK(cond, ...)  \
+  do {                        \
+    if (!(cond)) [[unlikely]] \
+      throw std::runtime_error(::fourdrvo::str_cat(__VA_ARGS__)); \
+  } while (0)
+
+// ---- tensors -----------------------------------------------------------------------------------
+
+// What TensorOptions carried for the kernels: a dtype and a device.
+struct TensorOptions {
+  ScalarType dtype_;
+  Device device_;
+  TensorOptions dtype(ScalarType st) const { return {st, device_}; }
+  ScalarType dtype() const { return dtype_; }
+};
+
+inline TensorOptions options(const Tensor& t) { return {t.scalar_type(), t.device()}; }
+
+inline Tensor empty(IntArrayRef shape, const TensorOptions& o) {
+  return torch::stable::empty(shape, o.dtype_, std::nullopt, o.device_);
+}
+
+inline Tensor zeros(IntArrayRef shape, const TensorOptions& o) {
+  Tensor t = empty(shape, o);
+  torch::stable::zero_(t);
+  return t;
+}
+
+inline Tensor zeros_like(const Tensor& t) {
+  Tensor z = torch::stable::empty_like(t);
+  torch::stable::zero_(z);
+  return z;
+}
+
+inline Tensor contig(const Tensor& t) { return torch::stable::contiguous(t); }
+
+// t in dtype st (t itself when it has that dtype already).
+inline Tensor to_dtype(const Tensor& t, ScalarType st) { return torch::stable::to(t, st); }
+
+// t in dtype st, contiguous: how the kernels read an input in their accumulation type.
+inline Tensor to_contiguous(const Tensor& t, ScalarType st) { return torch::stable::contiguous(torch::stable::to(t, st)); }
+
+inline std::vector<int64_t> shape_of(const Tensor& t) {
+  const IntArrayRef s = t.sizes();
+  return std::vector<int64_t>(s.begin(), s.end());
+}
+
+// ---- parallelism -------------------------------------------------------------------------------
+
+// torch::stable::parallel_for (torch's intra-op pool) for bodies that may throw (the CPU index
+// checks): an exception may not cross the C shim, which would report only "API call failed", so
+// the first one a chunk throws is kept and rethrown here once every chunk has returned.
+template <class F>
+void parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f) {
+  std::exception_ptr error;
+  std::atomic<bool> failed{false};
+  torch::stable::parallel_for(begin, end, grain, [&](int64_t b, int64_t e) {
+    if (failed.load(std::memory_order_relaxed)) return;
+    try {
+      f(b, e);
+    } catch (...) {
+      if (!failed.exchange(true)) error = std::current_exception();
+    }
+  });
+  if (error) std::rethrow_exception(error);
+}
+
+// ---- aten through the stable dispatcher ----------------------------------------------------------
+
+// Calls the aten (or any registered) operator `op.overload` with `args`, boxed through the stable
+// dispatcher; returns the first of its N outputs (N = 1) or all of them as an array. For the few
+// operators torch::stable does not wrap (sort, searchsorted, ...).
+template <size_t N = 1, typename... Args>
+auto call_op(const char* op, const char* overload, const Args&... args) {
+  constexpr size_t n_in = sizeof...(Args);
+  std::array<StableIValue, (n_in > N ? n_in : N)> stack{torch::stable::detail::from(args)...};
+  STABLE_TORCH_ERROR_CODE_CHECK(torch_call_dispatcher(op, overload, stack.data(), TORCH_ABI_VERSION));
+  if constexpr (N == 1) {
+    return torch::stable::detail::to<Tensor>(stack[0]);
+  } else {
+    std::array<Tensor, N> out;
+    for (size_t i = 0; i < N; ++i) out[i] = torch::stable::detail::to<Tensor>(stack[i]);
+    return out;
+  }
+}
+
+}  // namespace fourdrvo
+
+// Floating dispatch (float32, float64, float16, bfloat16): the body sees `scalar_t`, as under
+// FDR_DISPATCH_FLOATING(...).
+#define FDR_DISPATCH_CASE(enum_value, type, ...) \
+  case enum_value: {                             \
+    using scalar_t = type;                       \
+    return __VA_ARGS__();                        \
+  }
+
+#define FDR_DISPATCH_FLOATING(st, name, ...)                                                          \
+  [&] {                                                                                               \
+    const ::fourdrvo::ScalarType fdr_st_ = (st);                                                      \
+    switch (fdr_st_) {                                                                                \
+      FDR_DISPATCH_CASE(::fourdrvo::kFloat, float, __VA_ARGS__)                                       \
+      FDR_DISPATCH_CASE(::fourdrvo::kDouble, double, __VA_ARGS__)                                     \
+      FDR_DISPATCH_CASE(::fourdrvo::kHalf, ::fourdrvo::Half, __VA_ARGS__)                             \
+      FDR_DISPATCH_CASE(::fourdrvo::kBFloat16, ::fourdrvo::BFloat16, __VA_ARGS__)                     \
+      default:                                                                                        \
+        throw std::runtime_error(::fourdrvo::str_cat(FDR_TYPE_ERROR_TAG, name, ": unsupported dtype ", \
+                                                     ::fourdrvo::dtype_name(fdr_st_)));              \
+    }                                                                                                 \
+  }()
