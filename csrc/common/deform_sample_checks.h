@@ -50,7 +50,8 @@ inline void check_deform_backward_args(const Tensor& grad_out, const Tensor& val
   const int64_t B = value.size(0), H = value.size(2), D = value.size(3), Q = loc.size(1);
   FDR_CHECK_VALUE(grad_out.dim() == 3 && grad_out.size(0) == B && grad_out.size(1) == Q &&
                         grad_out.size(2) == H * D,
-                    "grad_out: expected shape [", B, ", ", Q, ", ", H * D, "] (the output's), got ", describe(grad_out));
+                    "grad_out: expected shape [", B, ", ", Q, ", ", H * D, "] (the output's), got ",
+                        describe(grad_out));
 }
 
 // CPU only: the levels must tile value's S axis in order (the CUDA path does not look, see above).

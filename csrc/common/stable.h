@@ -16,6 +16,7 @@
 #error "fourdrvo: build with -DTORCH_TARGET_VERSION=... (setup.py sets it): the stable ABI release the library targets"
 #endif
 
+#include <torch/csrc/inductor/aoti_torch/c/shim.h>
 #include <torch/csrc/stable/library.h>
 #include <torch/csrc/stable/ops.h>
 #include <torch/csrc/stable/tensor.h>
@@ -122,29 +123,48 @@ struct TensorOptions {
 
 inline TensorOptions options(const Tensor& t) { return {t.scalar_type(), t.device()}; }
 
+// Host overhead: torch::stable's creation and conversion ops go through the boxed dispatcher
+// (torch_call_dispatcher: an operator lookup by name and a boxed stack per call), several
+// microseconds each, which a radar-scale kernel call makes a dozen of. So tensors are allocated
+// with the C shim's empty_strided / zero_ directly, and contig / to_dtype return their input
+// without a call when there is nothing to do (as at::Tensor::contiguous and aten::to do).
+
+// A contiguous uninitialised tensor (at::empty).
 inline Tensor empty(IntArrayRef shape, const TensorOptions& o) {
-  return torch::stable::empty(shape, o.dtype_, std::nullopt, o.device_);
+  const size_t n = shape.size();
+  std::vector<int64_t> strides(n);
+  int64_t stride = 1;
+  for (size_t i = n; i-- > 0;) {  // c10's contiguous strides: empty dimensions count as 1
+    strides[i] = stride;
+    stride *= shape[i] > 1 ? shape[i] : 1;
+  }
+  const int32_t dtype = torch::stable::detail::to<int32_t>(torch::stable::detail::from(o.dtype_));
+  const int32_t device_type = torch::stable::detail::to<int32_t>(torch::stable::detail::from(o.device_.type()));
+  AtenTensorHandle handle = nullptr;
+  STABLE_TORCH_ERROR_CODE_CHECK(aoti_torch_empty_strided(int64_t(n), shape.data(), strides.data(), dtype,
+                                                         device_type, o.device_.index(), &handle));
+  return Tensor(handle);
+}
+
+inline Tensor& fill_zero(Tensor& t) {
+  STABLE_TORCH_ERROR_CODE_CHECK(aoti_torch_zero_(t.get()));
+  return t;
 }
 
 inline Tensor zeros(IntArrayRef shape, const TensorOptions& o) {
   Tensor t = empty(shape, o);
-  torch::stable::zero_(t);
-  return t;
+  return fill_zero(t);
 }
 
-inline Tensor zeros_like(const Tensor& t) {
-  Tensor z = torch::stable::empty_like(t);
-  torch::stable::zero_(z);
-  return z;
-}
+inline Tensor zeros_like(const Tensor& t) { return zeros(t.sizes(), options(t)); }
 
-inline Tensor contig(const Tensor& t) { return torch::stable::contiguous(t); }
+inline Tensor contig(const Tensor& t) { return t.is_contiguous() ? t : torch::stable::contiguous(t); }
 
 // t in dtype st (t itself when it has that dtype already).
-inline Tensor to_dtype(const Tensor& t, ScalarType st) { return torch::stable::to(t, st); }
+inline Tensor to_dtype(const Tensor& t, ScalarType st) { return t.scalar_type() == st ? t : torch::stable::to(t, st); }
 
 // t in dtype st, contiguous: how the kernels read an input in their accumulation type.
-inline Tensor to_contiguous(const Tensor& t, ScalarType st) { return torch::stable::contiguous(torch::stable::to(t, st)); }
+inline Tensor to_contiguous(const Tensor& t, ScalarType st) { return contig(to_dtype(t, st)); }
 
 inline std::vector<int64_t> shape_of(const Tensor& t) {
   const IntArrayRef s = t.sizes();

@@ -63,7 +63,8 @@ Tensor cost_volume_preact_cpu(const Tensor& feat1_in, const Tensor& feat2_in, co
     const Tensor bs = to_contiguous(bias_in, at_acc);
     const Tensor idx = contig(idx_in);
     const acc_t *f1p = f1.const_data_ptr<acc_t>(), *f2p = f2.const_data_ptr<acc_t>(), *x1p = x1.const_data_ptr<acc_t>(),
-                *x2p = x2.mutable_data_ptr<acc_t>(), *wp = wt.mutable_data_ptr<acc_t>(), *bp = bs.mutable_data_ptr<acc_t>();
+                *x2p = x2.const_data_ptr<acc_t>(), *wp = wt.const_data_ptr<acc_t>(),
+                    *bp = bs.const_data_ptr<acc_t>();
     const int64_t* ip = idx.const_data_ptr<int64_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));
@@ -114,15 +115,17 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_ba
     // [C, 7]: the geo weight folded to the 7 combinations the chain rule needs (geo_weight_fold)
     const Tensor w10 = to_contiguous(w_in, at_acc);
     Tensor wr = empty({C, 7}, opts);
-    for (int64_t c = 0; c < C; ++c) geo_weight_fold(w10.mutable_data_ptr<acc_t>() + c * 10, wr.mutable_data_ptr<acc_t>() + c * 7);
+    for (int64_t c = 0; c < C; ++c) geo_weight_fold(w10.mutable_data_ptr<acc_t>() + c * 10,
+        wr.mutable_data_ptr<acc_t>() + c * 7);
     const Tensor idx = contig(idx_in);
     Tensor gf1 = zeros({B, N, C}, opts), gf2 = zeros({B, M, C}, opts);
     Tensor gx1 = zeros({B, N, 3}, opts), gx2 = zeros({B, M, 3}, opts);
     Tensor part = zeros({B, 11, C}, opts);  // per cloud: rows 0..9 grad_geo_weight^T, row 10 grad_bias
     const acc_t *gp = g.const_data_ptr<acc_t>(), *x1p = x1.const_data_ptr<acc_t>(), *x2p = x2.const_data_ptr<acc_t>(),
-                *wrp = wr.mutable_data_ptr<acc_t>();
+                *wrp = wr.const_data_ptr<acc_t>();
     const int64_t* ip = idx.const_data_ptr<int64_t>();
-    acc_t *gf1p = gf1.mutable_data_ptr<acc_t>(), *gf2p = gf2.mutable_data_ptr<acc_t>(), *gx1p = gx1.mutable_data_ptr<acc_t>(),
+    acc_t *gf1p = gf1.mutable_data_ptr<acc_t>(), *gf2p = gf2.mutable_data_ptr<acc_t>(),
+        *gx1p = gx1.mutable_data_ptr<acc_t>(),
           *gx2p = gx2.mutable_data_ptr<acc_t>(), *pp = part.mutable_data_ptr<acc_t>();
     parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
       for (int64_t b = b0; b < b1; ++b) {
@@ -516,7 +519,7 @@ std::tuple<Tensor, Tensor> softmax_aggregate_backward_cpu(const Tensor& grad_in,
   FDR_DISPATCH_FLOATING(scores.scalar_type(), "softmax_aggregate_bwd_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
     const scalar_t *sp = scores.const_data_ptr<scalar_t>(), *vp = values.const_data_ptr<scalar_t>(),
-                   *gp = grad.mutable_data_ptr<scalar_t>();
+                   *gp = grad.const_data_ptr<scalar_t>();
     const int64_t* ip = idx.defined() ? idx.const_data_ptr<int64_t>() : nullptr;
     scalar_t *gsp = gs.mutable_data_ptr<scalar_t>(), *gvp = gv.mutable_data_ptr<scalar_t>();
     const int64_t grain = std::max<int64_t>(1, 16384 / std::max<int64_t>(1, K * C));

@@ -25,7 +25,8 @@ namespace {
 // Channel slab of the scatter tasks: enough tasks to keep every thread busy even for B = 1, but
 // slabs of at least 16 channels so each inner loop still vectorises.
 int64_t scatter_slab(int64_t B, int64_t C) {
-  const int64_t want = std::max<int64_t>(1, (2 * int64_t(torch::stable::get_num_threads()) + B - 1) / std::max<int64_t>(1, B));
+  const int64_t want = std::max<int64_t>(1,
+      (2 * int64_t(torch::stable::get_num_threads()) + B - 1) / std::max<int64_t>(1, B));
   return std::max<int64_t>(16, (C + want - 1) / want);
 }
 

@@ -624,9 +624,12 @@ Tensor cost_volume_preact_cuda(const Tensor& feat1_in, const Tensor& feat2_in, c
     auto launch = [&](auto kernel, int resident) {
       const int64_t cap = int64_t(sm_count(dev)) * resident;
       const unsigned blocks = unsigned(std::max<int64_t>(1, std::min(ntiles, cap)));
-      kernel<<<blocks, kThreads, 0, stream>>>(f1.mutable_data_ptr<scalar_t>(), f2.mutable_data_ptr<scalar_t>(), x1.mutable_data_ptr<scalar_t>(),
-                                              x2.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), w.mutable_data_ptr<scalar_t>(),
-                                              bias.mutable_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), rows, int(N),
+      kernel<<<blocks, kThreads, 0, stream>>>(f1.mutable_data_ptr<scalar_t>(), f2.mutable_data_ptr<scalar_t>(),
+          x1.mutable_data_ptr<scalar_t>(),
+                                              x2.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(),
+                                                  w.mutable_data_ptr<scalar_t>(),
+                                              bias.mutable_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(),
+                                                  rows, int(N),
                                               int(M), int(K), int(C), log2_tpr, w.stride(0), w.stride(1));
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
     };
@@ -653,7 +656,8 @@ void launch_backward(int dev, cudaStream_t stream, const scalar_t* g, const scal
   for (int c0 = 0; c0 < C; c0 += CH) {
     const int cn = std::min(CH, C - c0);
     kernel<<<blocks, kThreads, 0, stream>>>(g, x1, x2, idx, w, gf1, gf2a, gx1, gx2a, contrib, dest,
-                                            partial.mutable_data_ptr<acc_t>(), BN, N, M, K, C, c0, cn, c0 > 0, w_s0, w_s1);
+                                            partial.mutable_data_ptr<acc_t>(), BN, N, M, K, C, c0, cn, c0 > 0, w_s0,
+                                                w_s1);
     FDR_CUDA_KERNEL_LAUNCH_CHECK();
     cv_reduce_partials_kernel<acc_t><<<unsigned(ceil_div(11 * cn * 32, 256)), 256, 0, stream>>>(
         partial.mutable_data_ptr<acc_t>(), int(blocks), c0, cn, gw, gb);
@@ -730,19 +734,21 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_ba
     }
     if (BN > 0 && C > 0) {
       const int dev = grad.get_device();
-      const scalar_t *gp = grad.const_data_ptr<scalar_t>(), *x1p = x1.const_data_ptr<scalar_t>(), *x2p = x2.const_data_ptr<scalar_t>(),
-                     *wp = w.mutable_data_ptr<scalar_t>();
+      const scalar_t *gp = grad.const_data_ptr<scalar_t>(), *x1p = x1.const_data_ptr<scalar_t>(),
+          *x2p = x2.const_data_ptr<scalar_t>(),
+                     *wp = w.const_data_ptr<scalar_t>();
       const int64_t* ip = idx.const_data_ptr<int64_t>();
       acc_t* gf2a = deterministic ? nullptr : gf2.mutable_data_ptr<acc_t>();
       acc_t* gx2a = deterministic ? nullptr : gx2.mutable_data_ptr<acc_t>();
       acc_t* cp = deterministic ? contrib.mutable_data_ptr<acc_t>() : nullptr;
       int64_t* dp = deterministic ? dest.mutable_data_ptr<int64_t>() : nullptr;
-      acc_t *gf1p = gf1.mutable_data_ptr<acc_t>(), *gx1p = gx1.mutable_data_ptr<acc_t>(), *gwp = gw.mutable_data_ptr<acc_t>(),
+      acc_t *gf1p = gf1.mutable_data_ptr<acc_t>(), *gx1p = gx1.mutable_data_ptr<acc_t>(),
+          *gwp = gw.mutable_data_ptr<acc_t>(),
             *gbp = gb.mutable_data_ptr<acc_t>();
       dispatch_backward<scalar_t, acc_t>(dev, stream, gp, x1p, x2p, ip, wp, gf1p, gf2a, gx1p, gx2a, cp, dp, opts,
                                          gwp, gbp, BN, int(N), int(M), int(K), int(C), w.stride(0), w.stride(1));
     } else if (BN > 0) {
-      torch::stable::zero_(gx1);
+      fill_zero(gx1);
     }
     if (deterministic) {
       // grad_out rows are the feat2 contributions; dest (-1 for padding) was written by the kernel.
@@ -784,7 +790,8 @@ Tensor softmax_aggregate_cuda(const Tensor& scores_in, const Tensor& values_in,
   FDR_DISPATCH_FLOATING(s.scalar_type(), "softmax_aggregate_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     softmax_aggregate_kernel<scalar_t, acc_t><<<blocks, kThreads, 0, stream>>>(
-        s.mutable_data_ptr<scalar_t>(), v.mutable_data_ptr<scalar_t>(), idx.defined() ? idx.mutable_data_ptr<int64_t>() : nullptr,
+        s.mutable_data_ptr<scalar_t>(), v.mutable_data_ptr<scalar_t>(),
+            idx.defined() ? idx.mutable_data_ptr<int64_t>() : nullptr,
         out.mutable_data_ptr<scalar_t>(), total, int(K), int(C));
     FDR_CUDA_KERNEL_LAUNCH_CHECK();
   });
@@ -817,7 +824,8 @@ std::tuple<Tensor, Tensor> softmax_aggregate_backward_cuda(const Tensor& grad_in
     using acc_t = acc_type_t<scalar_t>;
     softmax_aggregate_backward_kernel<scalar_t, acc_t><<<blocks, kThreads, 0, stream>>>(
         g.mutable_data_ptr<scalar_t>(), s.mutable_data_ptr<scalar_t>(), v.mutable_data_ptr<scalar_t>(),
-        idx.defined() ? idx.mutable_data_ptr<int64_t>() : nullptr, gs.mutable_data_ptr<scalar_t>(), gv.mutable_data_ptr<scalar_t>(), total,
+        idx.defined() ? idx.mutable_data_ptr<int64_t>() : nullptr, gs.mutable_data_ptr<scalar_t>(),
+            gv.mutable_data_ptr<scalar_t>(), total,
         int(K), int(C));
     FDR_CUDA_KERNEL_LAUNCH_CHECK();
   });

@@ -410,17 +410,19 @@ Tensor deform_sample_cuda(const Tensor& value_in, const Tensor& shapes_in, const
   check_dims_fit(H, D, L, P);
   Tensor out = empty({B, Q, H * D}, options(value_in));
   if (B * Q * H == 0 || D == 0) return out;
-  if (L == 0 || P == 0 || S == 0) return torch::stable::zero_(out);
+  if (L == 0 || P == 0 || S == 0) return fill_zero(out);
   const Tensor value = contig(value_in), loc = contig(loc_in), weight = contig(weight_in);
   const Tensor shapes = contig(shapes_in), starts = contig(starts_in);
   const cudaStream_t stream = current_stream(value_in);
   FDR_DISPATCH_FLOATING(value.scalar_type(), "deform_sample_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     constexpr int kVecMax = 16 / sizeof(scalar_t);
-    const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax, aligned16(value.data_ptr()) && aligned16(out.data_ptr()));
+    const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax,
+        aligned16(value.data_ptr()) && aligned16(out.data_ptr()));
     FDR_DEFORM_SWITCH(kVecMax, [&] {
       deform_fwd_kernel<scalar_t, acc_t, VEC, NCH><<<grid_for(cfg.d), kThreads, 0, stream>>>(
-          value.mutable_data_ptr<scalar_t>(), shapes.mutable_data_ptr<int64_t>(), starts.mutable_data_ptr<int64_t>(), loc.mutable_data_ptr<scalar_t>(),
+          value.mutable_data_ptr<scalar_t>(), shapes.mutable_data_ptr<int64_t>(), starts.mutable_data_ptr<int64_t>(),
+              loc.mutable_data_ptr<scalar_t>(),
           weight.mutable_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), cfg.d);
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
     });
@@ -441,19 +443,20 @@ std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cuda(
   const Tensor value = contig(value_in), loc = contig(loc_in), weight = contig(weight_in);
   const Tensor grad = to_contiguous(grad_in, value.scalar_type());
   const Tensor shapes = contig(shapes_in), starts = contig(starts_in);
-  Tensor grad_loc = torch::stable::empty_like(loc);
-  Tensor grad_weight = torch::stable::empty_like(weight);
+  Tensor grad_loc = empty(loc.sizes(), options(loc));
+  Tensor grad_weight = empty(weight.sizes(), options(weight));
   Tensor grad_value;
   const int64_t rows = B * Q * H;
   if (rows == 0 || L == 0 || P == 0 || D == 0 || S == 0) {
-    return {zeros_like(value), torch::stable::zero_(grad_loc), torch::stable::zero_(grad_weight)};
+    return {zeros_like(value), fill_zero(grad_loc), fill_zero(grad_weight)};
   }
   const cudaStream_t stream = current_stream(value_in);
   FDR_DISPATCH_FLOATING(value.scalar_type(), "deform_sample_backward_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     const auto acc_type = scalar_type_v<acc_t>;
     constexpr int kVecMax = 16 / sizeof(scalar_t);
-    const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax, aligned16(value.data_ptr()) && aligned16(grad.data_ptr()));
+    const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax,
+        aligned16(value.data_ptr()) && aligned16(grad.data_ptr()));
     Tensor gv_acc, coef, keys;
     const int64_t num_pix_rows = B * S * H;
     const bool key32 = num_pix_rows < int64_t(std::numeric_limits<int32_t>::max());
@@ -465,8 +468,10 @@ std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cuda(
     }
     FDR_DEFORM_SWITCH(kVecMax, [&] {
       deform_bwd_kernel<scalar_t, acc_t, VEC, NCH><<<grid_for(cfg.d), kThreads, 0, stream>>>(
-          grad.mutable_data_ptr<scalar_t>(), value.mutable_data_ptr<scalar_t>(), shapes.mutable_data_ptr<int64_t>(), starts.mutable_data_ptr<int64_t>(),
-          loc.mutable_data_ptr<scalar_t>(), weight.mutable_data_ptr<scalar_t>(), deterministic ? nullptr : gv_acc.mutable_data_ptr<acc_t>(),
+          grad.mutable_data_ptr<scalar_t>(), value.mutable_data_ptr<scalar_t>(), shapes.mutable_data_ptr<int64_t>(),
+              starts.mutable_data_ptr<int64_t>(),
+          loc.mutable_data_ptr<scalar_t>(), weight.mutable_data_ptr<scalar_t>(),
+              deterministic ? nullptr : gv_acc.mutable_data_ptr<acc_t>(),
           deterministic ? coef.mutable_data_ptr<acc_t>() : nullptr, deterministic ? keys.data_ptr() : nullptr, key32,
           grad_loc.mutable_data_ptr<scalar_t>(), grad_weight.mutable_data_ptr<scalar_t>(), cfg.d);
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
@@ -478,7 +483,8 @@ std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cuda(
       const int64_t total = num_pix_rows * D;
       deform_gather_grad_value_kernel<scalar_t, acc_t><<<unsigned(ceil_div<int64_t>(total, kThreads)), kThreads, 0,
                                                          stream>>>(
-          grad.mutable_data_ptr<scalar_t>(), perm.mutable_data_ptr<int64_t>(), bounds.mutable_data_ptr<int64_t>(), coef.mutable_data_ptr<acc_t>(),
+          grad.mutable_data_ptr<scalar_t>(), perm.mutable_data_ptr<int64_t>(), bounds.mutable_data_ptr<int64_t>(),
+              coef.mutable_data_ptr<acc_t>(),
           grad_value.mutable_data_ptr<scalar_t>(), num_pix_rows, int(D), L * P * 4);
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
     } else {

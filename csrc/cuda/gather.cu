@@ -145,7 +145,8 @@ void launch_gather(const Tensor& features, const Tensor& idx, Tensor& out, int64
   const int64_t nvec = row_bytes / W;
   const RowLaunch rl = row_launch(L, B, nvec);
   gather_kernel<R><<<rl.grid, kThreads, 0, stream>>>(static_cast<const R*>(features.data_ptr()),
-                                                     idx.mutable_data_ptr<int64_t>(), static_cast<R*>(out.data_ptr()), B,
+                                                     idx.mutable_data_ptr<int64_t>(), static_cast<R*>(out.data_ptr()),
+                                                         B,
                                                      L, N, int(nvec), rl.logG);
   FDR_CUDA_KERNEL_LAUNCH_CHECK();
 }
@@ -283,7 +284,8 @@ Tensor gather_backward_cuda(const Tensor& grad_in, const Tensor& idx_in, int64_t
       scatter_dest_kernel<<<unsigned(ceil_div<int64_t>(total, 256)), 256, 0, stream>>>(
           idx.mutable_data_ptr<int64_t>(), dest.mutable_data_ptr<int64_t>(), L, n, total);
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
-      result = to_dtype(torch::stable::view(deterministic_scatter_add(dest, to_dtype(torch::stable::reshape(grad, {B * L, C}), acc_st), B * n), {B, n, C}), st);
+      result = to_dtype(torch::stable::view(deterministic_scatter_add(dest, to_dtype(torch::stable::reshape(grad,
+          {B * L, C}), acc_st), B * n), {B, n, C}), st);
       return;
     }
     // Shared-memory path: the widest channel slab (<= 32) whose [n, CS] block fits, narrowed while
@@ -302,7 +304,8 @@ Tensor gather_backward_cuda(const Tensor& grad_in, const Tensor& idx_in, int64_t
       Tensor out = empty({B, n, C}, options(grad));
       gather_backward_smem_kernel<scalar_t, acc_t>
           <<<unsigned(B * slabs), kSmemThreads, size_t(n * CS * int64_t(sizeof(acc_t))), stream>>>(
-              grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), out.mutable_data_ptr<scalar_t>(), L, n, C, logCS, slabs);
+              grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), out.mutable_data_ptr<scalar_t>(), L,
+                  n, C, logCS, slabs);
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
       result = out;
       return;
@@ -312,11 +315,13 @@ Tensor gather_backward_cuda(const Tensor& grad_in, const Tensor& idx_in, int64_t
     if (C % VEC == 0 && aligned(grad.data_ptr(), 16)) {
       const RowLaunch rl = row_launch(L, B, C / VEC);
       gather_backward_atomic_kernel<scalar_t, acc_t, VEC><<<rl.grid, kThreads, 0, stream>>>(
-          grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), acc.mutable_data_ptr<acc_t>(), B, L, n, int(C / VEC), rl.logG);
+          grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), acc.mutable_data_ptr<acc_t>(), B, L, n,
+              int(C / VEC), rl.logG);
     } else {
       const RowLaunch rl = row_launch(L, B, C);
       gather_backward_atomic_kernel<scalar_t, acc_t, 1><<<rl.grid, kThreads, 0, stream>>>(
-          grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), acc.mutable_data_ptr<acc_t>(), B, L, n, int(C), rl.logG);
+          grad.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), acc.mutable_data_ptr<acc_t>(), B, L, n,
+              int(C), rl.logG);
     }
     FDR_CUDA_KERNEL_LAUNCH_CHECK();
     result = to_dtype(acc, st);
@@ -378,7 +383,8 @@ void launch_wgs_forward(const Tensor& f, const Tensor& idx, const Tensor& w, Ten
   using acc_t = acc_type_t<scalar_t>;
   const RowLaunch rl = row_launch(M, B, C / VEC);
   wgs_forward_kernel<scalar_t, acc_t, VEC, PER_CH><<<rl.grid, kThreads, 0, stream>>>(
-      f.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), w.mutable_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), B, M, N,
+      f.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), w.mutable_data_ptr<scalar_t>(),
+          out.mutable_data_ptr<scalar_t>(), B, M, N,
       int(K), int(C / VEC), rl.logG);
   FDR_CUDA_KERNEL_LAUNCH_CHECK();
 }
@@ -490,7 +496,8 @@ void launch_wgs_backward(const Tensor& g, const Tensor& f, const Tensor& idx, co
   using acc_t = acc_type_t<scalar_t>;
   const RowLaunch rl = row_launch(M, B, C / VEC);
   wgs_backward_kernel<scalar_t, acc_t, VEC, PER_CH><<<rl.grid, kThreads, 0, stream>>>(
-      g.mutable_data_ptr<scalar_t>(), f.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(), w.mutable_data_ptr<scalar_t>(), gf, contrib,
+      g.mutable_data_ptr<scalar_t>(), f.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(),
+          w.mutable_data_ptr<scalar_t>(), gf, contrib,
       dest, gw.mutable_data_ptr<scalar_t>(), B, M, N, int(K), int(C / VEC), rl.logG);
   FDR_CUDA_KERNEL_LAUNCH_CHECK();
 }

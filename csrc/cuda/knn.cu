@@ -207,7 +207,8 @@ std::tuple<Tensor, Tensor> knn_cuda(const Tensor& query_in, const Tensor& ref_in
     } else {
       Tensor dacc = empty_k_output({B, M, k}, options(query).dtype(scalar_type_v<acc_t>), k);
       knn_generic_kernel<scalar_t, acc_t><<<blocks, kQueriesPerBlock, 0, stream>>>(
-          qp, rp, qlp, rlp, dacc.mutable_data_ptr<acc_t>(), idx.mutable_data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
+          qp, rp, qlp, rlp, dacc.mutable_data_ptr<acc_t>(), idx.mutable_data_ptr<int64_t>(), int(M), int(N), int(D),
+              int(k), bpb);
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
       const int64_t total = B * M * k;
       finish_generic_kernel<acc_t, scalar_t><<<unsigned(ceil_div<int64_t>(total, 256)), 256, 0, stream>>>(
@@ -278,9 +279,11 @@ std::tuple<Tensor, Tensor> knn_backward_cuda(const Tensor& grad_in, const Tensor
     const int64_t rows = B * M;
     if (rows > 0) {
       knn_backward_kernel<scalar_t, acc_t><<<unsigned(ceil_div<int64_t>(rows, 128)), 128, 0, stream>>>(
-          grad.mutable_data_ptr<scalar_t>(), query.mutable_data_ptr<scalar_t>(), ref.mutable_data_ptr<scalar_t>(), idx.mutable_data_ptr<int64_t>(),
+          grad.mutable_data_ptr<scalar_t>(), query.mutable_data_ptr<scalar_t>(), ref.mutable_data_ptr<scalar_t>(),
+              idx.mutable_data_ptr<int64_t>(),
           gq.mutable_data_ptr<acc_t>(), deterministic ? nullptr : gr.mutable_data_ptr<acc_t>(),
-          deterministic ? contrib.mutable_data_ptr<acc_t>() : nullptr, deterministic ? dest.mutable_data_ptr<int64_t>() : nullptr, B,
+          deterministic ? contrib.mutable_data_ptr<acc_t>() : nullptr,
+              deterministic ? dest.mutable_data_ptr<int64_t>() : nullptr, B,
           M, N, int(D), int(k));
       FDR_CUDA_KERNEL_LAUNCH_CHECK();
     }
