@@ -45,7 +45,7 @@ demo: setup
 bench:
 	$(PYTHON) benchmarks/bench_ops.py
 
-# a wheel for this torch minor and CUDA (fourdrvo-0.1.0+pt213cpu-...): see README "Install"
+# one abi3 wheel of this kind of build (fourdrvo-0.1.0+cpu-cp310-abi3-...), for torch 2.11 on: see README "Install"
 wheel:
 	$(PYTHON) -m pip wheel --no-build-isolation --no-deps -w dist .
 

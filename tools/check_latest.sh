@@ -9,7 +9,8 @@
 #   tools/check_latest.sh --unbounded  newest ignoring the upper bounds (a preview of next majors)
 #
 # torch stays the one installed here (exact version, local part included, e.g. 2.13.0+cpu): the
-# built ops are tied to a torch minor, and a CPU machine must never pull a CUDA build.
+# torch versions across the tested range are tools/cross_torch_check.sh's job, and a CPU machine
+# must never pull a CUDA build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 unbounded=0

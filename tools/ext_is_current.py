@@ -2,7 +2,7 @@
 
 Current means: the package is installed from this checkout (editable or in place), the compiled
 library fourdrvo_ops/_C*.so is newer than setup.py and every file under csrc/, and it loads into
-the installed torch (same torch minor and CPU/CUDA variant as the build: fourdrvo_ops.build_info()).
+the installed torch (at least its stable-ABI target and of its CPU/CUDA kind: fourdrvo_ops.build_info()).
 Anything else (no torch yet, another checkout installed, a stale or foreign library) exits 1 and
 `make build` compiles, as a fresh checkout always does.
 

@@ -3,8 +3,9 @@
 # a fresh venv installs the wheel WITH dependency resolution (under constraints.txt, torch pinned to
 # exactly the torch installed here, so it can never resolve to another build, e.g. a CUDA one), then
 # the op tests run there against the installed package. Checks on the way: the wheel's version
-# names this torch, its metadata pins this torch minor, its library is stripped (at most 3 MB for a
-# CPU build), the bundled model travels inside it.
+# names the kind of build (+cpu / +cu130), its metadata allows the tested torch range of the
+# stable-ABI build (setup.py's torch_pin), it is an abi3 wheel, its library is stripped (at most 3 MB
+# for a CPU build), the bundled model travels inside it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 src=$(pwd)
@@ -28,17 +29,21 @@ wheel=$(ls "$tmp"/dist/fourdrvo-*.whl)
 echo "built $(basename "$wheel") in $(( $(date +%s) - start )) s"
 
 # the wheel's own claims: local version, torch pin, stripped library
-python - "$wheel" "$torch_full" <<'PY'
-import re, sys, zipfile
-wheel, torch_full = sys.argv[1], sys.argv[2]
-major, minor = torch_full.split(".")[:2]
+python - "$wheel" <<'PY'
+import importlib.util, re, sys, zipfile
+from packaging.requirements import Requirement
+wheel = sys.argv[1]
+spec = importlib.util.spec_from_file_location("fourdrvo_setup", "setup.py")
+setup = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(setup)
 name = wheel.rsplit("/", 1)[-1]
-assert re.match(rf"fourdrvo-0\.1\.0\+pt{major}{minor}(cpu|cu\d+)-", name), f"no torch tag in {name}"
+assert re.match(r"fourdrvo-0\.1\.0\+(cpu|cu\d+)-cp310-abi3-", name), f"not a +cpu/+cuNNN abi3 wheel: {name}"
 with zipfile.ZipFile(wheel) as z:
     meta = next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))
     requires = [l for l in z.read(meta).decode().splitlines() if l.startswith("Requires-Dist: torch")]
-    pin = f"Requires-Dist: torch<{major}.{int(minor) + 1},>={major}.{minor}."
-    assert len(requires) == 1 and requires[0].startswith(pin), requires
+    assert len(requires) == 1, requires
+    got = Requirement(requires[0].split(":", 1)[1].strip())
+    assert got.specifier == Requirement(setup.torch_pin()).specifier, (requires, setup.torch_pin())
     (lib,) = [i for i in z.infolist() if re.match(r"fourdrvo_ops/_C.*\.so$", i.filename)]
     print(f"{name}: {requires[0]}; {lib.filename} {lib.file_size / 1e6:.2f} MB")
     if "cpu" in name:
@@ -54,21 +59,8 @@ t0=$(date +%s)
 echo "installed the wheel with its dependencies in $(( $(date +%s) - t0 )) s"
 "$tmp/venv/bin/python" -c "import torch; assert torch.__version__ == '$torch_full', torch.__version__"
 
-# the op tests: tests/ops/ (every op's suite and its shared base class) and the top-level tests that
-# import fourdrvo_ops but not the application, with their helpers, copied out of the source tree so
-# that only the installed package can be imported
-mkdir "$tmp/tests"
-cp tests/conftest.py tests/helpers.py "$tmp/tests/"
-cp -r tests/ops "$tmp/tests/ops"
-find "$tmp/tests/ops" -name __pycache__ -prune -exec rm -rf {} +
-for f in tests/test_*.py; do
-  [ "$f" = tests/test_packaging.py ] && continue  # tests the source tree itself
-  if grep -qE '^(from|import) fourdrvo_ops' "$f" && ! grep -qE '^(from|import) fourdrvo([. ]|$)' "$f"; then
-    cp "$f" "$tmp/tests/"
-  fi
-done
-printf '[pytest]\nmarkers =\n    cuda: needs a CUDA device\n    slow: longer tests\n' > "$tmp/tests/pytest.ini"
-echo "op tests: $(cd "$tmp/tests" && ls test_*.py ops/test_*.py | tr '\n' ' ')"
+# the op tests, copied out of the source tree so that only the installed package can be imported
+tools/copy_op_tests.sh "$tmp/tests"
 (cd "$tmp" && "$tmp/venv/bin/python" - <<'PY'
 import fourdrvo_ops, torch
 info = fourdrvo_ops.build_info()
