@@ -63,8 +63,18 @@ def _wheel_torch_requirement() -> str:
                  not r.replace(" ", "").startswith("torchvision")), "")
 
 
+def stale_libraries(folder: Path) -> list:
+    """Compiled libraries in ``folder`` other than the abi3 one (``_C.cpython-311-x86_64-linux-gnu.so``
+    of a build before the stable-ABI port): Python's import prefers such a name over ``_C.abi3.so``."""
+    return sorted(p.name for p in folder.glob("_C*.so") if p.name != "_C.abi3.so")
+
+
 def load_extension() -> None:
     from_source = _SOURCE_TREE.is_file()
+    stale = stale_libraries(Path(__file__).resolve().parent)
+    if stale and (Path(__file__).resolve().parent / "_C.abi3.so").is_file():
+        raise BuildMismatchError(f"fourdrvo_ops holds an old compiled library beside _C.abi3.so, which import "
+                                 f"would load instead: delete {', '.join(stale)} from {Path(__file__).resolve().parent}")
     try:
         from . import _C  # noqa: F401  (runs the STABLE_TORCH_LIBRARY registrations)
     except (ImportError, OSError) as exc:

@@ -204,3 +204,11 @@ def test_make_build_skips_the_compile_only_when_the_library_is_current(tmp_path,
                           capture_output=True).returncode in (0, 1)
     makefile = open(os.path.join(os.path.dirname(__file__), "..", "Makefile")).read()
     assert "tools/ext_is_current.py -v || $(MAKE) rebuild" in makefile
+
+
+def test_an_old_library_beside_the_abi3_one_is_named(tmp_path):
+    """A per-version library left from a build before the stable-ABI port would shadow _C.abi3.so."""
+    (tmp_path / "_C.abi3.so").write_bytes(b"")
+    assert _loader.stale_libraries(tmp_path) == []
+    (tmp_path / "_C.cpython-311-x86_64-linux-gnu.so").write_bytes(b"")
+    assert _loader.stale_libraries(tmp_path) == ["_C.cpython-311-x86_64-linux-gnu.so"]
