@@ -206,6 +206,13 @@ def test_make_build_skips_the_compile_only_when_the_library_is_current(tmp_path,
     assert "tools/ext_is_current.py -v || $(MAKE) rebuild" in makefile
 
 
+def test_make_build_rebuilds_a_cpu_library_under_a_cuda_torch(tmp_path, monkeypatch):
+    mod = _ext_check(tmp_path, monkeypatch)
+    assert "CPU only" in mod.kind_mismatch({"cuda": False, "abi": "2.11"}, "13.0")
+    assert mod.kind_mismatch({"cuda": True, "abi": "2.11"}, "13.0") == ""
+    assert mod.kind_mismatch({"cuda": False, "abi": "2.11"}, None) == ""
+
+
 def test_an_old_library_beside_the_abi3_one_is_named(tmp_path):
     """A per-version library left from a build before the stable-ABI port would shadow _C.abi3.so."""
     (tmp_path / "_C.abi3.so").write_bytes(b"")

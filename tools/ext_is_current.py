@@ -36,7 +36,13 @@ def reason_stale() -> str:
         info = fourdrvo_ops.build_info()
     except Exception as e:  # BuildMismatchError, a missing torch, a broken library: rebuild
         return f"the compiled library does not load: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
-    if torch.version.cuda and "cuda" not in str(info).lower():
+    return kind_mismatch(info, torch.version.cuda)
+
+
+def kind_mismatch(info: dict, torch_cuda) -> str:
+    """"" when a library of ``build_info()`` ``info`` suits a torch whose ``torch.version.cuda`` is
+    ``torch_cuda``: a CUDA torch needs a library with CUDA kernels."""
+    if torch_cuda and not info.get("cuda"):
         return "torch is a CUDA build but the library was built for the CPU only"
     return ""
 
