@@ -21,7 +21,10 @@ setup:
 build:
 	@$(PYTHON) tools/ext_is_current.py -v || $(MAKE) rebuild
 
+# A per-Python-version library from before the stable-ABI port (_C.cpython-*.so) would shadow the
+# new _C.abi3.so (the loader refuses to import then): it goes first.
 rebuild:
+	rm -f fourdrvo_ops/_C.cpython-*.so
 	$(PYTHON) -m pip install --no-build-isolation --no-deps -e .
 
 test: setup
