@@ -33,6 +33,32 @@ from conftest import CUDA, DEVICES, FLOAT_DTYPES
 needs_cuda = pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 
 
+def neighbour_inputs(B: int, N: int, M: int, K: int, device, dtype, seed: int, pad: bool,
+                     **tensors: Tuple[Tuple[int, ...], float]) -> Dict[str, torch.Tensor]:
+    """Inputs of the cost-volume ops: neighbour indices ``idx [B, N, K]`` into ``M`` points (with
+    ``pad``: a quarter of them -1, and point 1 of cloud 0 without any neighbour), then one tensor per
+    ``name=(shape, scale)`` in keyword order, drawn as float64 normals times ``scale`` and cast to
+    ``dtype`` (one generator seeded with ``seed``: the same inputs on every device and dtype)."""
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randint(0, M, (B, N, K), generator=g)
+    if pad:
+        idx[torch.rand(B, N, K, generator=g) < 0.25] = -1
+        idx[0, 1] = -1
+    out = {name: (torch.randn(*shape, generator=g, dtype=torch.float64) * scale).to(dtype).to(device)
+           for name, (shape, scale) in tensors.items()}
+    out["idx"] = idx.to(device)
+    return out
+
+
+def grads_wrt(call, inputs: Dict[str, torch.Tensor], keys: Sequence[str], w: torch.Tensor):
+    """``call(inputs)`` with the tensors named by ``keys`` as fresh leaves: the output (detached) and
+    the gradients of ``sum(out * w)`` with respect to each of them, as a dict."""
+    leaves = {k: inputs[k].detach().clone().requires_grad_() for k in keys}
+    out = call({**inputs, **leaves})
+    gs = torch.autograd.grad((out.float() * w).sum(), [leaves[k] for k in keys])
+    return out.detach(), dict(zip(keys, gs))
+
+
 def to_device(args: Sequence[Any], device) -> Tuple[Any, ...]:
     """``args`` with every tensor moved to ``device`` (others unchanged)."""
     return tuple(a.to(device) if isinstance(a, torch.Tensor) else a for a in args)

@@ -11,7 +11,7 @@ from fourdrvo_ops import reference as R
 
 from conftest import CUDA, DEVICES
 from helpers import non_contiguous
-from op_suite import DifferentiableOpSuite
+from op_suite import DifferentiableOpSuite, grads_wrt, neighbour_inputs
 
 cvp = fourdrvo_ops.cost_volume_preact
 sagg = fourdrvo_ops.softmax_aggregate
@@ -21,17 +21,8 @@ TOL = {torch.float64: dict(atol=1e-10, rtol=1e-10), torch.float32: dict(atol=2e-
 
 
 def cv_inputs(B=2, N=9, M=13, K=5, C=7, device="cpu", dtype=torch.float32, seed=0, pad=True):
-    g = torch.Generator().manual_seed(seed)
-
-    def r(*s, scale=1.0):
-        return (torch.randn(*s, generator=g, dtype=torch.float64) * scale).to(dtype).to(device)
-
-    idx = torch.randint(0, M, (B, N, K), generator=g)
-    if pad:
-        idx[torch.rand(B, N, K, generator=g) < 0.25] = -1
-        idx[0, 1] = -1  # a point with no neighbour at all
-    return dict(feat1=r(B, N, C), feat2=r(B, M, C), xyz1=r(B, N, 3, scale=2.0), xyz2=r(B, M, 3, scale=2.0),
-                idx=idx.to(device), geo_weight=r(C, 10, scale=0.3), bias=r(C))
+    return neighbour_inputs(B, N, M, K, device, dtype, seed, pad, feat1=((B, N, C), 1.0), feat2=((B, M, C), 1.0),
+                            xyz1=((B, N, 3), 2.0), xyz2=((B, M, 3), 2.0), geo_weight=((C, 10), 0.3), bias=((C,), 1.0))
 
 
 FLOAT_KEYS = ["feat1", "feat2", "xyz1", "xyz2", "geo_weight", "bias"]
@@ -42,10 +33,7 @@ def call_cv(fn, a):
 
 
 def grads_of(fn, a, w):
-    leaves = {k: a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS}
-    out = call_cv(fn, {**a, **leaves})
-    gs = torch.autograd.grad((out.float() * w).sum(), [leaves[k] for k in FLOAT_KEYS])
-    return out.detach(), dict(zip(FLOAT_KEYS, gs))
+    return grads_wrt(lambda x: call_cv(fn, x), a, FLOAT_KEYS, w)
 
 
 def to_cpu(a):

@@ -9,7 +9,7 @@ import fourdrvo_ops
 from fourdrvo_ops import reference as R
 
 from conftest import CUDA, DEVICES
-from op_suite import DifferentiableOpSuite
+from op_suite import DifferentiableOpSuite, grads_wrt, neighbour_inputs
 
 cvfl = fourdrvo_ops.cost_volume_first_layer
 
@@ -20,18 +20,9 @@ FLOAT_KEYS = [k for k in KEYS if k != "idx"]
 
 
 def inputs(B=2, N=9, M=13, K=5, C1=6, C2=7, P=5, C=8, device="cpu", dtype=torch.float32, seed=0, pad=True):
-    g = torch.Generator().manual_seed(seed)
-
-    def r(*s, scale=1.0):
-        return (torch.randn(*s, generator=g, dtype=torch.float64) * scale).to(dtype).to(device)
-
-    idx = torch.randint(0, M, (B, N, K), generator=g)
-    if pad:
-        idx[torch.rand(B, N, K, generator=g) < 0.25] = -1
-        idx[0, 1] = -1  # a point with no neighbour at all
-    return dict(feat1=r(B, N, C1), feat2=r(B, M, C2), xyz1=r(B, N, 3, scale=2.0), xyz2=r(B, M, 3, scale=2.0),
-                idx=idx.to(device), weight1=r(P, C1, scale=0.4), weight2=r(P, C2, scale=0.4),
-                geo_weight=r(C, 10, scale=0.3), bias=r(C))
+    return neighbour_inputs(B, N, M, K, device, dtype, seed, pad, feat1=((B, N, C1), 1.0), feat2=((B, M, C2), 1.0),
+                            xyz1=((B, N, 3), 2.0), xyz2=((B, M, 3), 2.0), weight1=((P, C1), 0.4),
+                            weight2=((P, C2), 0.4), geo_weight=((C, 10), 0.3), bias=((C,), 1.0))
 
 
 def call(fn, a):
@@ -39,10 +30,7 @@ def call(fn, a):
 
 
 def grads_of(fn, a, w):
-    leaves = {k: a[k].detach().clone().requires_grad_() for k in FLOAT_KEYS}
-    out = call(fn, {**a, **leaves})
-    gs = torch.autograd.grad((out.float() * w).sum(), [leaves[k] for k in FLOAT_KEYS])
-    return out.detach(), dict(zip(FLOAT_KEYS, gs))
+    return grads_wrt(lambda x: call(fn, x), a, FLOAT_KEYS, w)
 
 
 def _ref_float64(*args):
