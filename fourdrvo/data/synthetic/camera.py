@@ -272,16 +272,16 @@ class Renderer:
             for i, Pc in zip(idx, self._clipped(self._wall_quads[idx] @ R.T + tr)):
                 if Pc is not None:
                     items.append((float(Pc[:, 2].mean()), "wall", (int(i), Pc)))
-        faces, normals, colors, owner_c = self._static_faces
+        faces, centres, normals, colors, owner_c = self._static_faces
         if len(sc.mov_s0):
             mc, myaw, _, _ = sc.mover_state(t)
             mf = self._face_table(mc, myaw, sc.mov_dims, sc.mov_kind, sc.mov_color)
-            faces, normals, colors, owner_c = (np.concatenate([a, b]) for a, b in
-                                               zip((faces, normals, colors, owner_c), mf))
+            faces, centres, normals, colors, owner_c = (np.concatenate([a, b]) for a, b in
+                                                        zip((faces, centres, normals, colors, owner_c), mf))
         if len(faces):
             # distance culling by the owning object's centre, then back-face culling
             vis = np.linalg.norm(owner_c - cam[:2], axis=1) <= rng_cull
-            vis &= np.einsum("fj,fj->f", normals, cam[None] - faces.mean(1)) > 0
+            vis &= np.einsum("fj,fj->f", normals, cam[None] - centres) > 0
             idx = np.nonzero(vis)[0]
             shade = 0.55 + 0.45 * np.maximum(0.0, normals[idx] @ SUN)
             for j, Pc in enumerate(self._clipped(faces[idx] @ R.T + tr)):
@@ -323,16 +323,18 @@ class Renderer:
 
     def _face_table(self, centers, yaws, dims, kinds, colors):
         """Every face of the objects as arrays in the painting order of the object list (object,
-        part, face): world quads ``[F, 4, 3]``, outward normals ``[F, 3]``, part colours ``[F, 3]``
-        and the owning object's centre ``[F, 2]`` (used for distance culling)."""
+        part, face): world quads ``[F, 4, 3]``, their centroids ``[F, 3]`` (back-face culling),
+        outward normals ``[F, 3]``, part colours ``[F, 3]`` and the owning object's centre ``[F, 2]``
+        (distance culling)."""
         quads, normals, cols, owners = [], [], [], []
         for c, yaw, d, kind, color in zip(centers, yaws, dims, kinds, colors):
             for (cx, cy), ang, (l, w), z0, z1, col in self._box_parts(c, yaw, d, kind, color):
                 for face, n in self._box_faces(cx, cy, ang, l, w, z0, z1):
                     quads.append(face); normals.append(n); cols.append(np.asarray(col, float)); owners.append(c)
         if not quads:
-            return np.zeros((0, 4, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2))
-        return np.array(quads), np.array(normals), np.array(cols), np.array(owners, dtype=float)
+            return np.zeros((0, 4, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2))
+        quads = np.array(quads)
+        return quads, quads.mean(1), np.array(normals), np.array(cols), np.array(owners, dtype=float)
 
     @staticmethod
     def _box_parts(c, yaw, dims, kind, color):
