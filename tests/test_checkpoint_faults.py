@@ -67,12 +67,12 @@ STEPS = ([f"write:{f}" for f in FILES] + [f"replace:{f}" for f in FILES]
 @pytest.fixture(scope="module")
 def killed_runs(tmp_path_factory):
     """One child per step, all started at once and each killed there. The children are forked from
-    a forkserver that imported torch and this module once (18 imports of torch cost more than
-    every kill together)."""
+    a forkserver that imported torch, torch._dynamo and this module once (18 imports of torch cost
+    more than every kill together; torch.optim imports torch._dynamo on first use, as costly again)."""
     import multiprocessing
 
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload([__name__])
+    ctx.set_forkserver_preload([__name__, "torch._dynamo"])
     base = tmp_path_factory.mktemp("kills")
     procs = {}
     for i, step in enumerate(STEPS):
