@@ -265,7 +265,7 @@ class Bench:
         self.model.set_backend(make_backend(backend)).eval()
         batch = make_batch(1, self.cfg, self.device)
         acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if self.device.startswith("cuda") else [])
-        reps = 5 if self.args.quick else 20
+        reps = self.args.profile_reps or (5 if self.args.quick else 20)
         # Two profiled warm-up steps are discarded: the profiler's own start-up lands in them.
         with profile(activities=acts, schedule=schedule(wait=0, warmup=2, active=reps),
                      acc_events=True) as prof, \
@@ -436,6 +436,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train-compile-mode", default="reduce-overhead")
     ap.add_argument("--only-train", action="store_true",
                     help="only the training-step rows (file model-<device>-<date>-train)")
+    ap.add_argument("--profile-reps", type=int, default=None,
+                    help="profiled forwards per backend for the per-module breakdown (default 20; 5 with --quick)")
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:

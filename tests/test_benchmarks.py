@@ -45,16 +45,23 @@ def test_bench_model_and_count_ops_import():
 
 
 def test_bench_model_cpu_smoke_run(tmp_path):
-    """Every CPU row of the model benchmark runs (tiny config, few runs) and lands in its result file."""
+    """Every CPU row of the model benchmark runs (tiny config, few runs) and lands in its result
+    file, with a per-module breakdown for each backend (one profiled forward: parsing the
+    profiler's events is most of this benchmark's time)."""
     import json
 
     from benchmarks import bench_model
-    assert bench_model.main(["--device", "cpu", "--quick", "--runs", "2", "--reference-runs", "1",
+    assert bench_model.main(["--device", "cpu", "--quick", "--runs", "2", "--reference-runs", "1", "--profile-reps", "1",
                              "--num-points", "64", "--image-size", "64", "96", "--out", str(tmp_path)]) == 0
     (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
-    rows = json.loads(js.read_text())["rows"]
+    result = json.loads(js.read_text())
+    rows = result["rows"]
     assert {r["row"] for r in rows} == {"eager", "eager, BN folded", "predictor pair (eager, BN folded, incl. copies)"}
     assert all(r["status"] == "ok" and r["median_ms"] > 0 for r in rows), rows
+    for backend in ("custom", "reference"):
+        got = [r for r in result["breakdown"] if r["backend"] == backend]
+        assert [r["module"] for r in got] == [m for m in bench_model.LABELS if m in {r["module"] for r in got}] and len(got) == len(bench_model.LABELS), got
+        assert all(r["calls_per_forward"] >= 1 and r["cpu_ms"] > 0 for r in got), got
 
 
 def test_bench_model_breakdown_merges_host_region_and_gpu_annotation():
