@@ -73,6 +73,18 @@ def test_knn_grid_path_equals_reference(cloud, k):
     assert_knn_equal(q, r, k)
 
 
+@pytest.mark.parametrize("cloud", sorted(CLOUDS))
+@pytest.mark.parametrize("k", [1, 16, 20, 32])
+def test_knn_brute_force_path_equals_reference(cloud, k):
+    """Radar size (below the grid's switch): each query starts from the bound its predecessor's
+    neighbours give, which ties (lattice, duplicates) sit exactly on; k = 20 keeps a heap, the
+    others a sorted array."""
+    r = CLOUDS[cloud](2, 256, 3)
+    q = torch.cat([CLOUDS[cloud](2, 200, 4), r[:, :56]], 1)
+    assert_knn_equal(q, r, k)
+    assert_knn_equal(q, r, k, torch.tensor([256, 130]), torch.tensor([256, 40]))
+
+
 def test_knn_grid_queries_far_outside_the_references():
     r = random_points(2, N_LARGE, seed=3)
     q = random_points(2, 200, seed=4) * 100 + torch.tensor([500.0, -300.0, 40.0])

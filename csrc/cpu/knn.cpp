@@ -1,16 +1,18 @@
 // knn and its backward on the CPU.
 //
-// Forward: parallel over queries with torch::stable::parallel_for; each query keeps its k best candidates in
-// a max-heap ordered by (distance, index), which holds exactly the k smallest pairs whatever order
-// the candidates come in, so ties go to the smaller index as on CUDA (whose ascending scan keeps
-// the same set). For D = 3 the references of each cloud are also bucketed into a uniform grid of
-// cubic cells (counting sort, the cell size refined from the occupancy the points see), the
-// queries are taken in cell order, and each query starts from a bound on its k-th distance given
-// by its predecessor's k-th distance plus the step between them (triangle inequality): candidates
-// beyond it are never pushed. Then one of two exact searches, chosen by the cloud size:
+// Forward: parallel over queries with torch::stable::parallel_for; each query keeps exactly its k
+// smallest (distance, index) pairs whatever order the candidates come in (a sorted array for
+// k <= 32, a max-heap beyond), so ties go to the smaller index as on CUDA (whose ascending scan
+// keeps the same set). For D = 3 the references of each cloud are also bucketed into a uniform
+// grid of cubic cells (counting sort, the cell size refined from the occupancy the points see),
+// the queries are taken in cell order, and each query starts from a bound on its k-th distance:
+// the smaller of its predecessor's k-th distance plus the step between them (triangle inequality)
+// and the farthest of the predecessor's k neighbours from it (k points of the cloud); candidates
+// beyond it are never inserted. Then one of two exact searches, chosen by the cloud size:
 //  * brute force (small clouds, any D): the references are read in blocks, the distances of one
 //    query to a block are formed in a plain loop over structure-of-arrays coordinates (the
-//    compiler vectorises it), and only candidates below the current bound enter the heap;
+//    compiler vectorises it), the block's candidates below the bound are gathered without a
+//    branch, and only those still below the current bound are inserted;
 //  * the grid (D = 3, large clouds): a query visits rings of cells around its own and stops once
 //    everything unvisited is farther than its k-th neighbour (or its starting bound). Rows and cells are skipped only when their distance
 //    bound, loosened well beyond float rounding, is strictly above the current bound, so ties are
@@ -37,9 +39,9 @@ namespace {
 // stay in L1 while its candidates are filtered.
 constexpr int64_t kKnnRefBlock = 256;
 // Clouds with at least this many references (D = 3) take the grid search: below it visiting
-// cells costs more than scanning every reference (on the 2-core benchmark machine,
-// docs/benchmarks/cpu-2core.md, the brute force was as fast at 256 references and slower at 512,
-// k = 16).
+// cells costs more than scanning every reference (benchmarks/op_cases/cpu_peers.py's sizes on the
+// 2-core benchmark machine, docs/benchmarks/cpu-2core.md: the brute force was as fast at 256
+// references and slower at 512, k = 16).
 constexpr int64_t kKnnGridMinRefs = 384;
 // ... and only while k is small next to the cloud: a k that is a large share of the references
 // makes every query visit most cells, where the plain scan is cheaper.
@@ -50,7 +52,7 @@ constexpr int64_t kKnnGridMaxKShare = 8;  // grid only when k * kKnnGridMaxKShar
 constexpr double kKnnPointsPerCell = 2.0;
 // Calls with fewer queries in all (D = 3) run on one thread: each parallel region waits for its
 // slowest thread, and on the shared 2-core benchmark machine 8 x 256 queries (k = 16, 256
-// references) took 6.0 ms on one thread and 12.0 ms on two.
+// references) took twice as long on two threads as on one.
 constexpr int64_t kKnnMinParallelQueries = 4096;
 // Memory bound of the grid: cells per reference point at most (empty cells cost 8 bytes each).
 constexpr double kKnnMaxCellsPerPoint = 4.0;
@@ -60,12 +62,15 @@ acc_t point_dist(const acc_t* q, const acc_t* r, int64_t D) {
   return D == 3 ? sqdist<3>(q, r) : sqdist_dyn(q, 1, r, 1, int(D));
 }
 
-// The k best candidates of one query: a max-heap ordered by (distance, index), so its root is the
-// current k-th neighbour; candidates may come in any order (the grid visits cells, not indices) and
-// the heap keeps exactly the k smallest (distance, index) pairs, which is what the ascending scan
-// with ties to the smaller index keeps. KT > 0: a fixed size (stack arrays); KT == 0: any k.
+// The k best candidates of one query, exactly the k smallest (distance, index) pairs whatever
+// order the candidates come in (the grid visits cells, not indices), which is what the ascending
+// scan with ties to the smaller index keeps. KT > 0 (k <= 32): a sorted array on the stack, a
+// candidate inserted by shifting the larger ones up; for such k this beats a heap (no heap sort
+// at the end, short predictable shifts, since most admitted candidates land near the end).
+// KT == 0 (any k): a max-heap ordered by (distance, index), its root the current k-th neighbour.
 template <int KT, typename acc_t>
 struct TopK {
+  static constexpr bool kSorted = KT > 0;
   acc_t fd[KT > 0 ? KT : 1];
   int64_t fi[KT > 0 ? KT : 1];
   std::vector<acc_t> vd;
@@ -85,27 +90,64 @@ struct TopK {
     cap = std::numeric_limits<acc_t>::infinity();
   }
   bool full() const { return size == k; }
+  // The current k-th distance (the largest kept).
+  acc_t kth() const { return kSorted ? d[k - 1] : d[0]; }
   // The distance a candidate must not exceed to be needed (cap while not full).
-  acc_t bound() const { return size == k && d[0] < cap ? d[0] : cap; }
+  acc_t bound() const { return size == k && kth() < cap ? kth() : cap; }
   static bool less(acc_t da, int64_t ia, acc_t db, int64_t ib) { return da < db || (da == db && ia < ib); }
   // A non-finite distance never enters, as in the brute force (its empty slots are +inf).
   void push(acc_t dist, int64_t idx) {
     if (!(dist < std::numeric_limits<acc_t>::infinity())) return;
-    if (size < k) {
-      int64_t c = size++;
-      while (c > 0) {  // sift up
-        const int64_t p = (c - 1) / 2;
-        if (!less(d[p], i[p], dist, idx)) break;
-        d[c] = d[p];
-        i[c] = i[p];
-        c = p;
+    if constexpr (kSorted) {
+      int64_t c;
+      if (size < k) {
+        c = size++;
+      } else {
+        if (!less(dist, idx, d[k - 1], i[k - 1])) return;
+        c = k - 1;
+      }
+      while (c > 0 && less(dist, idx, d[c - 1], i[c - 1])) {
+        d[c] = d[c - 1];
+        i[c] = i[c - 1];
+        --c;
       }
       d[c] = dist;
       i[c] = idx;
       return;
+    } else {
+      if (size < k) {
+        int64_t c = size++;
+        while (c > 0) {  // sift up
+          const int64_t p = (c - 1) / 2;
+          if (!less(d[p], i[p], dist, idx)) break;
+          d[c] = d[p];
+          i[c] = i[p];
+          c = p;
+        }
+        d[c] = dist;
+        i[c] = idx;
+        return;
+      }
+      if (!less(dist, idx, d[0], i[0])) return;
+      sift_down(0, size, dist, idx);
     }
-    if (!less(dist, idx, d[0], i[0])) return;
-    sift_down(0, size, dist, idx);
+  }
+  // push() for a candidate below bound() whose index is above every kept one (the brute force's
+  // ascending scan): no index comparison, a tie stays behind the equal distances. The heap (KT ==
+  // 0) takes it through push().
+  void push_ascending(acc_t dist, int64_t idx) {
+    if constexpr (kSorted) {
+      int64_t c = size < k ? size++ : k - 1;
+      while (c > 0 && dist < d[c - 1]) {
+        d[c] = d[c - 1];
+        i[c] = i[c - 1];
+        --c;
+      }
+      d[c] = dist;
+      i[c] = idx;
+    } else {
+      push(dist, idx);
+    }
   }
   // Places (dist, idx) at hole `c` of the heap d[0, n) and sifts it down.
   void sift_down(int64_t c, int64_t n, acc_t dist, int64_t idx) {
@@ -121,17 +163,24 @@ struct TopK {
     d[c] = dist;
     i[c] = idx;
   }
-  // Writes the neighbours ascending by (distance, index), then the padding (-1, +inf); empties the heap.
+  // Writes the neighbours ascending by (distance, index), then the padding (-1, +inf); empties it.
   template <typename out_t>
   void write(out_t* dout, int64_t* iout) {
     for (int64_t s = size; s < k; ++s) {
       iout[s] = -1;
       dout[s] = static_cast<out_t>(std::numeric_limits<acc_t>::infinity());
     }
-    for (int64_t n = size; n > 0; --n) {  // heap sort: the root is the largest left
-      dout[n - 1] = static_cast<out_t>(d[0]);
-      iout[n - 1] = i[0];
-      if (n > 1) sift_down(0, n - 1, d[n - 1], i[n - 1]);
+    if constexpr (kSorted) {
+      for (int64_t s = 0; s < size; ++s) {
+        dout[s] = static_cast<out_t>(d[s]);
+        iout[s] = i[s];
+      }
+    } else {
+      for (int64_t n = size; n > 0; --n) {  // heap sort: the root is the largest left
+        dout[n - 1] = static_cast<out_t>(d[0]);
+        iout[n - 1] = i[0];
+        if (n > 1) sift_down(0, n - 1, d[n - 1], i[n - 1]);
+      }
     }
     reset();
   }
@@ -346,6 +395,7 @@ void brute_query(const acc_t* qq, const acc_t* rb, const acc_t* rsoa, int64_t N,
   const acc_t* zs = rsoa + 2 * N;
   const acc_t q0 = qq[0], q1 = qq[1], q2 = qq[2];
   acc_t dist[kKnnRefBlock];
+  int64_t cand[kKnnRefBlock];
   acc_t bnd = top.bound();
   for (int64_t n0 = 0; n0 < nr; n0 += kKnnRefBlock) {
     const int64_t len = std::min(kKnnRefBlock, nr - n0);
@@ -354,11 +404,20 @@ void brute_query(const acc_t* qq, const acc_t* rb, const acc_t* rsoa, int64_t N,
       const acc_t d0 = q0 - xs[n0 + t], d1 = q1 - ys[n0 + t], d2 = q2 - zs[n0 + t];
       dist[t] = (d0 * d0 + d1 * d1) + d2 * d2;
     }
-    for (int64_t t = 0; t < len; ++t)
-      if (dist[t] < bnd) {  // ascending index: a tie with the k-th never enters
-        top.push(dist[t], n0 + t);
+    // The block's candidates below the bound, gathered without a branch (which half of them would
+    // mispredict); with a tight starting bound only a few more than k remain for the insertion.
+    int64_t nc = 0;
+    for (int64_t t = 0; t < len; ++t) {
+      cand[nc] = t;
+      nc += dist[t] < bnd;
+    }
+    for (int64_t j = 0; j < nc; ++j) {
+      const acc_t v = dist[cand[j]];
+      if (v < bnd) {  // ascending index: a tie with the k-th never enters
+        top.push_ascending(v, n0 + cand[j]);
         bnd = top.bound();
       }
+    }
   }
 }
 
@@ -422,7 +481,8 @@ std::tuple<Tensor, Tensor> knn_cpu(const Tensor& query_in, const Tensor& ref_in,
         TopK<KT, acc_t> top(k);
         const acc_t* prev = nullptr;  // the previous query of this chunk with k neighbours ...
         int64_t prev_b = -1;
-        double prev_kth = 0;          // ... and its k-th distance
+        double prev_kth = 0;          // ... its k-th distance ...
+        const int64_t* prev_idx = nullptr;  // ... and its neighbours (their output row)
         for (int64_t pos = i0; pos < i1; ++pos) {
           const int64_t bm = spatial ? qorder[pos] : pos;
           const int64_t b = bm / M, m = bm % M;
@@ -449,6 +509,14 @@ std::tuple<Tensor, Tensor> knn_cpu(const Tensor& query_in, const Tensor& ref_in,
               const double cap = safe_upper_bound<acc_t>(r * r);
               if (cap < double(std::numeric_limits<acc_t>::max()))  // rounded up into acc_t
                 top.cap = std::nextafter(acc_t(cap), std::numeric_limits<acc_t>::infinity());
+              // The predecessor's k neighbours are k points of this cloud: the farthest of them
+              // from this query bounds its k-th distance, far tighter than the triangle bound
+              // when the two share most neighbours. Computed as every path computes distances
+              // (sqdist), so the k points are within it exactly; the cap lies just above it.
+              acc_t seed = 0;
+              for (int64_t s = 0; s < k; ++s) seed = std::max(seed, sqdist<3>(qq, rp + (b * N + prev_idx[s]) * 3));
+              if (seed < std::numeric_limits<acc_t>::max())
+                top.cap = std::min(top.cap, std::nextafter(seed, std::numeric_limits<acc_t>::infinity()));
             }
             search();
             if (!top.full() && top.cap < std::numeric_limits<acc_t>::infinity()) {
@@ -459,7 +527,8 @@ std::tuple<Tensor, Tensor> knn_cpu(const Tensor& query_in, const Tensor& ref_in,
             }
             prev = top.full() ? qq : nullptr;
             prev_b = b;
-            prev_kth = top.full() ? double(top.d[0]) : 0;
+            prev_kth = top.full() ? double(top.kth()) : 0;
+            prev_idx = ip + bm * k;
           } else if (qfin) {
             search();
           }
