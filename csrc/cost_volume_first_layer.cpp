@@ -65,7 +65,7 @@ Tensor preact(const Tensor& p1, const Tensor& p2, const Tensor& x1, const Tensor
   return cost_volume_preact_cpu(p1, p2, x1, x2, idx, geo_weight, bias);
 }
 
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> preact_backward(
+CostVolumeGrads preact_backward(
     const Tensor& g, const Tensor& p1, const Tensor& p2, const Tensor& x1, const Tensor& x2, const Tensor& idx,
     const Tensor& geo_weight, bool deterministic) {
 #ifdef FOURDRVO_WITH_CUDA

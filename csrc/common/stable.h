@@ -89,27 +89,18 @@ inline std::string device_str(const Device& d) {
 
 #define FDR_TYPE_ERROR_TAG "TypeError: "
 
-// Every check names the argument in its message (see common/checks.h).
-#define FDR_CHECK_VALUE(cond, ...) \
-  do {                             \
-    if (!(cond)) [[unlikely]]      \
-      throw std::invalid_argument(::fourdrvo::str_cat(__VA_ARGS__)); \
+// Every check names the argument in its message (see common/checks.h). The exception type picks
+// the Python exception torch raises (ValueError, IndexError, RuntimeError; the tag turns the
+// last into a TypeError in fourdrvo_ops/_errors.py).
+#define FDR_CHECK_THROW(exception, tag, cond, ...) \
+  do {                                             \
+    if (!(cond)) [[unlikely]]                      \
+      throw exception(::fourdrvo::str_cat(tag, __VA_ARGS__)); \
   } while (0)
-#define FDR_CHECK_INDEX(cond, ...) \
-  do {                             \
-    if (!(cond)) [[unlikely]]      \
-      throw std::out_of_range(::fourdrvo::str_cat(__VA_ARGS__)); \
-  } while (0)
-#define FDR_CHECK_TYPE(cond, ...) \
-  do {                            \
-    if (!(cond)) [[unlikely]]     \
-      throw std::runtime_error(::fourdrvo::str_cat(FDR_TYPE_ERROR_TAG, __VA_ARGS__)); \
-  } while (0)
-#define FDR_CHECK(cond, ...)  \
-  do {                        \
-    if (!(cond)) [[unlikely]] \
-      throw std::runtime_error(::fourdrvo::str_cat(__VA_ARGS__)); \
-  } while (0)
+#define FDR_CHECK_VALUE(cond, ...) FDR_CHECK_THROW(std::invalid_argument, "", cond, __VA_ARGS__)
+#define FDR_CHECK_INDEX(cond, ...) FDR_CHECK_THROW(std::out_of_range, "", cond, __VA_ARGS__)
+#define FDR_CHECK_TYPE(cond, ...) FDR_CHECK_THROW(std::runtime_error, FDR_TYPE_ERROR_TAG, cond, __VA_ARGS__)
+#define FDR_CHECK(cond, ...) FDR_CHECK_THROW(std::runtime_error, "", cond, __VA_ARGS__)
 
 // ---- tensors -----------------------------------------------------------------------------------
 

@@ -99,13 +99,13 @@ Tensor cost_volume_preact_cpu(const Tensor& feat1_in, const Tensor& feat2_in, co
   return out;
 }
 
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_backward_cpu(
+CostVolumeGrads cost_volume_preact_backward_cpu(
     const Tensor& grad_in, const Tensor& feat1_in, const Tensor& feat2_in, const Tensor& xyz1_in,
     const Tensor& xyz2_in, const Tensor& idx_in, const Tensor& w_in, bool /*deterministic: always*/) {
   check_cost_volume_backward_args(grad_in, feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in);
   const int64_t B = feat1_in.size(0), N = feat1_in.size(1), C = feat1_in.size(2), M = feat2_in.size(1);
   const int64_t K = idx_in.size(2);
-  Tensor g_f1, g_f2, g_x1, g_x2, g_w, g_b;
+  CostVolumeGrads out;
   FDR_DISPATCH_FLOATING(feat1_in.scalar_type(), "cost_volume_backward_cpu", [&] {
     using acc_t = acc_type_t<scalar_t>;
     const auto at_acc = scalar_type_v<acc_t>;
@@ -188,14 +188,9 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_ba
       }
     }
     const auto st = feat1_in.scalar_type();
-    g_f1 = to_dtype(gf1, st);
-    g_f2 = to_dtype(gf2, st);
-    g_x1 = to_dtype(gx1, st);
-    g_x2 = to_dtype(gx2, st);
-    g_w = to_dtype(gw, st);
-    g_b = to_dtype(gb, st);
+    out = cost_volume_grads_as(st, gf1, gf2, gx1, gx2, gw, gb);
   });
-  return {g_f1, g_f2, g_x1, g_x2, g_w, g_b};
+  return out;
 }
 
 namespace {

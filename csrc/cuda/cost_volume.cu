@@ -698,7 +698,7 @@ void dispatch_backward(int dev, cudaStream_t stream, const scalar_t* g, const sc
 #undef FDR_CV_BWD
 }
 
-std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_backward_cuda(
+CostVolumeGrads cost_volume_preact_backward_cuda(
     const Tensor& grad_in, const Tensor& feat1_in, const Tensor& feat2_in, const Tensor& xyz1_in,
     const Tensor& xyz2_in, const Tensor& idx_in, const Tensor& w_in, bool deterministic) {
   check_cost_volume_backward_args(grad_in, feat1_in, feat2_in, xyz1_in, xyz2_in, idx_in, w_in);
@@ -715,7 +715,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_ba
   const Tensor& w = w_in;  // read with its strides (see the forward)
   const int64_t BN = B * N, R = B * N * K;
   const auto st = feat1_in.scalar_type();
-  Tensor r_f1, r_f2, r_x1, r_x2, r_w, r_b;
+  CostVolumeGrads out;
   const cudaStream_t stream = current_stream(feat1_in);
   FDR_DISPATCH_FLOATING(st, "cost_volume_backward_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
@@ -761,14 +761,9 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor> cost_volume_preact_ba
         gx2 = zeros({B, M, 3}, opts);
       }
     }
-    r_f1 = to_dtype(gf1, st);
-    r_f2 = to_dtype(gf2, st);
-    r_x1 = to_dtype(gx1, st);
-    r_x2 = to_dtype(gx2, st);
-    r_w = to_dtype(gw, st);
-    r_b = to_dtype(gb, st);
+    out = cost_volume_grads_as(st, gf1, gf2, gx1, gx2, gw, gb);
   });
-  return {r_f1, r_f2, r_x1, r_x2, r_w, r_b};
+  return out;
 }
 
 namespace {
