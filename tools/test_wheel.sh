@@ -58,7 +58,9 @@ grep -v '^torch==' constraints.txt > "$tmp/constraints.txt"
 echo "torch==$torch_full" >> "$tmp/constraints.txt"
 python -m venv "$tmp/venv"
 t0=$(date +%s)
-"$tmp/venv/bin/pip" install -q -c "$tmp/constraints.txt" "$wheel" pytest hypothesis
+# --no-compile: no .pyc for the thousands of files of torch and the rest at install time (imports
+# compile what they use); the dependency resolution under test is the same
+"$tmp/venv/bin/pip" install -q --no-compile -c "$tmp/constraints.txt" "$wheel" pytest hypothesis
 echo "installed the wheel with its dependencies in $(( $(date +%s) - t0 )) s"
 "$tmp/venv/bin/python" -c "import torch; assert torch.__version__ == '$torch_full', torch.__version__"
 
