@@ -240,3 +240,102 @@ def test_calibration_targets_are_the_papers_table():
     for m, per_seq in rr.PUBLISHED_PER_SEQUENCE.items():
         assert len(per_seq) == len(rr.VOD_SEQUENCES)
         assert np.allclose(np.mean(per_seq, axis=0), rr.PUBLISHED[m], atol=0.006), m
+
+
+# ---- the calibration mechanisms of the radar model (each does what its profile field says)
+
+def _one_face(kind, hedge=False, a=(10.0, -5.0), b=(10.0, 5.0), z1=6.0):
+    """One vertical face facing a sensor at the origin (level frame), as radar._faces builds them."""
+    from fourdrvo.data.synthetic.radar import _Faces
+
+    A, B = np.array([a]), np.array([b])
+    return _Faces(A, B, np.zeros(1), np.full(1, z1), np.array([kind]), np.zeros((1, 2)), np.zeros(1),
+                  0.5 * (A + B), np.zeros((1, 2)), np.array([hedge]))
+
+
+def test_height_spread_pulls_heights_to_the_band_centroid_in_view():
+    """height_spread 0: every facade candidate sits at the centroid of the band the sensor sees at
+    its range (sensor 0.5 m up, +-16 deg: 0 m to 0.5 + r tan 16 deg); 0.5: half-way between that
+    and its own height, drawn from the same random stream (the knob consumes no randomness)."""
+    from fourdrvo.data.synthetic.radar import _sample_candidates
+    from fourdrvo.data.synthetic.scene import FACADE
+
+    f = _one_face(FACADE)
+    draw = lambda hs: _sample_candidates(f, np.random.default_rng(3), 1.0, 0.0, 1.5, height_spread=hs, sensor_z=0.5,
+                                         el_fov_deg=16.0)[0]
+    own, half, flat = draw(1.0), draw(0.5), draw(0.0)
+    assert len(own) > 50 and np.array_equal(own[:, :2], flat[:, :2])
+    top = np.minimum(6.0, 0.5 + np.hypot(own[:, 0], own[:, 1]) * np.tan(np.deg2rad(16.0)))
+    zc = 0.5 * top
+    assert np.allclose(flat[:, 2], zc)
+    assert np.allclose(half[:, 2] - zc, 0.5 * (own[:, 2] - zc))
+    assert np.std(own[:, 2] - zc) > 0.5                    # without the knob heights fill the band
+
+
+def test_foliage_depth_spreads_hedges_and_crowns_into_a_volume():
+    """foliage_depth d: a hedge's candidates fill a slab of depth d around its line (a plain fence
+    stays on its line); a tree's candidates above the crown base fill a disc of radius d around the
+    trunk, those below stay on the trunk."""
+    from fourdrvo.data.synthetic.radar import _CROWN_BASE, _sample_candidates
+    from fourdrvo.data.synthetic.scene import FENCE, TREE
+
+    d = 1.2
+    for hedge in (True, False):
+        p = _sample_candidates(_one_face(FENCE, hedge=hedge, z1=1.4), np.random.default_rng(4), 1.0, 0.0,
+                               foliage_depth=d)[0]
+        off = np.abs(p[:, 0] - 10.0)                       # distance from the line x = 10
+        if hedge:
+            assert off.max() <= d / 2 + 1e-9 and off.max() > 0.4 * d and np.mean(off) > 0.15 * d
+        else:
+            assert off.max() < 1e-9
+    trunk = _one_face(TREE, a=(15.0, -0.2), b=(15.0, 0.2), z1=2.6)
+    p = _sample_candidates(trunk, np.random.default_rng(5), 4.0, 0.0, foliage_depth=d)[0]
+    crown = p[:, 2] > _CROWN_BASE
+    rad = np.hypot(p[:, 0] - 15.0, p[:, 1])
+    assert crown.sum() >= 3 and (~crown).sum() >= 3
+    assert rad[crown].max() <= d + 1e-9 and rad[crown].max() > 0.3 * d
+    assert np.abs(p[~crown, 0] - 15.0).max() < 1e-9
+
+
+def test_specular_scale_scales_the_specular_lobe():
+    """specular_scale s: a facade candidate's RCS changes by (s - 1) * 18 dB * exp(-(inc / 5 deg)^2)
+    (the facade's lobe), same positions and draws; a candidate at grazing incidence keeps its RCS."""
+    from fourdrvo.data.synthetic.radar import _sample_candidates
+    from fourdrvo.data.synthetic.scene import FACADE
+
+    f = _one_face(FACADE)
+    p1, _, _, r1 = _sample_candidates(f, np.random.default_rng(6), 1.0, 0.0, specular_scale=1.0)
+    p2, _, _, r2 = _sample_candidates(f, np.random.default_rng(6), 1.0, 0.0, specular_scale=2.0)
+    assert np.array_equal(p1, p2)
+    inc = np.degrees(np.arctan2(np.abs(p1[:, 1]), p1[:, 0]))   # the wall x = 10 faces the origin
+    assert np.allclose(r2 - r1, 18.0 * np.exp(-(inc / 5.0) ** 2))
+    assert (inc < 2.0).any() and (inc > 20.0).any()
+
+
+def test_cluster_mean_adds_angle_peaks_at_the_same_range_and_doppler():
+    """cluster_mean m, noise off: detections come in groups of one range and one radial velocity
+    (the true return and its angle peaks), about 1 + m per group, spread in azimuth by about
+    cluster_spread_deg; the scan's count stays near the budget of the same scan without them."""
+    from dataclasses import replace
+
+    sim = ClipSimulator(SynthConfig(n_clips=1, n_frames=3, seed=2), 0, with_images=False)
+    quiet = replace(sim.profile, sigma_range=0.0, sigma_az_deg=0.0, sigma_el_deg=0.0, el_outlier_frac=0.0,
+                    sigma_vr=0.0, clutter_frac=0.0, ghost_frac=0.0, sidelobe_frac=0.0)
+    from fourdrvo.data.synthetic.radar import simulate_scan
+
+    def scan(profile):
+        return simulate_scan(sim.scene, sim.T_odom_radar[1], sim.v_radar_world[1], float(sim.traj.times[1]),
+                             int(sim.n_target[1]), np.random.default_rng(9), profile, sim.calib, sim.cfg.image_size)[0]
+
+    plain = scan(quiet)
+    clus = scan(replace(quiet, cluster_mean=2.0, cluster_spread_deg=1.5))
+    key = lambda pts: np.round(np.linalg.norm(pts[:, :3].astype(np.float64), axis=1), 3) * 1e4 + np.round(pts[:, 4], 2)
+    _, inv, size = np.unique(key(clus), return_inverse=True, return_counts=True)
+    assert 2.4 <= size.mean() <= 3.6, size.mean()
+    _, size0 = np.unique(key(plain), return_counts=True)
+    assert size0.mean() < 1.1
+    assert 0.8 * len(plain) <= len(clus) <= 1.2 * len(plain), (len(plain), len(clus))
+    az = np.degrees(np.arctan2(clus[:, 1], clus[:, 0]))
+    dev = np.concatenate([az[inv == g] - az[inv == g].mean() for g in np.flatnonzero(size >= 3)])
+    spread = dev.std() * np.sqrt(3.0 / 2.0)                 # groups of ~3: the spread of offsets about their mean
+    assert 0.9 <= spread <= 2.2, spread

@@ -26,6 +26,12 @@ resolution cell wins. So no scatterer is fixed in the world here. Per scan:
    (negative = approaching) + noise (extra spread on pedestrians and cyclists: limbs, wheels),
    ``v_r_compensated = v_r + u . v_sensor``; RCS = the detection's reflectivity + fluctuation.
 
+Calibration mechanisms (``RadarProfile`` fields; each is inert at its neutral value, which leaves
+the random stream unchanged too): ``specular_scale`` (gain of the specular lobes, 1),
+``foliage_depth`` (hedges and tree crowns scatter from a volume, 0), ``height_spread`` (unresolved
+elevation: heights pulled to the centroid of the face's band in view, 1) and ``cluster_mean``
+(spurious angle peaks of every real return in its range-Doppler cell, 0).
+
 Geometry is computed in a *level* frame (the radar origin, the radar's heading, world z up) so
 that heights above the ground are exact whatever the radar's mounting pitch / roll; points are
 reported in the radar frame (x forward, y left, z up).
@@ -76,6 +82,23 @@ class RadarProfile:
     score_temperature: float = 7.0     # dB scale of the Gumbel fading term
     density: float = 1.0               # scales the candidate density of every surface
     edge_share: float = 0.2            # share of wall candidates on the walls' vertical edges
+    # smooth panels (facades, car bodies) are mirror-like at 77 GHz (roughness << 3.9 mm): this scales
+    # the specular lobe gain of every kind, so more of a surface's returns sit at the foot of the
+    # perpendicular from the sensor, which slides along the surface as the car moves
+    specular_scale: float = 1.0
+    # m: leaves and twigs scatter from the whole volume of a hedge (returns spread across its depth)
+    # and of a tree's lower crown (spread around the trunk), so foliage has no surface to fit a plane to
+    foliage_depth: float = 0.0
+    # the few vertical antenna elements cannot resolve heights on one surface: a detection's elevation
+    # is the centroid of the face's height band inside the elevation field, plus height_spread times
+    # the candidate's offset from it (1: the candidate's own height, 0: the band's centroid)
+    height_spread: float = 1.0
+    # a strong return also shows as spurious angle peaks in its range-Doppler cell: every real
+    # detection comes with Poisson(cluster_mean) more at its range and Doppler, spread in azimuth and
+    # elevation by cluster_spread_deg (a blob across the line of sight, thin along it: range is
+    # precise); the scan's count stays the same, so fewer distinct reflectors are seen
+    cluster_mean: float = 0.0
+    cluster_spread_deg: float = 1.5
     radar_height: float = 0.484        # m above ground (VoD's T_cam_radar and 1.30 m camera height)
 
 
@@ -101,6 +124,7 @@ _FOCUS_BOOST = 3.0                               # candidate oversampling inside
 _FOCUS_HALF_DEG = 40.0                           # (VoD camera HFOV +-32 deg, plus margin)
 _CELL_FILL = 1.0                                 # candidates per azimuth cell a face spans
 _EDGE_GAIN = 6.0                                 # dB, an edge against the flat wall (off-specular)
+_CROWN_BASE = 1.8                                # m, where a street tree's crown starts (volume scatter)
 
 
 def _ray_hits(dirs: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -137,7 +161,8 @@ def _box_edges(c, yaw, dims):
 class _Faces:
     """Vertical faces of one scan (level frame): segment ends, height band, kind, the owning
     object's planar velocity ``v [S, 2]``, yaw rate ``w [S]`` and centre ``c [S, 2]``, and an
-    outward normal ``n [S, 2]`` (zero: two-sided, e.g. walls)."""
+    outward normal ``n [S, 2]`` (zero: two-sided, e.g. walls) and ``hedge [S]`` (a fence that is a
+    hedge: foliage, volume scatter)."""
     a: np.ndarray
     b: np.ndarray
     z0: np.ndarray
@@ -147,26 +172,29 @@ class _Faces:
     w: np.ndarray
     c: np.ndarray
     n: np.ndarray
+    hedge: np.ndarray
 
 
 def _faces(scene: Scene, to_level, o_xy: np.ndarray, t: float, max_r: float):
     """Every face within ``max_r`` of the sensor, plus the occluder lists (tall, low + heights)."""
-    A, B, Z0, Z1, K, V, W, C, N = [], [], [], [], [], [], [], [], []
+    A, B, Z0, Z1, K, V, W, C, N, H = [], [], [], [], [], [], [], [], [], []
 
-    def add(a, b, z0, z1, kind, v=None, w=None, c=None, n=None):
+    def add(a, b, z0, z1, kind, v=None, w=None, c=None, n=None, hedge=None):
         m = len(a)
         if m == 0:
             return
         A.append(a); B.append(b); Z0.append(z0); Z1.append(z1); K.append(kind)
         V.append(np.zeros((m, 2)) if v is None else v); W.append(np.zeros(m) if w is None else w)
         C.append(a if c is None else c); N.append(np.zeros((m, 2)) if n is None else n)
+        H.append(np.zeros(m, bool) if hedge is None else hedge)
 
     near_w = np.minimum(np.linalg.norm(scene.wall_p0 - o_xy, axis=1),
                         np.linalg.norm(scene.wall_p1 - o_xy, axis=1)) < max_r + 10 if len(scene.wall_p0) else \
         np.zeros(0, bool)
     wa, wb = to_level(scene.wall_p0[near_w]), to_level(scene.wall_p1[near_w])
     wh, wk = scene.wall_h[near_w], scene.wall_kind[near_w]
-    add(wa, wb, np.zeros(len(wa)), np.minimum(wh, 8.0), wk)
+    # fence style 0 is a hedge (the camera draws it with the hedge texture)
+    add(wa, wb, np.zeros(len(wa)), np.minimum(wh, 8.0), wk, hedge=(wk == FENCE) & (scene.wall_style[near_w] == 0))
     tall = wk == FACADE
     occ_tall = (wa[tall], wb[tall])
     low_a, low_b, low_h = [wa[~tall]], [wb[~tall]], [wh[~tall]]
@@ -206,7 +234,7 @@ def _faces(scene: Scene, to_level, o_xy: np.ndarray, t: float, max_r: float):
         add_boxes(mc[nm], myaw[nm], scene.mov_dims[nm], scene.mov_kind[nm], mv[nm], mw[nm])
     cat = lambda L, shape: np.concatenate(L) if L else np.zeros(shape)
     faces = _Faces(cat(A, (0, 2)), cat(B, (0, 2)), cat(Z0, (0,)), cat(Z1, (0,)), cat(K, (0,)).astype(int),
-                   cat(V, (0, 2)), cat(W, (0,)), cat(C, (0, 2)), cat(N, (0, 2)))
+                   cat(V, (0, 2)), cat(W, (0,)), cat(C, (0, 2)), cat(N, (0, 2)), cat(H, (0,)).astype(bool))
     return faces, occ_tall, (np.concatenate(low_a), np.concatenate(low_b), np.concatenate(low_h))
 
 
@@ -226,14 +254,21 @@ class _Level:
 
 
 def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float, edge_share: float = 0.0,
-                       az_res_deg: float = 1.5):
+                       az_res_deg: float = 1.5, specular_scale: float = 1.0, foliage_depth: float = 0.0,
+                       height_spread: float = 1.0, sensor_z: float = 0.5, el_fov_deg: float = 16.0):
     """Fresh random points on the faces: positions (level frame, z above ground), kind, velocity
     (level frame, 3-vector) and RCS (aspect-dependent).
 
     ``edge_share`` of the facade / fence candidates sit on the surface's vertical edges (window
     reveals, drainpipes, door frames, fence posts: every ``_EDGE_SPACING`` metres from the face's
     start), at a random height; edges scatter at every aspect (no specular lobe needed) and are
-    what makes part of a wall's returns recur from scan to scan."""
+    what makes part of a wall's returns recur from scan to scan. ``specular_scale`` scales the
+    specular lobe gains; ``foliage_depth`` (m) spreads hedge candidates uniformly across a hedge of
+    that depth and tree candidates above ``_CROWN_BASE`` uniformly over a disc of that radius around
+    the trunk (volume scatter: no surface). ``height_spread`` < 1 pulls every candidate's height
+    (except the car corners, point-like) towards the centroid of its face's band seen from a sensor
+    at ``sensor_z`` with an elevation field of +-``el_fov_deg``. None of them changes anything at its
+    default (1, 0, 1), not even the random stream."""
     L = np.linalg.norm(f.b - f.a, axis=1)
     dens = np.array([_DENSITY.get(k, 1.0) for k in f.kind]) * density
     extra = np.array([_EXTRA.get(k, 0.0) for k in f.kind]) * density
@@ -266,6 +301,24 @@ def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float, edge
     xy = f.a[idx] + u[:, None] * (f.b[idx] - f.a[idx])
     z = f.z0[idx] + rng.random(n) * (f.z1[idx] - f.z0[idx])
     z[corner] = rng.uniform(0.3, 0.7, int(corner.sum()))
+    foliage = np.zeros(n, bool)
+    if foliage_depth > 0.0:
+        e0 = f.b[idx] - f.a[idx]
+        n0 = np.stack([-e0[:, 1], e0[:, 0]], axis=1) / np.maximum(L[idx, None], 1e-9)
+        hedge = f.hedge[idx]
+        xy[hedge] += n0[hedge] * rng.uniform(-0.5, 0.5, (int(hedge.sum()), 1)) * foliage_depth
+        crown = (kind == TREE) & (z > _CROWN_BASE)
+        m = int(crown.sum())
+        rad, ang = foliage_depth * np.sqrt(rng.random(m)), rng.uniform(-np.pi, np.pi, m)
+        xy[crown] = f.c[idx[crown]] + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+        foliage = hedge | crown
+    if height_spread < 1.0:
+        reach = np.hypot(xy[:, 0], xy[:, 1]) * np.tan(np.deg2rad(el_fov_deg))
+        top = np.minimum(f.z1[idx], sensor_z + reach)
+        bot = np.maximum(f.z0[idx], sensor_z - reach)
+        zc = np.where(top > bot, 0.5 * (top + bot), z)
+        pull = ~corner
+        z[pull] = zc[pull] + height_spread * (z[pull] - zc[pull])
     # velocity of a point of a rigid planar body: v_c + w x (p - c)
     d = xy - f.c[idx]
     w = f.w[idx]
@@ -280,11 +333,12 @@ def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float, edge
     inc = np.degrees(np.arccos(cos_i))
     base = np.array([RCS_MODEL[k] for k in kind]).reshape(-1, 2)
     spec = np.array([_SPEC[k] for k in kind]).reshape(-1, 2)
-    round_ = np.isin(kind, (POLE, TREE, PEDESTRIAN))            # no preferred aspect
-    rcs = rng.normal(base[:, 0], base[:, 1]) + spec[:, 0] * np.exp(-(inc / spec[:, 1]) ** 2) + \
+    round_ = np.isin(kind, (POLE, TREE, PEDESTRIAN)) | foliage  # no preferred aspect
+    spec[foliage, 0] = 0.0                                      # volume scatter has no specular lobe
+    rcs = rng.normal(base[:, 0], base[:, 1]) + specular_scale * spec[:, 0] * np.exp(-(inc / spec[:, 1]) ** 2) + \
         np.where(round_, 0.0, 20.0 * np.log10(np.maximum(cos_i, 0.03)))
     rcs[corner] += rng.normal(12.0, 5.0, int(corner.sum()))
-    rcs[edge] += _EDGE_GAIN - spec[edge, 0] * np.exp(-(inc[edge] / spec[edge, 1]) ** 2) - \
+    rcs[edge] += _EDGE_GAIN - specular_scale * spec[edge, 0] * np.exp(-(inc[edge] / spec[edge, 1]) ** 2) - \
         20.0 * np.log10(np.maximum(cos_i[edge], 0.03)) * 0.5
     return np.concatenate([xy, z[:, None]], axis=1), kind, vel, rcs
 
@@ -369,7 +423,9 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     az_fov = np.deg2rad(profile.az_fov_deg)
 
     faces, occ_tall, occ_low = _faces(scene, lev, o[:2], t, max_r)
-    pl, kind, vel_l, rcs = _sample_candidates(faces, rng, profile.density, profile.edge_share, profile.az_res_deg)
+    pl, kind, vel_l, rcs = _sample_candidates(faces, rng, profile.density, profile.edge_share, profile.az_res_deg,
+                                              profile.specular_scale, profile.foliage_depth,
+                                              profile.height_spread, float(o[2]), profile.el_fov_deg)
     ground_z = pl[:, 2].copy()
     pl[:, 2] -= o[2]                                              # heights -> relative to the radar
     p = pl @ R_rl.T                                               # radar frame
@@ -405,6 +461,9 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     n_side = int(rng.poisson(profile.sidelobe_frac * n_target))
     n_real_in = max(n_target - n_clutter - n_ghost - n_side, 0)
     n_real_out = int(round(profile.out_fov_ratio * n_target))
+    if profile.cluster_mean > 0.0:              # the angle-peak copies below fill the rest
+        n_real_in = int(round(n_real_in / (1.0 + profile.cluster_mean)))
+        n_real_out = int(round(n_real_out / (1.0 + profile.cluster_mean)))
 
     def top(mask, k):
         cand = np.nonzero(mask)[0]
@@ -476,6 +535,18 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     c_vr[rnd] += np.where(rng.random(n_rand) < 0.4, rng.normal(0, 2.5, n_rand), 0.0)
     c_rcs = np.concatenate([rng.normal(*RCS_MODEL[GROUND], n_ground), rng.normal(*RCS_MODEL[CLUTTER], n_rand)])
 
+    # ---- spurious angle peaks of the real detections (same range and Doppler, a blob across the line of sight)
+    if profile.cluster_mean > 0.0 and len(sel):
+        k = np.repeat(np.arange(len(sel)), rng.poisson(profile.cluster_mean, len(sel)))
+        r_k = np.linalg.norm(pts[k], axis=1)
+        sd = np.deg2rad(profile.cluster_spread_deg)
+        a_k = np.arctan2(pts[k, 1], pts[k, 0]) + rng.normal(0.0, sd, len(k))
+        e_k = np.arcsin(np.clip(pts[k, 2] / r_k, -1, 1)) + rng.normal(0.0, sd, len(k))
+        q_k = np.stack([r_k * np.cos(e_k) * np.cos(a_k), r_k * np.cos(e_k) * np.sin(a_k), r_k * np.sin(e_k)], 1)
+        meas_sel = np.concatenate([meas_sel, _measure(q_k, rng, profile)])
+        vr_true = np.concatenate([vr_true, vr_true[k]])
+        rcs_sel = np.concatenate([rcs_sel, rcs_sel[k] - rng.uniform(3.0, 10.0, len(k))])
+        kind_sel = np.concatenate([kind_sel, kind_sel[k]])
     false_pts = np.concatenate([np.array(g_pts).reshape(-1, 3), np.asarray(s_pts).reshape(-1, 3), c_pts])
     xyz = np.concatenate([meas_sel, _measure(false_pts, rng, profile)])
     all_vr = np.concatenate([vr_true, np.array(g_vr), np.asarray(s_vr), c_vr])
