@@ -327,7 +327,7 @@ def test_cluster_mean_adds_angle_peaks_at_the_same_range_and_doppler():
         return simulate_scan(sim.scene, sim.T_odom_radar[1], sim.v_radar_world[1], float(sim.traj.times[1]),
                              int(sim.n_target[1]), np.random.default_rng(9), profile, sim.calib, sim.cfg.image_size)[0]
 
-    plain = scan(quiet)
+    plain = scan(replace(quiet, cluster_mean=0.0))
     clus = scan(replace(quiet, cluster_mean=2.0, cluster_spread_deg=1.5))
     key = lambda pts: np.round(np.linalg.norm(pts[:, :3].astype(np.float64), axis=1), 3) * 1e4 + np.round(pts[:, 4], 2)
     _, inv, size = np.unique(key(clus), return_inverse=True, return_counts=True)

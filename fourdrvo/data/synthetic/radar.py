@@ -67,7 +67,7 @@ class RadarProfile:
     # noise levels calibrated against VoD scan matching (docs/radar-realism.md): GICP collapses on
     # this scene model once the elevation error exceeds ~0.5 deg, so the coarse elevation shows as
     # a heavy tail rather than a large sigma; a large azimuth error is what makes ICP drift
-    sigma_az_deg: float = 1.5
+    sigma_az_deg: float = 1.8
     sigma_el_deg: float = 0.35
     el_outlier_frac: float = 0.03      # share of detections with a gross elevation error
     el_outlier_deg: float = 2.0
@@ -76,7 +76,9 @@ class RadarProfile:
     clutter_frac: float = 0.08
     ghost_frac: float = 0.05
     sidelobe_frac: float = 0.04
-    range_exponent: float = 1.6        # score = RCS - 10 * range_exponent * log10(r)
+    # score = RCS - 10 * range_exponent * log10(r); 1.2 keeps the range median VoD-like (>= 18 m)
+    # with the angle-peak clusters below, which spend the budget on fewer, nearer reflectors
+    range_exponent: float = 1.2
     el_beam_db: float = 12.0           # antenna gain loss (dB) at the edge of the elevation field
     az_beam_db: float = 4.0            # ... and of the azimuth field
     score_temperature: float = 7.0     # dB scale of the Gumbel fading term
@@ -92,12 +94,12 @@ class RadarProfile:
     # the few vertical antenna elements cannot resolve heights on one surface: a detection's elevation
     # is the centroid of the face's height band inside the elevation field, plus height_spread times
     # the candidate's offset from it (1: the candidate's own height, 0: the band's centroid)
-    height_spread: float = 1.0
+    height_spread: float = 0.0
     # a strong return also shows as spurious angle peaks in its range-Doppler cell: every real
     # detection comes with Poisson(cluster_mean) more at its range and Doppler, spread in azimuth and
     # elevation by cluster_spread_deg (a blob across the line of sight, thin along it: range is
     # precise); the scan's count stays the same, so fewer distinct reflectors are seen
-    cluster_mean: float = 0.0
+    cluster_mean: float = 1.5
     cluster_spread_deg: float = 1.5
     radar_height: float = 0.484        # m above ground (VoD's T_cam_radar and 1.30 m camera height)
 
