@@ -15,6 +15,9 @@
   CUDA torch of that CUDA major). FOURDRVO_NO_LOCAL_VERSION=1 gives the plain version (an index that
   refuses local versions); the torch pin stays.
 * Release builds (no DEBUG) strip the compiled library: the debug info is most of its size.
+* FOURDRVO_PACK_PREBUILT=1 packs a library already in setuptools' build folder when it is newer
+  than every source file instead of compiling again (tools/test_wheel.sh seeds it with a current
+  in-place build); without it torch's ninja build always runs (it decides from object files).
 """
 import glob
 import os
@@ -118,6 +121,18 @@ def _want_cuda() -> bool:
     return torch.version.cuda is not None and CUDA_HOME is not None
 
 
+class _BuildExt(BuildExtension):
+    """torch's BuildExtension, which forces setuptools to build every extension when ninja is used
+    (ninja then skips up-to-date object files). A library built elsewhere has no object files here,
+    so FOURDRVO_PACK_PREBUILT=1 restores setuptools' own rule: skip an extension whose library is
+    newer than its sources."""
+
+    def finalize_options(self) -> None:
+        super().finalize_options()
+        if _flag("FOURDRVO_PACK_PREBUILT"):
+            self.force = False
+
+
 def main() -> None:
     _check_building_torch(torch.__version__)
     debug = _flag("DEBUG")
@@ -177,7 +192,7 @@ def main() -> None:
         extras_require={"test": reqs["test"]},
         ext_modules=[ext],
         options={"bdist_wheel": {"py_limited_api": "cp" + PY_LIMITED_API[3] + str(int(PY_LIMITED_API[4:6], 16))}},
-        cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+        cmdclass={"build_ext": _BuildExt.with_options(use_ninja=True)},
     )
 
 

@@ -219,3 +219,26 @@ def test_an_old_library_beside_the_abi3_one_is_named(tmp_path):
     assert _loader.stale_libraries(tmp_path) == []
     (tmp_path / "_C.cpython-311-x86_64-linux-gnu.so").write_bytes(b"")
     assert _loader.stale_libraries(tmp_path) == ["_C.cpython-311-x86_64-linux-gnu.so"]
+
+
+def _build_ext_command(monkeypatch, pack_prebuilt):
+    from setuptools import Distribution
+
+    if pack_prebuilt:
+        monkeypatch.setenv("FOURDRVO_PACK_PREBUILT", "1")
+    else:
+        monkeypatch.delenv("FOURDRVO_PACK_PREBUILT", raising=False)
+    cmd = _setup_module()._BuildExt.with_options(use_ninja=True)(Distribution())
+    cmd.ensure_finalized()
+    return cmd
+
+
+def test_a_prebuilt_library_is_packed_only_when_asked(monkeypatch):
+    # torch's ninja build forces every extension to build; a library seeded by tools/test_wheel.sh
+    # has no object files beside it, so only setuptools' own up-to-date rule can keep it
+    from torch.utils.cpp_extension import is_ninja_available
+
+    if not is_ninja_available():
+        pytest.skip("ninja is not installed: torch's build falls back to setuptools' rule anyway")
+    assert _build_ext_command(monkeypatch, pack_prebuilt=False).force
+    assert not _build_ext_command(monkeypatch, pack_prebuilt=True).force

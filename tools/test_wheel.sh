@@ -16,8 +16,8 @@ torch_full=$(python -c "import torch; print(torch.__version__)")
 
 # A current in-place library (tools/ext_is_current.py: an editable install of this checkout, newer
 # than every source, loading into this torch) is the same compile of the same sources with the same
-# flags: seeded into setuptools' build folder, the wheel build finds the extension up to date and
-# packs it instead of compiling it again. FOURDRVO_WHEEL_REBUILD=1 always compiles.
+# flags: seeded into setuptools' build folder with FOURDRVO_PACK_PREBUILT=1 (setup.py), the wheel build
+# finds the extension up to date and packs it instead of compiling it again. FOURDRVO_WHEEL_REBUILD=1 always compiles.
 # A library left in that folder by an earlier build (e.g. a per-Python-version _C.cpython-*.so from
 # before the stable-ABI port) would be packed beside the new one: the folder starts without any.
 build_lib=$(python -c "import sys, sysconfig; print(f'build/lib.{sysconfig.get_platform()}-{sys.implementation.cache_tag}')")
@@ -26,6 +26,7 @@ if [ "${FOURDRVO_WHEEL_REBUILD:-0}" != 1 ] && python tools/ext_is_current.py; th
   mkdir -p "$build_lib/fourdrvo_ops"
   for lib in fourdrvo_ops/_C*.so; do cp "$lib" "$build_lib/fourdrvo_ops/"; done
   echo "packing the current in-place library $(ls fourdrvo_ops/_C*.so) (FOURDRVO_WHEEL_REBUILD=1 compiles)"
+  export FOURDRVO_PACK_PREBUILT=1
 fi
 MAX_JOBS=${MAX_JOBS:-2} python -m pip wheel -q --no-build-isolation --no-deps -w "$tmp/dist" .
 wheel=$(ls "$tmp"/dist/fourdrvo-*.whl)
