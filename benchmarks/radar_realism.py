@@ -11,8 +11,10 @@ settings (``make_baseline`` / ``run_baseline``; nothing here tunes them) and eva
 ``fourdrvo.eval.metrics.relative_errors`` (KITTI devkit procedure, 20-160 m, a start every 10 frames).
 It prints per-clip tables with each clip's zero-motion floor, the means beside the published VoD
 means of 4DRVO-Net's Table I (ICP-po2po 0.43 / 1.37, ICP-po2pl 0.76 / 1.93, GICP 0.38 / 0.51;
-t_rel m/m, r_rel deg/m) and the per-scan statistics (points after the crop, range percentiles
-before it, moving share, scan-to-scan nearest-neighbour distance under the true pose).
+t_rel m/m, r_rel deg/m), the medians and the means without VoD's outlier sequence 19 beside VoD's,
+per-frame errors (yaw, tilt, translation) and the per-scan statistics (points after the crop,
+range percentiles before it, moving share, scan-to-scan nearest-neighbour distance under the true
+pose, the share of 8-neighbour neighbourhoods flatter in height than in plan).
 ``--write DIR`` also writes the test set in the VoD layout (with images) for ``fourdrvo eval``.
 """
 from __future__ import annotations
@@ -55,6 +57,31 @@ def _nn_mean(a: np.ndarray, b: np.ndarray) -> float:
     return float(cKDTree(a).query(b)[0].mean())
 
 
+def _flat_share(points: np.ndarray, k: int = 8) -> float:
+    """Share of the points whose neighbourhood (the point and its ``k`` nearest neighbours, the
+    baselines' ``num_neighbors``) is flatter in height than in plan: the smallest principal axis
+    lies within 45 deg of vertical, so a plane covariance (GICP, point-to-plane ICP) takes it for a
+    horizontal surface."""
+    from scipy.spatial import cKDTree
+
+    if len(points) <= k:
+        return float("nan")
+    _, nb = cKDTree(points).query(points, k + 1)
+    q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
+    return float(np.mean(np.abs(vec[:, 2, 0]) > np.sqrt(0.5)))
+
+
+def per_frame_errors(rel_true: np.ndarray, rel_est: np.ndarray):
+    """Mean per-pair errors of estimated relative poses: |yaw error| (deg), tilt error (deg: the
+    angle between the true and the estimated z axis, i.e. roll and pitch) and translation error (m)."""
+    E = np.linalg.inv(rel_true) @ rel_est
+    yaw = lambda T: np.arctan2(T[:, 1, 0], T[:, 0, 0])
+    d_yaw = np.degrees(np.abs(np.angle(np.exp(1j * (yaw(rel_est) - yaw(rel_true))))))
+    tilt = np.degrees(np.arccos(np.clip(E[:, 2, 2], -1.0, 1.0)))
+    return float(d_yaw.mean()), float(tilt.mean()), float(np.linalg.norm(E[:, :3, 3], axis=1).mean())
+
+
 def clip_scans(cfg, c: int):
     """Simulate clip ``c``: cropped frames ``[N, 5] = x, y, z, v_r, RCS`` (the frame source's
     columns), ground-truth trajectory ``G [M, 4, 4]`` and per-scan statistics."""
@@ -76,16 +103,18 @@ def clip_scans(cfg, c: int):
     P = sim.T_odom_radar
     G = invert_pose(P[0])[None] @ P
     rel = invert_pose(P[:-1]) @ P[1:]
-    nn = []
+    nn, flat = [], []
     for k in range(0, sim.n_frames - 1, 5):
         b = frames[k + 1][:, :3] @ rel[k][:3, :3].T + rel[k][:3, 3]
         nn.append(_nn_mean(frames[k][:, :3], b))
+        flat.append(_flat_share(frames[k][:, :3]))
     step = np.linalg.norm(rel[:, :3, 3], axis=1)
     yaw = np.degrees(np.abs(np.arctan2(rel[:, 1, 0], rel[:, 0, 0])))
     stats = {"points_raw": float(np.mean(n_raw)), "points_crop": float(np.mean(n_crop)),
              "points_crop_min": int(np.min(n_crop)), "points_crop_max": int(np.max(n_crop)),
              "range_p50": float(np.median(r50)), "range_p95": float(np.median(r95)),
              "moving_share": float(np.mean(moving)), "nn_true_pose_m": float(np.nanmean(nn)),
+             "flat_neighbourhoods": float(np.nanmean(flat)),
              "step_p50_m": float(np.median(step)), "step_p95_m": float(np.percentile(step, 95)),
              "step_max_m": float(step.max()), "yaw_p50_deg": float(np.median(yaw)),
              "yaw_p95_deg": float(np.percentile(yaw, 95)), "static_frames": int(np.sum(step < 0.01)),
@@ -99,6 +128,7 @@ def evaluate_clip(args):
     cfg, c, initial_guess = args
     from fourdrvo.baselines import make_baseline, run_baseline
     from fourdrvo.eval.metrics import relative_errors, zero_motion_floor
+    from fourdrvo.geometry import invert_pose
 
     t0 = time.perf_counter()
     sim, frames, G, stats = clip_scans(cfg, c)
@@ -106,7 +136,8 @@ def evaluate_clip(args):
     zm = zero_motion_floor(G)
     out = {"name": cfg.clip_names()[c], "frames": sim.n_frames, "scene": sim.scene_type,
            "lever_arm": sim.rig.lever_arm, "stats": stats, "zero_motion": (zm.t_rel, zm.r_rel), "methods": {},
-           "sim_s_per_frame": t_sim / sim.n_frames}
+           "sim_s_per_frame": t_sim / sim.n_frames, "per_frame": {}}
+    rel_true = invert_pose(G[:-1]) @ G[1:]
     for m in METHODS:
         run = run_baseline(make_baseline(m), frames, initial_guess=initial_guess)
         P = np.empty((len(frames), 4, 4))
@@ -115,6 +146,7 @@ def evaluate_clip(args):
             P[k + 1] = P[k] @ run.rel[k]
         e = relative_errors(G, P)
         out["methods"][m] = (e.t_rel, e.r_rel)
+        out["per_frame"][m] = per_frame_errors(rel_true, run.rel)
     return out
 
 
@@ -156,18 +188,34 @@ def report(results) -> dict:
     zt = mean([r["zero_motion"][0] for r in results]); zr = mean([r["zero_motion"][1] for r in results])
     print(f"{'zero':10s} {zt:6.3f} {0.93:5.2f} {zt / 0.93 - 1:+6.0%}     {zr:6.3f} {1.30:5.2f} {zr / 1.30 - 1:+6.0%}")
     summary["zero_motion"] = [zt, zr]
-    keys = ("points_crop", "points_raw", "range_p50", "range_p95", "moving_share", "nn_true_pose_m", "step_p50_m",
-            "step_p95_m", "step_max_m", "yaw_p50_deg", "yaw_p95_deg")
+    # ... and the means without that sequence: what the scan matchers do on VoD's typical sequences
+    print("\nmean over clips beside the mean over VoD's test sequences without 19 (same table):")
+    for m in METHODS:
+        t = summary["methods"][m]["t_rel"]; rr = summary["methods"][m]["r_rel"]
+        rows = [v for s, v in zip(VOD_SEQUENCES, PUBLISHED_PER_SEQUENCE[m]) if s != "19"]
+        pt, pr = np.mean(np.array(rows), axis=0)
+        print(f"{m:10s} {t:6.3f} {pt:5.2f} {t / pt - 1:+6.0%}       {rr:6.3f} {pr:5.2f} {rr / pr - 1:+6.0%}")
+        summary["methods"][m].update(published_without_19=[float(pt), float(pr)])
+    # per pair, split into yaw and tilt: a drift rate hides whether errors are heading or roll / pitch
+    print("\nper-frame errors (mean over the pairs of all clips): |yaw error| deg, tilt (roll / pitch) deg, "
+          "translation m")
+    for m in METHODS:
+        y, tl, tr = np.mean([r["per_frame"][m] for r in results], axis=0)
+        print(f"{m:10s} {y:6.3f} {tl:6.3f} {tr:6.3f}")
+        summary["methods"][m].update(per_frame_yaw_deg=float(y), per_frame_tilt_deg=float(tl), per_frame_t_m=float(tr))
+    keys = ("points_crop", "points_raw", "range_p50", "range_p95", "moving_share", "nn_true_pose_m",
+            "flat_neighbourhoods", "step_p50_m", "step_p95_m", "step_max_m", "yaw_p50_deg", "yaw_p95_deg")
     print("\nper-scan statistics (mean of the clips' values):")
     vod = {"points_crop": "~180-300 (examples 181-223)", "points_raw": "242-352 (examples)",
            "range_p50": "18-34", "range_p95": "58-85", "moving_share": "-", "nn_true_pose_m": "-",
+           "flat_neighbourhoods": "-",
            "step_p50_m": "~0.3", "step_p95_m": "0.75", "step_max_m": "1.23", "yaw_p50_deg": "0.09",
            "yaw_p95_deg": "1.66"}
     summary["stats"] = {}
     for k in keys:
         v = mean([r["stats"][k] for r in results])
         summary["stats"][k] = v
-        print(f"  {k:16s} {v:8.3f}   VoD {vod[k]}")
+        print(f"  {k:19s} {v:8.3f}   VoD {vod[k]}")
     print(f"  points_crop range over all scans: {min(r['stats']['points_crop_min'] for r in results)}-"
           f"{max(r['stats']['points_crop_max'] for r in results)}; static frames: "
           f"{sum(r['stats']['static_frames'] for r in results)}")

@@ -228,19 +228,49 @@ def test_synth_writes_a_seeds_file_as_a_test_split(tmp_path):
         load_clip_specs(str(path))
 
 
-def test_calibration_targets_are_the_papers_table():
-    """The calibration script's published means are the means of its per-sequence VoD table (both
-    transcribed from 4DRVO-Net's Table I)."""
+def _calibration_script():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("radar_realism", os.path.join(ROOT, "benchmarks", "radar_realism.py"))
     rr = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rr)
+    return rr
+
+
+def test_calibration_targets_are_the_papers_table():
+    """The calibration script's published means are the means of its per-sequence VoD table (both
+    transcribed from 4DRVO-Net's Table I)."""
+    rr = _calibration_script()
     assert set(rr.PUBLISHED) == set(rr.PUBLISHED_PER_SEQUENCE) == set(rr.METHODS)
     for m, per_seq in rr.PUBLISHED_PER_SEQUENCE.items():
         assert len(per_seq) == len(rr.VOD_SEQUENCES)
         assert np.allclose(np.mean(per_seq, axis=0), rr.PUBLISHED[m], atol=0.006), m
 
+
+
+def test_calibration_diagnostics_flat_neighbourhoods_and_per_frame_errors():
+    """The script's diagnostics: a floor is flat and a tall wall is not (what a plane covariance sees),
+    and per-pair errors split into yaw, tilt and translation."""
+    rr = _calibration_script()
+    rng = np.random.default_rng(0)
+    floor = np.c_[rng.uniform(0, 10, 200), rng.uniform(0, 10, 200), rng.normal(0, 0.01, 200)]
+    wall = np.c_[rng.uniform(0, 10, 200), rng.normal(5, 0.01, 200), rng.uniform(0, 10, 200)]
+    assert rr._flat_share(floor) == 1.0 and rr._flat_share(wall) == 0.0
+    assert np.isnan(rr._flat_share(floor[:5]))
+
+    def pose(yaw_deg, roll_deg=0.0, t=(0.0, 0.0, 0.0)):
+        y, r = np.deg2rad(yaw_deg), np.deg2rad(roll_deg)
+        Rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+        Rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+        T = np.eye(4); T[:3, :3] = Rz @ Rx; T[:3, 3] = t
+        return T
+
+    true = np.stack([pose(1.0, t=(0.4, 0, 0)), pose(179.5, t=(0.4, 0, 0))])
+    est = np.stack([pose(3.0, t=(0.4, 0.3, 0)), pose(-179.5, roll_deg=2.0, t=(0.4, 0, 0))])
+    yaw, tilt, trans = rr.per_frame_errors(true, est)
+    assert yaw == pytest.approx(1.5)          # 2 deg, and 1 deg across the +-180 wrap
+    assert tilt == pytest.approx(1.0)         # the roll of the second pair only
+    assert trans == pytest.approx(0.15, abs=1e-3)
 
 # ---- the calibration mechanisms of the radar model (each does what its profile field says)
 
@@ -304,12 +334,46 @@ def test_specular_scale_scales_the_specular_lobe():
     from fourdrvo.data.synthetic.scene import FACADE
 
     f = _one_face(FACADE)
-    p1, _, _, r1 = _sample_candidates(f, np.random.default_rng(6), 1.0, 0.0, specular_scale=1.0)
-    p2, _, _, r2 = _sample_candidates(f, np.random.default_rng(6), 1.0, 0.0, specular_scale=2.0)
+    p1, _, _, r1, _ = _sample_candidates(f, np.random.default_rng(6), 1.0, 0.0, specular_scale=1.0)
+    p2, _, _, r2, _ = _sample_candidates(f, np.random.default_rng(6), 1.0, 0.0, specular_scale=2.0)
     assert np.array_equal(p1, p2)
     inc = np.degrees(np.arctan2(np.abs(p1[:, 1]), p1[:, 0]))   # the wall x = 10 faces the origin
     assert np.allclose(r2 - r1, 18.0 * np.exp(-(inc / 5.0) ** 2))
     assert (inc < 2.0).any() and (inc > 20.0).any()
+
+
+def test_patch_fading_changes_which_patches_consecutive_scans_see_and_is_inert_when_off():
+    """patch_fading_db f: one fading draw per patch_m of a face and scan, so consecutive scans
+    light different patches of the same surfaces: under the true pose (noise off) a scan's points
+    lie farther from the previous scan's; f = 0 leaves the scan and the random stream as they
+    were, whatever patch_m is."""
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    from fourdrvo.data.synthetic.radar import simulate_scan
+    from fourdrvo.geometry import invert_pose
+
+    sim = ClipSimulator(SynthConfig(n_clips=1, n_frames=12, seed=4), 0, with_images=False)
+
+    def scan(profile, k):
+        return simulate_scan(sim.scene, sim.T_odom_radar[k], sim.v_radar_world[k], float(sim.traj.times[k]),
+                             int(sim.n_target[k]), np.random.default_rng(11 + k), profile, sim.calib,
+                             sim.cfg.image_size)[0][:, :3].astype(np.float64)
+
+    base = replace(sim.profile, clutter_frac=0.0, ghost_frac=0.0, sidelobe_frac=0.0, cluster_mean=0.0,
+                   sigma_range=0.0, sigma_az_deg=0.0, sigma_el_deg=0.0, el_outlier_frac=0.0)
+    assert np.array_equal(scan(base, 3), scan(replace(base, patch_m=7.0), 3))
+
+    def scan_to_scan(profile):
+        d = []
+        for k in range(0, 10, 2):
+            rel = invert_pose(sim.T_odom_radar[k]) @ sim.T_odom_radar[k + 1]
+            d.append(cKDTree(scan(profile, k)).query(scan(profile, k + 1) @ rel[:3, :3].T + rel[:3, 3])[0].mean())
+        return float(np.mean(d))
+
+    plain, faded = scan_to_scan(base), scan_to_scan(replace(base, patch_fading_db=15.0, patch_m=2.5))
+    assert faded > 1.5 * plain, (plain, faded)
 
 
 def test_cluster_mean_adds_angle_peaks_at_the_same_range_and_doppler():

@@ -81,7 +81,13 @@ class RadarProfile:
     range_exponent: float = 1.2
     el_beam_db: float = 12.0           # antenna gain loss (dB) at the edge of the elevation field
     az_beam_db: float = 4.0            # ... and of the azimuth field
-    score_temperature: float = 7.0     # dB scale of the Gumbel fading term
+    score_temperature: float = 7.0     # dB scale of the Gumbel fading term (per candidate)
+    # dB scale of a second Gumbel fading term shared by every candidate of one patch (patch_m of a
+    # face) in a scan: whole reflectors fluctuate from scan to scan (a Swerling I target), so
+    # consecutive scans see different patches of the same surfaces; 0: off (off in the vod profile,
+    # docs/radar-realism.md)
+    patch_fading_db: float = 0.0
+    patch_m: float = 3.0
     density: float = 1.0               # scales the candidate density of every surface
     edge_share: float = 0.2            # share of wall candidates on the walls' vertical edges
     # smooth panels (facades, car bodies) are mirror-like at 77 GHz (roughness << 3.9 mm): this scales
@@ -259,7 +265,8 @@ def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float, edge
                        az_res_deg: float = 1.5, specular_scale: float = 1.0, foliage_depth: float = 0.0,
                        height_spread: float = 1.0, sensor_z: float = 0.5, el_fov_deg: float = 16.0):
     """Fresh random points on the faces: positions (level frame, z above ground), kind, velocity
-    (level frame, 3-vector) and RCS (aspect-dependent).
+    (level frame, 3-vector), RCS (aspect-dependent) and where each sits: (face index, metres along
+    the face).
 
     ``edge_share`` of the facade / fence candidates sit on the surface's vertical edges (window
     reveals, drainpipes, door frames, fence posts: every ``_EDGE_SPACING`` metres from the face's
@@ -342,7 +349,7 @@ def _sample_candidates(f: _Faces, rng: np.random.Generator, density: float, edge
     rcs[corner] += rng.normal(12.0, 5.0, int(corner.sum()))
     rcs[edge] += _EDGE_GAIN - specular_scale * spec[edge, 0] * np.exp(-(inc[edge] / spec[edge, 1]) ** 2) - \
         20.0 * np.log10(np.maximum(cos_i[edge], 0.03)) * 0.5
-    return np.concatenate([xy, z[:, None]], axis=1), kind, vel, rcs
+    return np.concatenate([xy, z[:, None]], axis=1), kind, vel, rcs, (idx, u * L[idx])
 
 
 def _occluded(p: np.ndarray, occ_tall, occ_low, o_z: float, az_fov: float) -> np.ndarray:
@@ -381,7 +388,7 @@ def surface_points(scene: Scene, T_world_sensor: np.ndarray, t: float, rng: np.r
     yaw = float(np.arctan2(T_world_sensor[1, 0], T_world_sensor[0, 0]))
     lev = _Level(o[:2], yaw)
     faces, _, _ = _faces(scene, lev, o[:2], t, max_range)
-    pl, _, _, _ = _sample_candidates(faces, rng, density)
+    pl = _sample_candidates(faces, rng, density)[0]
     pl = pl[np.linalg.norm(pl[:, :2], axis=1) < max_range]
     return np.concatenate([pl[:, :2] @ lev.R.T + o[:2], pl[:, 2:3]], axis=1)
 
@@ -425,7 +432,7 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     az_fov = np.deg2rad(profile.az_fov_deg)
 
     faces, occ_tall, occ_low = _faces(scene, lev, o[:2], t, max_r)
-    pl, kind, vel_l, rcs = _sample_candidates(faces, rng, profile.density, profile.edge_share, profile.az_res_deg,
+    pl, kind, vel_l, rcs, (face, along) = _sample_candidates(faces, rng, profile.density, profile.edge_share, profile.az_res_deg,
                                               profile.specular_scale, profile.foliage_depth,
                                               profile.height_spread, float(o[2]), profile.el_fov_deg)
     ground_z = pl[:, 2].copy()
@@ -445,6 +452,10 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
         profile.az_beam_db * (az[idx] / az_fov) ** 2
     score = rcs[idx] + beam - 10.0 * profile.range_exponent * np.log10(rr[idx]) + \
         profile.score_temperature * rng.gumbel(size=len(idx))
+    if profile.patch_fading_db > 0.0:
+        patch = face[idx] * 1_000_000 + np.floor(along[idx] / profile.patch_m).astype(np.int64)
+        _, which = np.unique(patch, return_inverse=True)
+        score = score + profile.patch_fading_db * rng.gumbel(size=int(which.max()) + 1 if len(which) else 0)[which]
     # one detection per range x azimuth resolution cell: the strongest candidate
     cell = np.floor(rr[idx] / profile.range_res).astype(np.int64) * 100000 + \
         np.floor(np.degrees(az[idx]) / profile.az_res_deg).astype(np.int64)
