@@ -138,6 +138,9 @@ def main() -> None:
     debug = _flag("DEBUG")
     use_cuda = _want_cuda()
     sources = sorted(glob.glob(os.path.join("csrc", "*.cpp")) + glob.glob(os.path.join("csrc", "cpu", "*.cpp")))
+    # the headers too: setuptools' up-to-date rule (FOURDRVO_PACK_PREBUILT) compares sources + depends
+    headers = sorted(glob.glob(os.path.join("csrc", "**", "*.h"), recursive=True) +
+                     glob.glob(os.path.join("csrc", "**", "*.cuh"), recursive=True))
     cxx = ["-O0", "-g"] if debug else ["-O3"]
     # No FMA contraction: CPU and CUDA must compute bit-identical distances so that FPS/KNN indices agree.
     cxx += ["-std=c++20", "-ffp-contract=off", "-fvisibility=hidden"]
@@ -166,7 +169,7 @@ def main() -> None:
         define_macros += [("FOURDRVO_WITH_CUDA", None), ("USE_CUDA", None),
                           ("FOURDRVO_CUDA_ARCHS", f'"{os.environ.get("TORCH_CUDA_ARCH_LIST", "")}"')]
         ext = CUDAExtension(
-            "fourdrvo_ops._C", sources, py_limited_api=True,
+            "fourdrvo_ops._C", sources, depends=headers, py_limited_api=True,
             include_dirs=[os.path.join(ROOT, "csrc")],
             define_macros=define_macros,
             extra_compile_args={"cxx": cxx, "nvcc": nvcc},
@@ -174,7 +177,7 @@ def main() -> None:
         )
     else:
         ext = CppExtension(
-            "fourdrvo_ops._C", sources, py_limited_api=True,
+            "fourdrvo_ops._C", sources, depends=headers, py_limited_api=True,
             include_dirs=[os.path.join(ROOT, "csrc")],
             define_macros=define_macros,
             extra_compile_args={"cxx": cxx},

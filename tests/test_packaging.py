@@ -242,3 +242,17 @@ def test_a_prebuilt_library_is_packed_only_when_asked(monkeypatch):
         pytest.skip("ninja is not installed: torch's build falls back to setuptools' rule anyway")
     assert _build_ext_command(monkeypatch, pack_prebuilt=False).force
     assert not _build_ext_command(monkeypatch, pack_prebuilt=True).force
+
+
+def test_the_extension_depends_on_every_header(monkeypatch):
+    # setuptools' up-to-date rule (FOURDRVO_PACK_PREBUILT) looks at sources + depends only: a header
+    # missing there would let a stale library be packed after that header changed
+    mod = _setup_module()
+    seen = {}
+    monkeypatch.setattr(mod, "setup", lambda **kw: seen.update(kw))
+    monkeypatch.chdir(ROOT)
+    mod.main()
+    (ext,) = seen["ext_modules"]
+    headers = {os.path.relpath(os.path.join(d, f), ROOT) for d, _, fs in os.walk(os.path.join(ROOT, "csrc"))
+               for f in fs if f.endswith((".h", ".cuh"))}
+    assert len(headers) > 5 and set(ext.depends) == headers
