@@ -207,3 +207,35 @@ def test_bench_ops_cpu_puts_peer_over_ours_beside_each_peer_row(peer, op, tmp_pa
     rows = [r for r in json.loads(js.read_text())["rows"] if r["impl"] == peer and "threads=" in r["size"]]
     assert rows, f"no cpu_peers row of {peer}"
     assert all(float(r["peer_over_ours"]) > 0 for r in rows), rows
+
+
+def test_compare_ops_takes_each_sides_best_median_and_marks_slower_rows(tmp_path, capsys):
+    import json
+
+    spec = importlib.util.spec_from_file_location("compare_ops", os.path.join(ROOT, "benchmarks", "compare_ops.py"))
+    cmp_ = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cmp_)
+
+    def result(name, rows):
+        path = tmp_path / name
+        path.write_text(json.dumps({"env": {}, "rows": [
+            {"op": op, "size": size, "scale": "radar", "impl": impl, "median_ms": ms} for op, size, impl, ms in rows]}))
+        return str(path)
+
+    new = [result("n1.json", [("knn", "8x256", "ours", 1.2), ("fps", "8x1024", "ours", 2.0),
+                              ("knn", "8x256", "torch", 9.0), ("gather", "1x64", "ours", 0.5)]),
+           result("n2.json", [("knn", "8x256", "ours", 1.0), ("fps", "8x1024", "ours", 2.2)])]
+    old = [result("o1.json", [("knn", "8x256", "ours", 1.1), ("fps", "8x1024", "ours", 1.8),
+                              ("deform", "1x1", "ours", 3.0)])]
+    assert cmp_.main(["--new", *new, "--old", *old]) == 0
+    out = capsys.readouterr().out
+    knn = next(l for l in out.splitlines() if l.startswith("| knn"))
+    fps = next(l for l in out.splitlines() if l.startswith("| fps"))
+    assert "| 1 | 1.1 | 0.909 |" in knn and "SLOWER" not in knn          # best of 1.2 and 1.0
+    assert "| 2 | 1.8 | 1.111 | SLOWER |" in fps
+    assert "| gather | 1x64 | radar | only in new" in out and "| deform | 1x1 | radar | only in old" in out
+    assert "2 rows compared, 1 more than 5% slower" in out
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert cmp_.main(["--new", str(bad), "--old", *old]) == 2
+    assert "bad.json: not a bench_ops result file" in capsys.readouterr().err
