@@ -267,7 +267,12 @@ def main() -> int:
         specs = specs[:args.clips]
     if args.frames:
         specs = [replace(s, n_frames=min(s.n_frames, args.frames)) for s in specs]
-    cfg = SynthConfig(clip_specs=specs, lidar_points=0, profile=replace(base, **overrides) if overrides else "vod")
+    try:
+        profile = replace(base, **overrides) if overrides else "vod"
+    except ValueError as exc:
+        print(f"radar_realism: error: --set: {exc}", file=sys.stderr)
+        return 2
+    cfg = SynthConfig(clip_specs=specs, lidar_points=0, profile=profile)
     if overrides:
         print("radar profile overrides:", ", ".join(f"{k}={v}" for k, v in overrides.items()))
     t0 = time.perf_counter()

@@ -4,6 +4,7 @@ its seed space, static frames that still see moving traffic, and ``fourdrvo synt
 """
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -247,6 +248,39 @@ def test_calibration_targets_are_the_papers_table():
         assert np.allclose(np.mean(per_seq, axis=0), rr.PUBLISHED[m], atol=0.006), m
 
 
+
+
+@pytest.mark.parametrize("field, value, why", [
+    ("sigma_az_deg", -1.0, "must be >= 0"), ("patch_m", 0.0, "must be > 0"), ("clutter_frac", 1.5, "within [0, 1]"),
+    ("max_range", float("nan"), "finite number"), ("n_fov", (300, 200), "0 <= low <= high"),
+    ("n_fov", (1.5, 3), "two integers"), ("el_fov_deg", 95.0, "half-space")])
+def test_a_radar_profile_names_the_field_it_cannot_use(field, value, why):
+    from dataclasses import replace
+
+    from fourdrvo.data.synthetic.radar import PROFILES
+
+    with pytest.raises(ValueError, match=f"radar profile 'vod': {field} .*{re.escape(why)}"):
+        replace(PROFILES["vod"], **{field: value})
+
+
+def test_per_clip_noise_keeps_shares_within_one():
+    from dataclasses import replace
+
+    from fourdrvo.data.synthetic.generate import random_noise_profile
+    from fourdrvo.data.synthetic.radar import PROFILES
+
+    base = replace(PROFILES["vod"], clutter_frac=0.9, ghost_frac=0.9, sidelobe_frac=0.9, el_outlier_frac=0.9)
+    for seed in range(20):
+        p = random_noise_profile(np.random.default_rng(seed), base)
+        assert max(p.clutter_frac, p.ghost_frac, p.sidelobe_frac, p.el_outlier_frac) <= 1.0
+
+
+def test_calibration_script_refuses_a_bad_override_in_one_line(capsys, monkeypatch):
+    rr = _calibration_script()
+    monkeypatch.setattr("sys.argv", ["radar_realism.py", "--set", "sigma_az_deg=-1"])
+    assert rr.main() == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "sigma_az_deg must be >= 0" in err
 
 def test_calibration_diagnostics_flat_neighbourhoods_and_per_frame_errors():
     """The script's diagnostics: a floor is flat and a tall wall is not (what a plane covariance sees),

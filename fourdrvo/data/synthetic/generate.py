@@ -228,10 +228,12 @@ def random_noise_profile(rng: np.random.Generator, base: RadarProfile) -> RadarP
     """The base profile with this clip's sensor noise levels and false-return rates (a spread
     around the base values: sensors, weather and mounting differ between drives)."""
     f = lambda lo, hi: float(rng.uniform(lo, hi))
+    share = lambda v: min(v, 1.0)       # a base share near 1 stays a share
     return replace(base, sigma_range=base.sigma_range * f(0.7, 1.4), sigma_az_deg=base.sigma_az_deg * f(0.7, 1.4),
                    sigma_el_deg=base.sigma_el_deg * f(0.85, 1.2), sigma_vr=base.sigma_vr * f(0.6, 1.6),
-                   el_outlier_frac=base.el_outlier_frac * f(0.5, 1.5), clutter_frac=base.clutter_frac * f(0.6, 1.6),
-                   ghost_frac=base.ghost_frac * f(0.5, 1.6), sidelobe_frac=base.sidelobe_frac * f(0.5, 1.6),
+                   el_outlier_frac=share(base.el_outlier_frac * f(0.5, 1.5)),
+                   clutter_frac=share(base.clutter_frac * f(0.6, 1.6)),
+                   ghost_frac=share(base.ghost_frac * f(0.5, 1.6)), sidelobe_frac=share(base.sidelobe_frac * f(0.5, 1.6)),
                    score_temperature=base.score_temperature * f(0.8, 1.2))
 
 

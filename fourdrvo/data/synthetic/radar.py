@@ -38,7 +38,7 @@ reported in the radar frame (x forward, y left, z up).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Dict, Tuple
 
 import numpy as np
@@ -108,6 +108,38 @@ class RadarProfile:
     cluster_mean: float = 1.5
     cluster_spread_deg: float = 1.5
     radar_height: float = 0.484        # m above ground (VoD's T_cam_radar and 1.30 m camera height)
+
+    def __post_init__(self) -> None:
+        """ValueError naming the field for a value the simulation cannot use (a profile built in
+        Python or by a calibration run's ``--set``)."""
+        def bad(field, why):
+            raise ValueError(f"radar profile {self.name!r}: {field} {why}, got {getattr(self, field)!r}")
+
+        lo_hi = self.n_fov
+        if (not isinstance(lo_hi, tuple) or len(lo_hi) != 2
+                or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in lo_hi)
+                or not 0 <= lo_hi[0] <= lo_hi[1]):
+            bad("n_fov", "must be two integers 0 <= low <= high")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("name", "n_fov"):
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                bad(f.name, "must be a finite number")
+            if f.name in _POSITIVE and v <= 0:
+                bad(f.name, "must be > 0")
+            if f.name in _FRACTIONS and not 0.0 <= v <= 1.0:
+                bad(f.name, "must be within [0, 1]")
+            if f.name not in _POSITIVE and f.name not in _FRACTIONS and f.name != "radar_height" and v < 0:
+                bad(f.name, "must be >= 0")
+        if self.az_fov_deg > 180.0 or self.el_fov_deg >= 90.0:
+            bad("az_fov_deg" if self.az_fov_deg > 180.0 else "el_fov_deg", "is beyond the half-space")
+
+
+#: RadarProfile fields that must be > 0, and shares within [0, 1] (the rest: >= 0, radar_height any)
+_POSITIVE = frozenset({"max_range", "az_fov_deg", "el_fov_deg", "range_res", "az_res_deg", "patch_m", "density"})
+_FRACTIONS = frozenset({"el_outlier_frac", "clutter_frac", "ghost_frac", "sidelobe_frac", "edge_share",
+                        "height_spread"})
 
 
 PROFILES: Dict[str, RadarProfile] = {
