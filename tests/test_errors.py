@@ -290,6 +290,19 @@ def test_synth_disk_error_at_each_write_is_one_line_naming_the_file(tmp_path, mo
         assert os.strerror(errno.ENOSPC if n % 2 else errno.EROFS) in err
 
 
+
+@pytest.mark.parametrize("args, says", [
+    (["--clips", "-1"], "n_clips: must be an integer >= 1, got -1"),
+    (["--clips", "0"], "n_clips: must be an integer >= 1, got 0"),
+    (["--image-size", "0", "10"], "image_size: expected two integers >= 16 (W, H), got (0, 10)"),
+    (["--workers", "0"], "--workers: expected a positive integer, got 0")])
+def test_synth_refuses_bad_counts_and_sizes_in_one_line_writing_nothing(tmp_path, capsys, args, says):
+    out = tmp_path / "o"
+    assert main(SYNTH + ["--out", str(out)] + args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"fourdrvo synth: error: {says}"
+    assert not out.exists()
+
 def test_demo_disk_error_writing_its_cache_names_the_file_and_keeps_a_complete_cache(tmp_path, monkeypatch, capsys):
     import dataclasses
 

@@ -1,8 +1,10 @@
 """fourdrvo train from the command line: a copied run resumes into its copy, the log header covers
 every column from epoch 1, a broken state file under --resume is one line."""
 import csv
+import dataclasses
 import json
 import os
+import re
 import shutil
 
 import pytest
@@ -59,3 +61,27 @@ def test_a_broken_state_under_resume_is_one_line(trained, tmp_path, capsys):
     assert main(["train", "--resume", str(run3), "--set", "epochs=2", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("fourdrvo train: error: resume: ") and str(p) in err and "\n" not in err
+
+
+
+@pytest.mark.parametrize("key, value, says", [
+    ("epochs", -1, "epochs must be an integer >= 1, got -1"), ("batch_size", 0, "batch_size must be an integer >= 1"),
+    ("lr", -1.0, "lr must be a finite number >= 0"), ("lr", float("inf"), "lr must be a finite number >= 0"),
+    ("lr", "1e-3", "lr must be a finite number >= 0, got '1e-3'"),   # PyYAML reads 1e-3 as a string
+    ("workers", -2, "workers must be an integer >= 0"), ("epochs", True, "epochs must be an integer"),
+    ("grad_clip", -1.0, "grad_clip must be a finite number >= 0")])
+def test_train_config_names_a_number_it_cannot_use(key, value, says):
+    from fourdrvo.train.config import _FLOAT_RANGE, _INT_MIN, TrainConfig
+
+    assert set(_INT_MIN) | set(_FLOAT_RANGE) <= {f.name for f in dataclasses.fields(TrainConfig)}
+    with pytest.raises(ValueError, match=re.escape(f"train config: {says}")):
+        TrainConfig(**{key: value})
+
+
+def test_train_refuses_zero_epochs_in_one_line_before_writing(tmp_path, capsys):
+    data, out = tmp_path / "data", tmp_path / "run"
+    generate_dataset(str(data), SynthConfig(n_clips=1, n_frames=3, seed=1, image_size=(64, 40), lidar_points=0),
+                     progress=False)
+    assert main(["train", "--data", str(data), "--out", str(out), "--set", "epochs=0"]) == 2
+    assert capsys.readouterr().err.strip() == "fourdrvo train: error: train config: epochs must be an integer >= 1, got 0"
+    assert not out.exists()

@@ -46,6 +46,8 @@ def run(args) -> int:
     from fourdrvo.data.vod import VOD_IMAGE_SIZE
 
     # bad arguments and disk errors go to the one error handler of fourdrvo.cli (one line, exit 2)
+    if args.workers < 1:
+        raise ValueError(f"--workers: expected a positive integer, got {args.workers}")
     specs = load_clip_specs(args.testset) if args.testset else None
     cfg = SynthConfig(n_clips=args.clips, n_frames=args.frames, seed=args.seed, profile=args.profile,
                       image_size=tuple(args.image_size) if args.image_size else VOD_IMAGE_SIZE,

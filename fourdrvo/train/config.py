@@ -46,6 +46,21 @@ class TrainConfig:
     cuda_graph: str = "auto"            # auto | on | off: the step replayed from a CUDA graph (captured_step)
     model: Dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
 
+    def __post_init__(self) -> None:
+        """ValueError naming the field for a number training cannot use (a config file or
+        ``--set`` value): counts below their minimum, non-positive rates, non-finite values."""
+        for name, lo in _INT_MIN.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"train config: {name} must be an integer >= {lo}, got {v!r}")
+        for name, positive in _FLOAT_RANGE.items():
+            v = getattr(self, name)
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and \
+                (v > 0 if positive else v >= 0)
+            if not ok:
+                raise ValueError(f"train config: {name} must be a finite number {'> 0' if positive else '>= 0'}, "
+                                 f"got {v!r}")
+
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -56,6 +71,12 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"train config: unknown field(s) {unknown}; known: {sorted(names)}")
         return cls(**d)
+
+
+#: TrainConfig's counts and their minimum; its rates (True: must be > 0, False: >= 0)
+_INT_MIN = {"epochs": 1, "batch_size": 1, "lr_step": 1, "val_every": 1, "workers": 0, "seed": 0,
+            "max_steps_per_epoch": 0, "max_val_pairs": 0}
+_FLOAT_RANGE = {"lr": False, "lr_gamma": True, "weight_decay": False, "grad_clip": False, "time_limit_min": False}
 
 
 def load_config_file(path: str) -> Dict[str, Any]:

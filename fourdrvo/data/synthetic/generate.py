@@ -135,6 +135,13 @@ class SynthConfig:
                              "training / validation data must use seeds below it (allow_test_seeds to override)")
         if self.seed < 0:
             raise ValueError(f"seed: must be >= 0, got {self.seed}")
+        if self.clip_specs is None and (isinstance(self.n_clips, bool) or not isinstance(self.n_clips, int)
+                                        or self.n_clips < 1):
+            raise ValueError(f"n_clips: must be an integer >= 1, got {self.n_clips!r}")
+        size = tuple(self.image_size) if isinstance(self.image_size, (tuple, list)) else ()
+        if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 16 for v in size):
+            raise ValueError(f"image_size: expected two integers >= 16 (W, H), got {self.image_size!r}")
+        self.image_size = size
 
     def frames_of(self, c: int) -> int:
         return self.clip_specs[c].n_frames if self.clip_specs else self.n_frames
