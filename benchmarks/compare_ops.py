@@ -37,17 +37,21 @@ def best_medians(paths: List[str], impl: str) -> Dict[Key, float]:
     return best
 
 
-def compare(new: Dict[Key, float], old: Dict[Key, float], tolerance: float) -> List[str]:
-    """Markdown table lines: one per row on both sides, then the rows on one side only."""
+def compare(new: Dict[Key, float], old: Dict[Key, float], tolerance: float) -> Tuple[List[str], int, int]:
+    """Markdown table lines (one per row on both sides, then the rows on one side only), the
+    number of rows on both sides and of those more than ``tolerance`` slower in ``new``."""
     lines = ["| op | size | scale | new ms | old ms | new / old | |", "|---|---|---|---|---|---|---|"]
-    for key in sorted(set(new) & set(old)):
+    both = sorted(set(new) & set(old))
+    slower = 0
+    for key in both:
         ratio = new[key] / old[key] if old[key] > 0 else float("inf")
+        slower += ratio > 1.0 + tolerance
         mark = "SLOWER" if ratio > 1.0 + tolerance else ""
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {new[key]:.4g} | {old[key]:.4g} | {ratio:.3f} | {mark} |")
     for side, a, b in (("new", new, old), ("old", old, new)):
         for key in sorted(set(a) - set(b)):
             lines.append(f"| {key[0]} | {key[1]} | {key[2]} | only in {side} | | | |")
-    return lines
+    return lines, len(both), slower
 
 
 def main(argv=None) -> int:
@@ -62,11 +66,9 @@ def main(argv=None) -> int:
     except (OSError, ValueError) as exc:
         print(f"compare_ops: error: {exc}", file=sys.stderr)
         return 2
-    lines = compare(new, old, args.tolerance)
+    lines, n_both, slower = compare(new, old, args.tolerance)
     print("\n".join(lines))
-    both = [k for k in new if k in old]
-    slower = sum(1 for k in both if new[k] / old[k] > 1.0 + args.tolerance)
-    print(f"\n{len(both)} rows compared, {slower} more than {args.tolerance:.0%} slower than the old tree")
+    print(f"\n{n_both} rows compared, {slower} more than {args.tolerance:.0%} slower than the old tree")
     return 0
 
 

@@ -75,7 +75,9 @@ def _flat_share(points: np.ndarray, k: int = 8) -> float:
 def per_frame_errors(rel_true: np.ndarray, rel_est: np.ndarray):
     """Mean per-pair errors of estimated relative poses: |yaw error| (deg), tilt error (deg: the
     angle between the true and the estimated z axis, i.e. roll and pitch) and translation error (m)."""
-    E = np.linalg.inv(rel_true) @ rel_est
+    from fourdrvo.geometry import invert_pose
+
+    E = invert_pose(rel_true) @ rel_est
     yaw = lambda T: np.arctan2(T[:, 1, 0], T[:, 0, 0])
     d_yaw = np.degrees(np.abs(np.angle(np.exp(1j * (yaw(rel_est) - yaw(rel_true))))))
     tilt = np.degrees(np.arccos(np.clip(E[:, 2, 2], -1.0, 1.0)))

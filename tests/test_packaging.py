@@ -222,7 +222,11 @@ def test_an_old_library_beside_the_abi3_one_is_named(tmp_path):
 
 
 def _build_ext_command(monkeypatch, pack_prebuilt):
+    import torch.utils.cpp_extension as cpp_extension
     from setuptools import Distribution
+
+    # torch forces the build only on its ninja path: take that path whether ninja is installed or not
+    monkeypatch.setattr(cpp_extension, "is_ninja_available", lambda: True)
 
     if pack_prebuilt:
         monkeypatch.setenv("FOURDRVO_PACK_PREBUILT", "1")
@@ -236,10 +240,6 @@ def _build_ext_command(monkeypatch, pack_prebuilt):
 def test_a_prebuilt_library_is_packed_only_when_asked(monkeypatch):
     # torch's ninja build forces every extension to build; a library seeded by tools/test_wheel.sh
     # has no object files beside it, so only setuptools' own up-to-date rule can keep it
-    from torch.utils.cpp_extension import is_ninja_available
-
-    if not is_ninja_available():
-        pytest.skip("ninja is not installed: torch's build falls back to setuptools' rule anyway")
     assert _build_ext_command(monkeypatch, pack_prebuilt=False).force
     assert not _build_ext_command(monkeypatch, pack_prebuilt=True).force
 

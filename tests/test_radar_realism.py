@@ -253,7 +253,7 @@ def test_calibration_targets_are_the_papers_table():
 @pytest.mark.parametrize("field, value, why", [
     ("sigma_az_deg", -1.0, "must be >= 0"), ("patch_m", 0.0, "must be > 0"), ("clutter_frac", 1.5, "within [0, 1]"),
     ("max_range", float("nan"), "finite number"), ("n_fov", (300, 200), "0 <= low <= high"),
-    ("n_fov", (1.5, 3), "two integers"), ("el_fov_deg", 95.0, "half-space")])
+    ("n_fov", (1.5, 3), "two integers"), ("el_fov_deg", 95.0, "must be < 90"), ("az_fov_deg", 200.0, "must be <= 180")])
 def test_a_radar_profile_names_the_field_it_cannot_use(field, value, why):
     from dataclasses import replace
 

@@ -139,9 +139,10 @@ class SynthConfig:
                                         or self.n_clips < 1):
             raise ValueError(f"n_clips: must be an integer >= 1, got {self.n_clips!r}")
         size = tuple(self.image_size) if isinstance(self.image_size, (tuple, list)) else ()
-        if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 16 for v in size):
+        if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 16
+                                     for v in size):
             raise ValueError(f"image_size: expected two integers >= 16 (W, H), got {self.image_size!r}")
-        self.image_size = size
+        self.image_size = (int(size[0]), int(size[1]))
 
     def frames_of(self, c: int) -> int:
         return self.clip_specs[c].n_frames if self.clip_specs else self.n_frames

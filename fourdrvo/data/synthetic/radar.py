@@ -132,8 +132,10 @@ class RadarProfile:
                 bad(f.name, "must be within [0, 1]")
             if f.name not in _POSITIVE and f.name not in _FRACTIONS and f.name != "radar_height" and v < 0:
                 bad(f.name, "must be >= 0")
-        if self.az_fov_deg > 180.0 or self.el_fov_deg >= 90.0:
-            bad("az_fov_deg" if self.az_fov_deg > 180.0 else "el_fov_deg", "is beyond the half-space")
+        if self.az_fov_deg > 180.0:
+            bad("az_fov_deg", "must be <= 180 (a half-angle)")
+        if self.el_fov_deg >= 90.0:
+            bad("el_fov_deg", "must be < 90 (a half-angle)")
 
 
 #: RadarProfile fields that must be > 0, and shares within [0, 1] (the rest: >= 0, radar_height any)
