@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
-# Compile every CUDA source to an object file without a GPU (CI has nvcc but no device), so CUDA
-# code that does not compile never lands. The kernels use only the LibTorch stable ABI headers
-# (header-only, shipped by the CPU torch wheel too), with the flags setup.py gives them.
+# Compile every CUDA source to an object file without a GPU (CI has nvcc but no device), and check
+# the C++ sources as a CUDA build sees them (FOURDRVO_WITH_CUDA: code a CPU-only build skips), so
+# code that does not compile for CUDA never lands. The sources use only the LibTorch stable ABI
+# headers (header-only, shipped by the CPU torch wheel too), with the flags setup.py gives them.
+# TORCH_INCLUDE checks them against another release's headers (tools/cross_torch_check.sh does
+# that for every supported torch).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 NVCC=${NVCC:-nvcc}
-TORCH_INC=$(python -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'include'))")
+# TORCH_INCLUDE: another torch's include folder (e.g. the oldest supported release's, unpacked from its wheel)
+TORCH_INC=${TORCH_INCLUDE:-$(python -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'include'))")}
 OUT=${OUT_DIR:-build/cuda-compile-check}
 # the stable ABI version setup.py targets (STABLE_ABI_TARGET), read from setup.py so the two cannot differ
 TARGET=$(python -c "import importlib.util as u; s = u.spec_from_file_location('s', 'setup.py'); m = u.module_from_spec(s); s.loader.exec_module(m); print(m.STABLE_ABI_TARGET)")
@@ -30,5 +34,23 @@ for f in "${files[@]}"; do
   fi
 done
 for p in "${pids[@]}"; do wait "$p" || status=1; done
+# the C++ sources with the CUDA build's macros: a syntax and type check, no object
+PY_INC=$(python -c "import sysconfig; print(sysconfig.get_paths()['include'])")
+LIMITED=$(python -c "import importlib.util as u; s = u.spec_from_file_location('s', 'setup.py'); m = u.module_from_spec(s); s.loader.exec_module(m); print(m.PY_LIMITED_API)")
+cxx_files=(csrc/*.cpp csrc/cpu/*.cpp)
+pids=()
+for f in "${cxx_files[@]}"; do
+  (
+    "${CXX:-g++}" -fsyntax-only -std=c++20 -fvisibility=hidden -DFOURDRVO_WITH_CUDA -DUSE_CUDA -DTORCH_TARGET_VERSION="$TARGET" \
+      -DPy_LIMITED_API="$LIMITED" -DTORCH_VERSION_BUILT='"check"' -DFOURDRVO_CUDA_ARCHS='"9.0"' \
+      -Icsrc -I"$TORCH_INC" -I"$PY_INC" "$f" && echo "checked $f"
+  ) &
+  pids+=($!)
+  if (( ${#pids[@]} >= ${MAX_JOBS:-2} )); then
+    wait "${pids[0]}" || status=1
+    pids=("${pids[@]:1}")
+  fi
+done
+for p in "${pids[@]}"; do wait "$p" || status=1; done
 if (( status != 0 )); then echo "CUDA compile check FAILED" >&2; exit 1; fi
-echo "CUDA compile check: all ${#files[@]} files compiled"
+echo "CUDA compile check: all ${#files[@]} CUDA files compiled, all ${#cxx_files[@]} C++ files checked (torch headers: $TORCH_INC)"

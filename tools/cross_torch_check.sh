@@ -2,7 +2,9 @@
 # One build, every torch: build ONE CPU wheel against the torch installed here, then install that
 # same wheel into a fresh venv per torch release (TORCHES, default 2.11.0 2.12.1 2.14.1, plus the
 # building torch itself) and run the op tests there against the installed package, as
-# tools/test_wheel.sh does for the building torch. The venvs are made one at a time and deleted
+# tools/test_wheel.sh does for the building torch; and compile every source against each release's
+# headers (tools/check_cuda_compiles.sh with TORCH_INCLUDE): what a build on that torch, such as
+# the CUDA build on a GPU machine, compiles. The venvs are made one at a time and deleted
 # after use (a CUDA torch from PyPI with its nvidia-* wheels is several GB). A release that cannot
 # be installed here is reported as such and counted as not checked; the script fails unless every
 # release passed.
@@ -61,6 +63,21 @@ for v in $torches $torch_built; do
     result[$v]="passed"
   else
     result[$v]="FAILED (tests)"
+  fi
+  # The sources too must build against this release (a CUDA build compiles them against the
+  # installed torch's headers): every CUDA and C++ source against torch v's headers, no GPU needed.
+  inc=$("$venv/bin/python" -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'include'))")
+  if command -v nvcc >/dev/null 2>&1; then
+    if TORCH_INCLUDE="$inc" OUT_DIR="$tmp/compile-$v" tools/check_cuda_compiles.sh 2>&1 | tail -n 25 | tee -a "$log" \
+        | grep -q "^CUDA compile check: all"; then
+      say "the sources compile against torch $v's headers"
+    else
+      say "FAILED: the sources do not compile against torch $v's headers"
+      result[$v]="FAILED (sources against its headers)"
+    fi
+  else
+    say "NOT CHECKED: no nvcc here, the sources were not compiled against torch $v's headers"
+    result[$v]="${result[$v]}, sources not compiled (no nvcc)"
   fi
   rm -rf "$venv"
 done

@@ -16,7 +16,8 @@
 #               the one before a port, carried in) in one call: OLD_TREE is built in place, then each
 #               tree's own benchmarks/bench_ops.py --quick runs OLDBENCH_REPEATS times (default 2),
 #               alternating new and old; benchmarks/compare_ops.py prints new / old per row
-#               (BENCH_OPS_ARGS adds options)               -> $OUT/oldbench/, $OUT/oldbench.log
+#               (BENCH_OPS_ARGS adds options; OLD_BUILD=0: OLD_TREE's in-place library as carried, no
+#               build)                                                       -> $OUT/oldbench/, $OUT/oldbench.log
 #   synth       benchmarks/bench_synth.py with SYNTH_BENCH_WORKERS (default: every core) workers on
 #               as many clips of SYNTH_BENCH_FRAMES (default 40) frames  -> $OUT/bench_synth.log
 #   peers       ../shared/peers/bench_side_by_side.py (fourdrvo_ops against pointnet2_ops and
@@ -115,8 +116,12 @@ if has oldbench; then
   else
     mkdir -p "$OUT/oldbench"
     new_tree=$(pwd); old_tree=$(cd "$OLD_TREE" && pwd)
-    (cd "$old_tree" && timeout "$T_BUILD" python setup.py build_ext --inplace) > "$OUT/oldbench/build-old.log" 2>&1
-    stamp "oldbench: built $old_tree exit=$?"
+    if [ "${OLD_BUILD:-1}" = 1 ]; then
+      (cd "$old_tree" && timeout "$T_BUILD" python setup.py build_ext --inplace) > "$OUT/oldbench/build-old.log" 2>&1
+      stamp "oldbench: built $old_tree exit=$?"
+    else
+      stamp "oldbench: OLD_BUILD=0, $old_tree's library as carried: $(cd "$old_tree" && ls fourdrvo_ops/*.so 2>&1)"
+    fi
     for i in $(seq 1 "${OLDBENCH_REPEATS:-2}"); do
       for side in new old; do
         tree=$new_tree; [ $side = old ] && tree=$old_tree

@@ -150,7 +150,7 @@ inline void check_softmax_aggregate_args(const Tensor& scores, const Tensor& val
   check_float(values, "values");
   check_same_device(scores, "scores", values, "values");
   check_same_dtype(scores, "scores", values, "values");
-  FDR_CHECK_VALUE(scores.sizes() == values.sizes(), "values: expected the shape of scores ", describe(scores),
+  FDR_CHECK_VALUE(same_sizes(scores.sizes(), values.sizes()), "values: expected the shape of scores ", describe(scores),
                     ", got ", describe(values));
   if (idx.has_value()) {
     check_dim(*idx, 3, "idx", "[B, N, K]");

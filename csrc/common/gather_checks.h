@@ -24,7 +24,7 @@ inline void check_gather_backward_args(const Tensor& grad, const Tensor& idx, in
   check_float(grad, "grad_out");
   check_same_device(grad, "grad_out", idx, "idx");
   FDR_CHECK_VALUE(idx.dim() >= 1, "idx: expected at least 1 dims, got ", describe(idx));
-  FDR_CHECK_VALUE(grad.dim() == idx.dim() + 1 && grad.sizes().slice(0, idx.dim()) == idx.sizes(),
+  FDR_CHECK_VALUE(grad.dim() == idx.dim() + 1 && same_sizes(grad.sizes().slice(0, idx.dim()), idx.sizes()),
                     "grad_out: expected shape idx.shape + [C], got ", describe(grad), " for idx ", describe(idx));
   FDR_CHECK_VALUE(n >= 0, "n: must be >= 0, got ", n);
 }

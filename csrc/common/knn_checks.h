@@ -31,7 +31,7 @@ inline void check_knn_backward_args(const Tensor& grad, const Tensor& query, con
                                     const Tensor& idx) {
   check_dim(idx, 3, "idx", "[B, M, k]");
   check_index(idx, "idx");
-  FDR_CHECK_VALUE(grad.sizes() == idx.sizes(), "grad_dist2: expected the shape of idx, got ", describe(grad));
+  FDR_CHECK_VALUE(same_sizes(grad.sizes(), idx.sizes()), "grad_dist2: expected the shape of idx, got ", describe(grad));
   FDR_CHECK_VALUE(idx.size(0) == query.size(0) && idx.size(1) == query.size(1), "idx: expected shape [B=",
                     query.size(0), ", M=", query.size(1), ", k], got ", describe(idx));
   check_same_device(query, "query", idx, "idx");

@@ -34,6 +34,11 @@
 #include <string>
 #include <vector>
 
+// torch 2.11's stable headers spell it TORCH_ERROR_CODE_CHECK; the STABLE_ name came later.
+#ifndef STABLE_TORCH_ERROR_CODE_CHECK
+#define STABLE_TORCH_ERROR_CODE_CHECK(call) TORCH_ERROR_CODE_CHECK(call)
+#endif
+
 namespace fourdrvo {
 
 using Tensor = torch::stable::Tensor;
@@ -42,6 +47,14 @@ using ScalarType = torch::headeronly::ScalarType;
 using IntArrayRef = torch::headeronly::IntHeaderOnlyArrayRef;
 using Half = torch::headeronly::Half;
 using BFloat16 = torch::headeronly::BFloat16;
+
+// Element-wise: torch 2.11's HeaderOnlyArrayRef has no operator==.
+inline bool same_sizes(IntArrayRef a, IntArrayRef b) {
+  if (a.size() != b.size()) return false;
+  for (size_t i = 0; i < a.size(); ++i)
+    if (a[i] != b[i]) return false;
+  return true;
+}
 
 inline constexpr ScalarType kFloat = ScalarType::Float;
 inline constexpr ScalarType kDouble = ScalarType::Double;
