@@ -50,6 +50,27 @@ def test_a_copied_run_resumes_into_its_copy(trained):
     assert rows[1][v] != "" and rows[2][v] == "" and rows[3][v] != ""
     scores = {int(r[0]): float(r[v]) for r in rows[1:] if r[v]}
     assert json.load(open(run2 / "checkpoints" / "best.json"))["epoch"] == min(scores, key=scores.get)
+    # the curves of the whole log, the epoch before the resume included
+    png = run2 / "curves.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not [f for f in os.listdir(run2) if f.startswith(".") or f.endswith(".tmp")]
+
+
+def test_training_curves_draw_every_epoch_and_leave_gaps_where_validation_was_skipped():
+    import numpy as np
+    from fourdrvo.eval.plots import training_curves_figure
+
+    rows = [{"epoch": 1, "lr": 1e-3, "train_loss": -1.0, "val_t_rel": 0.3, "val_r_rel": 0.5, "val_score": 0.8},
+            {"epoch": 2, "lr": 1e-3, "train_loss": -2.0},
+            {"epoch": 3, "lr": 1e-4, "train_loss": -3.0, "val_t_rel": 0.2, "val_r_rel": 0.4, "val_score": 0.6}]
+    fig = training_curves_figure(rows)
+    lines = {ln.get_label(): ln for ax in fig.axes for ln in ax.get_lines()}
+    assert list(lines["train_loss"].get_xdata()) == [1, 2, 3]
+    score = np.asarray(lines["val_score"].get_ydata(), dtype=float)
+    assert score[0] == 0.8 and np.isnan(score[1]) and score[2] == 0.6
+    assert "best epoch 3" in lines
+    with pytest.raises(ValueError, match="no epoch rows"):
+        training_curves_figure([])
 
 
 def test_a_broken_state_under_resume_is_one_line(trained, tmp_path, capsys):

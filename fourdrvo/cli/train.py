@@ -89,7 +89,12 @@ def run(args) -> int:
         last = res["history"][-1]
         print(f"trained to epoch {last['epoch']}: " + ", ".join(
             f"{k}={v:.4g}" for k, v in last.items() if isinstance(v, float)))
-    print(f"run directory: {res['run_dir']} (checkpoints/last.json, best.json, log.csv)")
+    if res["log"]:
+        from fourdrvo.eval.plots import plot_training_curves
+
+        plot_training_curves(res["log"], os.path.join(res["run_dir"], "curves.png"),
+                             title=os.path.basename(os.path.normpath(res["run_dir"])))
+    print(f"run directory: {res['run_dir']} (checkpoints/last.json, best.json, log.csv, curves.png)")
     if torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()
     return 0

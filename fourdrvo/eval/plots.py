@@ -184,3 +184,55 @@ def plot_confidence_overlay(image, uv, confidence, path: PathLike, depth=None, t
     if title:
         ax.set_title(title)
     return save_figure(fig, path)
+
+
+# The columns of a training log (fourdrvo.train.state.LOG_COLUMNS) each curve panel draws.
+TRAINING_CURVES = (("training loss", ("train_loss",)),
+                   ("loss terms (train and validation)", ("train_L_t", "val_L_t", "train_L_e", "val_L_e")),
+                   ("validation drift", ("val_t_rel", "val_r_rel", "val_score")),
+                   ("learning rate", ("lr",)))
+
+
+def training_curves_figure(rows: Sequence[Mapping[str, object]], title: str = ""):
+    """Loss and validation curves over the epochs of a training log (rows of ``log.jsonl``: one
+    mapping per epoch with an ``epoch`` key and any of the :data:`TRAINING_CURVES` columns). A
+    column missing from a row (an epoch without validation under ``val_every``) or not finite is
+    a gap in its curve; the best epoch (lowest ``val_score``) is marked. ValueError for no rows."""
+    rows = list(rows)
+    if not rows:
+        raise ValueError("training log: no epoch rows to plot")
+    epochs = np.array([float(r["epoch"]) for r in rows])
+
+    def column(key):
+        vals = []
+        for r in rows:
+            v = r.get(key)
+            vals.append(float(v) if isinstance(v, (int, float)) and math.isfinite(v) else np.nan)
+        return np.array(vals)
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    scores = column("val_score")
+    best = int(np.nanargmin(scores)) if np.isfinite(scores).any() else None
+    for ax, (label, keys) in zip(axes.ravel(), TRAINING_CURVES):
+        for key in keys:
+            y = column(key)
+            if np.isfinite(y).any():
+                ax.plot(epochs, y, marker=".", label=key)
+        if best is not None:
+            ax.axvline(epochs[best], color="0.6", linestyle=":", label=f"best epoch {epochs[best]:g}")
+        if key == "lr" and np.nanmin(column("lr")) > 0:
+            ax.set_yscale("log")
+        ax.set_title(label)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("epoch")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_training_curves(rows: Sequence[Mapping[str, object]], path: PathLike, title: str = "") -> Path:
+    """:func:`training_curves_figure` saved to ``path`` (PNG, atomically)."""
+    return save_figure(training_curves_figure(rows, title), path)

@@ -155,7 +155,8 @@ def make_optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Opti
 
 
 def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
-    """Run training; returns the history (a list of per-epoch rows) and the run directory."""
+    """Run training; returns the history (this call's per-epoch rows), the log (every epoch's row, also
+    those before a resume), the run directory and the model."""
     from tqdm import tqdm
 
     from fourdrvo.model.checkpoint import load_checkpoint
@@ -270,4 +271,5 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
                     print(f"time limit: stopping after epoch {epoch} of {cfg.epochs} ({spent / 60:.1f} of "
                           f"{cfg.time_limit_min:g} min spent); continue with --resume {run_dir}", flush=True)
                 break
-    return {"history": history, "run_dir": run_dir, "model": model}
+    # log: every epoch row of the run (also those before a resume), on the main process only
+    return {"history": history, "log": list(rows) if info.main else [], "run_dir": run_dir, "model": model}
