@@ -256,3 +256,13 @@ def test_the_extension_depends_on_every_header(monkeypatch):
     headers = {os.path.relpath(os.path.join(d, f), ROOT) for d, _, fs in os.walk(os.path.join(ROOT, "csrc"))
                for f in fs if f.endswith((".h", ".cuh"))}
     assert len(headers) > 5 and set(ext.depends) == headers
+
+
+def test_setup_constants_prints_what_setup_py_defines():
+    setup = _setup_module()
+    tool = os.path.join(ROOT, "tools", "setup_constants.py")
+    out = subprocess.run([sys.executable, tool, "STABLE_ABI_TARGET", "STABLE_ABI_MIN", "PY_LIMITED_API"],
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out == [setup.STABLE_ABI_TARGET, ".".join(map(str, setup.STABLE_ABI_MIN)), setup.PY_LIMITED_API]
+    bad = subprocess.run([sys.executable, tool, "NO_SUCH_NAME"], capture_output=True, text=True)
+    assert bad.returncode != 0 and bad.stderr.strip() == "setup.py defines no NO_SUCH_NAME"

@@ -12,7 +12,7 @@ NVCC=${NVCC:-nvcc}
 TORCH_INC=${TORCH_INCLUDE:-$(python -c "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'include'))")}
 OUT=${OUT_DIR:-build/cuda-compile-check}
 # the stable ABI version setup.py targets (STABLE_ABI_TARGET), read from setup.py so the two cannot differ
-TARGET=$(python -c "import importlib.util as u; s = u.spec_from_file_location('s', 'setup.py'); m = u.module_from_spec(s); s.loader.exec_module(m); print(m.STABLE_ABI_TARGET)")
+TARGET=$(python tools/setup_constants.py STABLE_ABI_TARGET)
 mkdir -p "$OUT"
 status=0
 pids=()
@@ -36,7 +36,7 @@ done
 for p in "${pids[@]}"; do wait "$p" || status=1; done
 # the C++ sources with the CUDA build's macros: a syntax and type check, no object
 PY_INC=$(python -c "import sysconfig; print(sysconfig.get_paths()['include'])")
-LIMITED=$(python -c "import importlib.util as u; s = u.spec_from_file_location('s', 'setup.py'); m = u.module_from_spec(s); s.loader.exec_module(m); print(m.PY_LIMITED_API)")
+LIMITED=$(python tools/setup_constants.py PY_LIMITED_API)
 cxx_files=(csrc/*.cpp csrc/cpu/*.cpp)
 pids=()
 for f in "${cxx_files[@]}"; do
