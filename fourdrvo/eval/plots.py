@@ -220,7 +220,7 @@ def training_curves_figure(rows: Sequence[Mapping[str, object]], title: str = ""
                 ax.plot(epochs, y, marker=".", label=key)
         if best is not None:
             ax.axvline(epochs[best], color="0.6", linestyle=":", label=f"best epoch {epochs[best]:g}")
-        if key == "lr" and np.nanmin(column("lr")) > 0:
+        if keys == ("lr",) and np.nanmin(column("lr")) > 0:
             ax.set_yscale("log")
         ax.set_title(label)
         ax.grid(True, alpha=0.3)
