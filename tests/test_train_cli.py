@@ -73,6 +73,32 @@ def test_training_curves_draw_every_epoch_and_leave_gaps_where_validation_was_sk
         training_curves_figure([])
 
 
+def test_a_resume_with_nothing_left_to_train_is_one_line_and_writes_nothing(trained, tmp_path, capsys):
+    # epochs at or below the run's last epoch used to train nothing and exit 0
+    _, run = trained
+    run4 = tmp_path / "run4"
+    shutil.copytree(run, run4, symlinks=True)
+    before = {f: (run4 / f).read_bytes() for f in ("config.json", "log.csv")}
+    assert main(["train", "--resume", str(run4), "--set", "epochs=1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("fourdrvo train: error: epochs: the resumed run is already at epoch 1 of 1; nothing to train "
+                   "(--set epochs=N with N > 1 continues it)")
+    assert {f: (run4 / f).read_bytes() for f in before} == before
+
+
+def test_a_config_file_beside_resume_is_refused_before_it_replaces_the_run_settings(trained, tmp_path, capsys):
+    # --config used to replace the stored settings (a file with epochs 24 / lr_step 8 turned a run of
+    # epochs 120 / lr_step 40 into one that stopped at once, or changed its schedule)
+    root, run = trained
+    run5 = tmp_path / "run5"
+    shutil.copytree(run, run5, symlinks=True)
+    assert main(["train", "--config", str(root / "cfg.json"), "--resume", str(run5), "--set", "epochs=2",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fourdrvo train: error: --config: a resumed run keeps the settings in its config.json")
+    assert json.load(open(run5 / "checkpoints" / "last.json"))["epoch"] == 1
+
+
 def test_a_broken_state_under_resume_is_one_line(trained, tmp_path, capsys):
     _, run = trained
     run3 = tmp_path / "run3"

@@ -76,7 +76,7 @@ if has build; then
 fi
 
 if has tests; then
-  timeout "$T_TESTS" python -m pytest -q -rA -p no:cacheprovider -m cuda --maxfail=30 > "$OUT/pytest.log" 2>&1
+  timeout "$T_TESTS" python -m pytest -v -rfE -p no:cacheprovider -m cuda --maxfail=30 > "$OUT/pytest.log" 2>&1
   stamp "pytest -m cuda exit=$? (124 = time limit): $(tail -1 "$OUT/pytest.log")"
   grep -E "^(FAILED|ERROR)" "$OUT/pytest.log" | head -30
 fi
@@ -148,7 +148,9 @@ fi
 if has peers; then
   PEERS_DIR=${PEERS_DIR:-../shared/peers}
   if [ -f "$PEERS_DIR/bench_side_by_side.py" ]; then
-    timeout "$T_PEERS" python "$PEERS_DIR/bench_side_by_side.py" ${PEERS_ARGS:-} > "$OUT/peers.log" 2>&1
+    # a script's own folder, not the working directory, is on its sys.path: name this tree's ops
+    PYTHONPATH=$(pwd)${PYTHONPATH:+:$PYTHONPATH} timeout "$T_PEERS" python "$PEERS_DIR/bench_side_by_side.py" \
+      ${PEERS_ARGS:-} > "$OUT/peers.log" 2>&1
     stamp "peers exit=$?"
     grep -E "^\| " "$OUT/peers.log" | head -40
   else
@@ -173,8 +175,9 @@ if has train; then
   pids=()
   for v in ${TRAIN_VARIANTS:-4drvo-net:}; do
     name=${v%%:*}; sets=${v#*:}; run="$TRAIN_DIR/$name"
-    args=(--config "${TRAIN_CONFIG:-configs/train_synthetic.yaml}" --data "$data" --out "$run" --device cuda
-          --no-progress --set "time_limit_min=$TRAIN_MINUTES")
+    args=(--data "$data" --out "$run" --device cuda --no-progress --set "time_limit_min=$TRAIN_MINUTES")
+    # A resumed run keeps the settings in its config.json (fourdrvo train refuses --config beside --resume)
+    [ -f "$run/checkpoints/last.json" ] || args=(--config "${TRAIN_CONFIG:-configs/train_synthetic.yaml}" "${args[@]}")
     IFS=',' read -ra kv <<< "$sets${TRAIN_SETS:+,$TRAIN_SETS}"
     for kv1 in "${kv[@]}"; do [ -n "$kv1" ] && args+=(--set "$kv1"); done
     # Continue an interrupted run exactly (weights, optimizer, schedule, RNG) when it has a checkpoint.

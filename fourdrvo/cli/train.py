@@ -44,6 +44,11 @@ def add_arguments(parser) -> None:
 
 def config_from_args(args) -> TrainConfig:
     d = TrainConfig().to_dict()
+    if args.config and args.resume:
+        # The file would silently replace the run's own settings (epochs, schedule, model), and a
+        # resume is only exact with those.
+        raise ValueError("--config: a resumed run keeps the settings in its config.json; "
+                         "change one with --set KEY=VALUE (e.g. --set epochs=N)")
     if args.config:
         file_d = load_config_file(args.config)
         model_over = file_d.pop("model", {}) or {}
@@ -52,7 +57,7 @@ def config_from_args(args) -> TrainConfig:
     if args.resume:
         run = run_dir_of(find_checkpoint(args.resume))
         run_cfg = os.path.join(run, "config.json")
-        if not args.config and os.path.isfile(run_cfg):
+        if os.path.isfile(run_cfg):
             # The stored out path is the directory the run was started in: a copied run continues in
             # the copy.
             d.update({k: v for k, v in load_config_file(run_cfg).items() if k != "out"})

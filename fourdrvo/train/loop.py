@@ -189,6 +189,9 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> Dict[str, Any]:
         load_checkpoint(stem + ".safetensors", model=model, device=device)
         state = load_training_state(stem)
         start_epoch = int(state["epoch"])
+        if start_epoch >= cfg.epochs:
+            raise ValueError(f"epochs: the resumed run is already at epoch {start_epoch} of {cfg.epochs}; "
+                             f"nothing to train (--set epochs=N with N > {start_epoch} continues it)")
         run_dir = run_dir_of(stem)
         if cfg.out and os.path.abspath(cfg.out) != run_dir:
             raise ValueError(f"out: a resumed run continues in its own directory {run_dir}, not {cfg.out} "
