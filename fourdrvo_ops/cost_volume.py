@@ -20,7 +20,7 @@ from torch import nn
 
 from . import _validate as V
 from ._autocast import autocast_off
-from ._errors import call
+from ._call import call
 from ._loader import require_kernels
 
 __all__ = ["cost_volume_preact", "cost_volume_first_layer", "softmax_aggregate", "geometric_code",

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from . import _validate as V
-from ._errors import call
+from ._call import call
 from ._loader import require_kernels
 
 __all__ = ["deform_sample"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _validate as V
-from ._errors import call
+from ._call import call
 from ._loader import require_kernels
 
 __all__ = ["gather", "weighted_gather_sum"]

@@ -6,7 +6,7 @@ from typing import Optional, Tuple
 import torch
 
 from . import _validate as V
-from ._errors import call
+from ._call import call
 from ._loader import require_kernels
 
 __all__ = ["knn"]

@@ -90,6 +90,18 @@ def test_l2_gather_ceiling_cpu_smoke_run(tmp_path):
     assert len(rows) == 2 and all(r["median_ms"] > 0 and r["effective_TB_per_s"] > 0 for r in rows), rows
 
 
+def test_call_overhead_cpu_smoke_run(tmp_path):
+    """The call-overhead benchmark times every op both ways and writes one row per op."""
+    import json
+
+    from benchmarks import bench_call_overhead
+    assert bench_call_overhead.main(["--repeats", "1", "--calls", "3", "--out", str(tmp_path)]) == 0
+    (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
+    rows = json.loads(js.read_text())["rows"]
+    assert {r["op"] for r in rows} >= {"gather", "knn", "cost_volume_first_layer", "deform_sample"}
+    assert all(r["public_us"] > 0 and r["through_autograd_us"] > 0 for r in rows), rows
+
+
 def test_environment_commit_override(monkeypatch):
     """FOURDRVO_COMMIT names the commit where the checkout's .git is stale (the GPU machine's)."""
     from benchmarks import common

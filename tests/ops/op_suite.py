@@ -23,6 +23,7 @@ tests of one check.
 """
 from __future__ import annotations
 
+import sys
 from typing import Any, Dict, List, Sequence, Tuple
 
 import pytest
@@ -48,6 +49,26 @@ def neighbour_inputs(B: int, N: int, M: int, K: int, device, dtype, seed: int, p
            for name, (shape, scale) in tensors.items()}
     out["idx"] = idx.to(device)
     return out
+
+
+def python_calls(fn):
+    """``fn()`` and the names of the Python functions it called (``sys.setprofile``)."""
+    names: List[str] = []
+
+    def profile(frame, event, arg):
+        if event == "call":
+            names.append(frame.f_code.co_name)
+
+    sys.setprofile(profile)
+    try:
+        out = fn()
+    finally:
+        sys.setprofile(None)
+    return out, names
+
+
+# The Python kernel torch.library.register_autograd installs (torch/_library/autograd.py).
+AUTOGRAD_KERNEL = "autograd_impl"
 
 
 def grads_wrt(call, inputs: Dict[str, torch.Tensor], keys: Sequence[str], w: torch.Tensor):
@@ -260,6 +281,27 @@ class DifferentiableOpSuite(OpSuite):
             assert g.dtype == args[p].dtype and g.shape == args[p].shape
             assert g.abs().sum() > 0, f"gradient of argument {p} is all zero: the check would not see a wrong formula"
             self.assert_matches(g, r.to(g.dtype), self.grad_tol(dtype), dtype, f"gradient of argument {p}")
+
+    @pytest.mark.parametrize("device", DEVICES)
+    def test_autograd_kernel_runs_only_where_a_gradient_can_flow(self, device):
+        # fourdrvo_ops._call runs the op below autograd when no gradient can flow, as the autograd
+        # kernel itself would, without its Python round trip: same values, no graph node.
+        case = self.CASES.get("test_gradients_match_reference", [""])[0]
+        args, positions = self.grad_inputs(device, torch.float32, case)
+        full = list(detached(args))
+        for p in positions:
+            full[p] = full[p].clone().requires_grad_()
+        out, names = python_calls(lambda: self.fn(*full))
+        y = self.loss_output(out)
+        assert AUTOGRAD_KERNEL in names and y.grad_fn is not None, "inputs that require grad: a graph node"
+        with torch.no_grad():
+            no_grad_out, no_grad_names = python_calls(lambda: self.fn(*full))
+        plain_out, plain_names = python_calls(lambda: self.fn(*detached(args)))
+        for label, o, n in (("under no_grad", no_grad_out, no_grad_names),
+                            ("inputs without grad", plain_out, plain_names)):
+            assert AUTOGRAD_KERNEL not in n, f"{label}: the Python autograd kernel ran"
+            assert all(t is None or not t.requires_grad for t in as_tuple(o)), label
+            assert_same(o, detached(as_tuple(out)) if isinstance(out, tuple) else out.detach(), None, label)
 
     @pytest.mark.parametrize("device", DEVICES)
     def test_gradcheck_float64(self, device, case):

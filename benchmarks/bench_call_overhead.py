@@ -1,0 +1,113 @@
+"""Host time per op call at a tiny size (kernel time negligible): what a call costs the host.
+
+    python benchmarks/bench_call_overhead.py [--device cpu|cuda] [--repeats 9] [--calls 2000] [--out DIR]
+
+Per op, in one process and alternated, the median over ``--repeats`` rounds of the mean time of
+``--calls`` calls, without gradients:
+
+* ``public``: the public function (``fourdrvo_ops.gather`` ...), which runs the op below autograd
+  when no gradient can flow (``fourdrvo_ops._call``);
+* ``through autograd``: the same op called as ``torch.ops.fourdrvo.<op>`` directly, which enters
+  the Python autograd kernel that ``torch.library.register_autograd`` installed on every call.
+
+Their difference is what the no-grad path saves per call. On CUDA the calls are not synchronised
+(one synchronisation per round): host time, as when a radar-size network runs eagerly.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import torch  # noqa: E402
+
+import fourdrvo_ops  # noqa: E402
+from benchmarks.common import environment, markdown_table, save_results, sync  # noqa: E402
+
+OPS = torch.ops.fourdrvo
+
+
+def cases(device: str):
+    """``(op name, public call, direct op call)`` at B = 1, 8 points, 4 neighbours, 4 channels."""
+    g = torch.Generator().manual_seed(0)
+    B, N, K, C = 1, 8, 4, 4
+
+    def t(*shape):
+        return torch.randn(*shape, generator=g).to(device)
+
+    f1, f2, x1, x2 = t(B, N, C), t(B, N, C), t(B, N, 3), t(B, N, 3)
+    idx = torch.randint(0, N, (B, N, K), generator=g).to(device)
+    w, gw, b = t(B, N, K), t(C, 10), t(C)
+    w1, w2 = t(C, C), t(C, C)
+    s, v = t(B, N, K, C), t(B, N, K, C)
+    value, loc, aw = t(B, 16, 1, C), t(B, N, 1, 1, 2, 2).sigmoid(), t(B, N, 1, 1, 2).softmax(-1)
+    shapes = torch.tensor([[4, 4]], device=device)
+    starts = torch.tensor([0], device=device)
+    return [
+        ("gather", lambda: fourdrvo_ops.gather(f1, idx), lambda: OPS.gather(f1, idx)),
+        ("weighted_gather_sum", lambda: fourdrvo_ops.weighted_gather_sum(f1, idx, w),
+         lambda: OPS.weighted_gather_sum(f1, idx, w)),
+        ("knn", lambda: fourdrvo_ops.knn(x1, x2, K), lambda: OPS.knn(x1, x2, K, None, None)),
+        ("cost_volume_preact", lambda: fourdrvo_ops.cost_volume_preact(f1, f2, x1, x2, idx, gw, b),
+         lambda: OPS.cost_volume_preact(f1, f2, x1, x2, idx, gw, b)),
+        ("cost_volume_first_layer",
+         lambda: fourdrvo_ops.cost_volume_first_layer(f1, f2, x1, x2, idx, w1, w2, gw, b),
+         lambda: OPS.cost_volume_first_layer(f1, f2, x1, x2, idx, w1, w2, gw, b)),
+        ("softmax_aggregate", lambda: fourdrvo_ops.softmax_aggregate(s, v), lambda: OPS.softmax_aggregate(s, v, None)),
+        ("deform_sample", lambda: fourdrvo_ops.deform_sample(value, shapes, starts, loc, aw),
+         lambda: OPS.deform_sample(value, shapes, starts, loc, aw)),
+    ]
+
+
+def per_call_us(fn, calls: int, device: str) -> float:
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    sync(device)
+    return (time.perf_counter() - t0) / calls * 1e6
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--calls", type=int, default=2000)
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    ap.add_argument("--out", default=None, help="results folder (default runs/benchmarks)")
+    args = ap.parse_args(argv)
+    if args.repeats < 1 or args.calls < 1:
+        ap.error("--repeats and --calls must be >= 1")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        ap.error("--device cuda: no CUDA device is visible")
+    torch.set_num_threads(args.threads)
+    env = environment(args.device)
+    rows = []
+    for name, public, direct in cases(args.device):
+        for fn in (public, direct):  # warm-up: lazy initialisation, allocator
+            for _ in range(200):
+                fn()
+        times = {"public": [], "through autograd": []}
+        for _ in range(args.repeats):  # alternated, so drifts of the machine hit both alike
+            times["public"].append(per_call_us(public, args.calls, args.device))
+            times["through autograd"].append(per_call_us(direct, args.calls, args.device))
+        pub, aut = statistics.median(times["public"]), statistics.median(times["through autograd"])
+        rows.append({"op": name, "public_us": round(pub, 2), "through_autograd_us": round(aut, 2),
+                     "saved_us": round(aut - pub, 2)})
+        print(f"{name:26s} public {pub:7.2f} us   through autograd {aut:7.2f} us   saved {aut - pub:6.2f} us",
+              flush=True)
+    columns = ["op", "public_us", "through_autograd_us", "saved_us"]
+    path = save_results("call-overhead", env, rows, columns, out_dir=args.out,
+                        notes=f"median of {args.repeats} rounds of {args.calls} calls, no gradients, "
+                              f"{args.threads} thread(s)")
+    print(markdown_table(rows, columns))
+    print(f"results: {path}.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
