@@ -332,7 +332,7 @@ def run_device(args, device: str) -> Dict[str, object]:
     if device == "cpu":
         torch.set_num_threads(args.threads)
     bench = Bench(args, device)
-    backends = args.backend.split(",")
+    backends = (args.backend or ("custom" if args.only_train else "custom,reference")).split(",")
     n_params = sum(p.numel() for p in bench.model.parameters())
     print(f"== {device}: 4DRVO-Net N={bench.cfg.num_points} image {bench.cfg.image_size} params {n_params}", flush=True)
     breakdown = []
@@ -416,7 +416,9 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=100, help="timed runs per row (>= 100 for reported numbers)")
     ap.add_argument("--reference-runs", type=int, default=100,
                     help="timed runs of the (slow) reference-backend rows, at most --runs")
-    ap.add_argument("--backend", default="custom,reference", help="comma list of op backends for the eager rows")
+    ap.add_argument("--backend", default=None,
+                    help="comma list of op backends for the eager rows (default custom,reference; custom with "
+                         "--only-train, where the reference step takes about a second and would spend the call)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "runs", "benchmarks"))
     ap.add_argument("--quick", action="store_true", help="few runs with short time budgets (smoke test)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")

@@ -112,16 +112,18 @@ def test_environment_commit_override(monkeypatch):
 
 
 def test_bench_model_training_rows_on_cpu(tmp_path):
-    """``--only-train`` on the CPU: the eager step is timed; the CUDA-graph row says why it cannot run."""
+    """``--only-train`` on the CPU: the eager step is timed (custom backend only by default: the
+    reference step spent a whole GPU call); the CUDA-graph row says why it cannot run."""
     import json
 
     from benchmarks import bench_model
     assert bench_model.main(["--device", "cpu", "--quick", "--runs", "2", "--only-train", "--train-sweep", "2",
-                             "--backend", "custom", "--num-points", "64", "--image-size", "64", "96",
-                             "--out", str(tmp_path)]) == 0
+                             "--num-points", "64", "--image-size", "64", "96", "--out", str(tmp_path)]) == 0
     (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
     assert js.name.endswith("-train.json")
-    rows = {r["row"]: r for r in json.loads(js.read_text())["rows"]}
+    all_rows = json.loads(js.read_text())["rows"]
+    assert [r["backend"] for r in all_rows] == ["custom", "custom"]
+    rows = {r["row"]: r for r in all_rows}
     assert set(rows) == {"train step (fwd+bwd+Adam)", "train step (CUDA graph)"}
     assert rows["train step (fwd+bwd+Adam)"]["status"] == "ok"
     graph = rows["train step (CUDA graph)"]
