@@ -1,0 +1,66 @@
+"""tools/gpu_check.sh on the CPU: stages run in STAGES order, "+" groups side by side, an unknown
+stage is refused, PACK=1 leaves one archive, and the train stage continues a run with its own
+settings (it once passed --config beside --resume, which replaced them)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tarfile
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "tools", "gpu_check.sh")
+
+
+def run(tmp_path, out: str, **env):
+    full = {**os.environ, "OUT": str(tmp_path / out), **{k: str(v) for k, v in env.items()}}
+    return subprocess.run(["bash", SCRIPT], env=full, capture_output=True, text=True, timeout=600)
+
+
+def summary(tmp_path, out: str) -> str:
+    with tarfile.open(tmp_path / out / "logs.tgz") as tf:
+        return tf.extractfile("./summary.log").read().decode()
+
+
+def test_an_unknown_stage_is_refused_before_anything_runs(tmp_path):
+    r = run(tmp_path, "o", STAGES="build+tset")
+    assert r.returncode == 2
+    assert "STAGES: unknown stage 'tset'" in r.stdout
+    assert not (tmp_path / "o" / "build.log").exists()
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("gpu-check-data") / "d"
+
+
+def test_stages_run_in_order_and_groups_side_by_side_then_pack(tmp_path, data_dir):
+    r = run(tmp_path, "o", STAGES="data+peers tests", TRAIN_DATA=data_dir, SYNTH_CLIPS=3, SYNTH_FRAMES=4,
+            PEERS_DIR=tmp_path / "none", TEST_ARGS="tests/test_fixtures.py", PACK=1)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (data_dir / "clips" / "split.json").is_file()
+    assert sorted(os.listdir(tmp_path / "o")) == ["logs.tgz"]
+    lines = summary(tmp_path, "o").splitlines()
+    assert [ln.split("] ", 1)[1].split(":")[0].split(" ")[0] for ln in lines] == ["peers", "data", "pytest", "total"]
+    assert "pytest -m cuda tests/test_fixtures.py exit=0" in lines[2]
+
+
+def test_train_stage_continues_a_run_with_its_own_settings(tmp_path, data_dir):
+    if not (data_dir / "clips" / "split.json").is_file():
+        pytest.skip("needs the data of the test before")
+    runs = tmp_path / "runs"
+    sets = "device=cpu,max_steps_per_epoch=1,batch_size=2,workers=0,val_every=5"
+    first = run(tmp_path, "a", STAGES="train", TRAIN_DATA=data_dir, TRAIN_DIR=runs, TRAIN_MINUTES=2,
+                TRAIN_SETS=f"{sets},epochs=1,lr_step=7")
+    assert first.returncode == 0, first.stdout + first.stderr
+    again = run(tmp_path, "b", STAGES="train", TRAIN_DATA=data_dir, TRAIN_DIR=runs, TRAIN_MINUTES="auto",
+                CALL_SECONDS=200, TRAIN_SETS=f"{sets},epochs=2")
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "--resume" in again.stdout and "--config" not in again.stdout.split("started 4drvo-net:")[1]
+    run_dir = runs / "4drvo-net"
+    assert json.load(open(run_dir / "checkpoints" / "last.json"))["epoch"] == 2
+    cfg = json.load(open(run_dir / "config.json"))
+    assert cfg["lr_step"] == 7 and cfg["epochs"] == 2  # the first call's setting survived the resume
+    assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.name.startswith("train-runs"))
