@@ -2,7 +2,8 @@
 options below and ``--set key=value`` overrides build the :class:`~fourdrvo.train.config.TrainConfig`.
 
 Resuming (``--resume RUN_DIR`` or a checkpoint path) restores weights, optimizer, scheduler, the
-epoch counter and every RNG, and the data order is a pure function of (seed, epoch), so the loss
+epoch counter, every RNG and the run's settings (its ``config.json``; ``--set`` changes one, a
+``--config`` file is refused), and the data order is a pure function of (seed, epoch), so the loss
 curve continues exactly as an uninterrupted run would (tested). Multi-GPU: ``torchrun
 --nproc_per_node=G -m fourdrvo train ...`` (``fourdrvo.train.distributed``).
 """
@@ -19,7 +20,8 @@ from fourdrvo.train.state import find_checkpoint, run_dir_of
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--config", help="YAML or JSON file with TrainConfig fields (model: {...} for ModelConfig)")
+    parser.add_argument("--config", help="YAML or JSON file with TrainConfig fields (model: {...} for ModelConfig); "
+                                         "not with --resume")
     parser.add_argument("--data", help="dataset: a View-of-Delft-layout folder (real or fourdrvo synth), or vod:PATH")
     parser.add_argument("--out", help="run directory (default runs/train)")
     parser.add_argument("--epochs", type=int)
@@ -32,7 +34,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any field, e.g. --set model.fusion=none --set max_steps_per_epoch=10")
-    parser.add_argument("--resume", help="run directory or checkpoint to continue from (exactly)")
+    parser.add_argument("--resume", help="run directory or checkpoint to continue from (exactly, with the run's "
+                                         "own settings; change one with --set, e.g. --set epochs=N)")
     parser.add_argument("--init", help="fine-tune from a checkpoint's weights (e.g. the bundled model), "
                                        "with a fresh optimizer and schedule")
     parser.add_argument("--cuda-graph", dest="cuda_graph", choices=["auto", "on", "off"],
