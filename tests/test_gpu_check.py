@@ -47,6 +47,21 @@ def test_stages_run_in_order_and_groups_side_by_side_then_pack(tmp_path, data_di
     assert "pytest -m cuda tests/test_fixtures.py exit=0" in lines[2]
 
 
+def test_peers_stage_imports_this_trees_ops(tmp_path):
+    # the script's own folder, not the working directory, is on its sys.path: the stage once failed
+    # with ModuleNotFoundError: fourdrvo_ops on the GPU machine
+    peers = tmp_path / "peers"
+    peers.mkdir()
+    # (an editable install would import the ops anyway: the check is that the tree is on sys.path,
+    # as a GPU machine's build_ext --inplace needs)
+    (peers / "bench_side_by_side.py").write_text(
+        "import os, sys\nprint('| tree on sys.path |', os.getcwd() in sys.path, '|')\nimport fourdrvo_ops\n")
+    r = run(tmp_path, "o", STAGES="peers", PEERS_DIR=peers)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "peers exit=0" in r.stdout
+    assert "| tree on sys.path | True |" in r.stdout
+
+
 def test_train_stage_continues_a_run_with_its_own_settings(tmp_path, data_dir):
     if not (data_dir / "clips" / "split.json").is_file():
         pytest.skip("needs the data of the test before")
