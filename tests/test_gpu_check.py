@@ -33,18 +33,25 @@ def test_an_unknown_stage_is_refused_before_anything_runs(tmp_path):
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("gpu-check-data") / "d"
+    """Training data made by the data stage (3 clips x 4 frames), shared by the tests below."""
+    root = tmp_path_factory.mktemp("gpu-check-data")
+    r = run(root, "o", STAGES="data", TRAIN_DATA=root / "d", SYNTH_CLIPS=3, SYNTH_FRAMES=4)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "data: 3 x 4 frames in" in r.stdout
+    assert (root / "d" / "clips" / "split.json").is_file()
+    return root / "d"
 
 
 def test_stages_run_in_order_and_groups_side_by_side_then_pack(tmp_path, data_dir):
-    r = run(tmp_path, "o", STAGES="data+peers tests", TRAIN_DATA=data_dir, SYNTH_CLIPS=3, SYNTH_FRAMES=4,
+    # the data is there, so the data stage only says so; then the tests with the peers beside them
+    # (the peers stage ends at once, the tests a few seconds later)
+    r = run(tmp_path, "o", STAGES="data tests+peers", TRAIN_DATA=data_dir,
             PEERS_DIR=tmp_path / "none", TEST_ARGS="tests/test_fixtures.py", PACK=1)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert (data_dir / "clips" / "split.json").is_file()
     assert sorted(os.listdir(tmp_path / "o")) == ["logs.tgz"]
     lines = summary(tmp_path, "o").splitlines()
-    assert [ln.split("] ", 1)[1].split(":")[0].split(" ")[0] for ln in lines] == ["peers", "data", "pytest", "total"]
-    assert "pytest -m cuda tests/test_fixtures.py exit=0" in lines[2]
+    assert [ln.split("] ", 1)[1].split(":")[0].split(" ")[0] for ln in lines] == ["data", "peers", "pytest", "total"]
+    assert "is there" in lines[0] and "pytest -m cuda tests/test_fixtures.py exit=0" in lines[2]
 
 
 def test_peers_stage_imports_this_trees_ops(tmp_path):
@@ -63,8 +70,6 @@ def test_peers_stage_imports_this_trees_ops(tmp_path):
 
 
 def test_train_stage_continues_a_run_with_its_own_settings(tmp_path, data_dir):
-    if not (data_dir / "clips" / "split.json").is_file():
-        pytest.skip("needs the data of the test before")
     runs = tmp_path / "runs"
     sets = "device=cpu,max_steps_per_epoch=1,batch_size=2,workers=0,val_every=5"
     first = run(tmp_path, "a", STAGES="train", TRAIN_DATA=data_dir, TRAIN_DIR=runs, TRAIN_MINUTES=2,
