@@ -1,6 +1,7 @@
 """Host time per op call at a tiny size (kernel time negligible): what a call costs the host.
 
     python benchmarks/bench_call_overhead.py [--device cpu|cuda] [--repeats 9] [--calls 2000] [--out DIR]
+                                             [--ops-from CHECKOUT]
 
 Per op, in one process and alternated, the median over ``--repeats`` rounds of the mean time of
 ``--calls`` calls, without gradients:
@@ -10,8 +11,16 @@ Per op, in one process and alternated, the median over ``--repeats`` rounds of t
 * ``through autograd``: the same op called as ``torch.ops.fourdrvo.<op>`` directly, which enters
   the Python autograd kernel that ``torch.library.register_autograd`` installed on every call.
 
-Their difference is what the no-grad path saves per call. On CUDA the calls are not synchronised
-(one synchronisation per round): host time, as when a radar-size network runs eagerly.
+Their difference is what the no-grad path saves per call. The cost-volume ops (the layers the
+attentive cost volume runs at radar size, bound by host time) get two more columns, with gradients:
+the public function with every floating input a leaf that requires grad,
+
+* ``grad fwd``: the forward, which records the op's autograd node;
+* ``fwd+bwd``: that forward and ``torch.autograd.grad`` into every leaf (a fixed output gradient).
+
+On CUDA the calls are not synchronised (one synchronisation per round): host time, as when a
+radar-size network runs eagerly. ``--ops-from`` times the ``fourdrvo_ops`` of another checkout with
+its compiled library (e.g. a worktree of an older commit), so two trees are compared by one script.
 """
 from __future__ import annotations
 
@@ -25,13 +34,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 
-import fourdrvo_ops  # noqa: E402
 from benchmarks.common import environment, markdown_table, save_results, sync  # noqa: E402
 
 OPS = torch.ops.fourdrvo
 
 
-def cases(device: str):
+def cases(fourdrvo_ops, device: str):
     """``(op name, public call, direct op call)`` at B = 1, 8 points, 4 neighbours, 4 channels."""
     g = torch.Generator().manual_seed(0)
     B, N, K, C = 1, 8, 4, 4
@@ -63,6 +71,47 @@ def cases(device: str):
     ]
 
 
+def grad_cases(fourdrvo_ops, device: str):
+    """``{op name: (forward, forward + backward)}`` of the cost-volume ops at the sizes of ``cases``,
+    through the public function with every floating input a fresh leaf that requires grad."""
+    g = torch.Generator().manual_seed(1)
+    B, N, K, C = 1, 8, 4, 4
+
+    def leaf(*shape):
+        return torch.randn(*shape, generator=g).to(device).requires_grad_()
+
+    f1, f2, x1, x2 = leaf(B, N, C), leaf(B, N, C), leaf(B, N, 3), leaf(B, N, 3)
+    idx = torch.randint(0, N, (B, N, K), generator=g).to(device)
+    w1, w2, gw, b = leaf(C, C), leaf(C, C), leaf(C, 10), leaf(C)
+    s, v = leaf(B, N, K, C), leaf(B, N, K, C)
+    fwds = {
+        "cost_volume_preact": (lambda: fourdrvo_ops.cost_volume_preact(f1, f2, x1, x2, idx, gw, b),
+                               [f1, f2, x1, x2, gw, b]),
+        "cost_volume_first_layer": (lambda: fourdrvo_ops.cost_volume_first_layer(f1, f2, x1, x2, idx, w1, w2, gw, b),
+                                    [f1, f2, x1, x2, w1, w2, gw, b]),
+        "softmax_aggregate": (lambda: fourdrvo_ops.softmax_aggregate(s, v, idx), [s, v]),
+    }
+
+    def fwd_bwd(fwd, leaves):
+        grad_out = torch.randn(fwd().shape, generator=g).to(device)
+        return lambda: torch.autograd.grad(fwd(), leaves, grad_out)
+
+    return {name: (fwd, fwd_bwd(fwd, leaves)) for name, (fwd, leaves) in fwds.items()}
+
+
+def import_ops(checkout):
+    """``fourdrvo_ops`` of this tree, or of ``checkout`` (put first on ``sys.path``; it must not
+    have been imported from elsewhere in this process)."""
+    if checkout is not None:
+        checkout = os.path.abspath(checkout)
+        sys.path.insert(0, checkout)
+    import fourdrvo_ops
+
+    if checkout is not None and not os.path.abspath(fourdrvo_ops.__file__).startswith(checkout + os.sep):
+        raise RuntimeError(f"--ops-from {checkout}: fourdrvo_ops was already imported from {fourdrvo_ops.__file__}")
+    return fourdrvo_ops
+
+
 def per_call_us(fn, calls: int, device: str) -> float:
     sync(device)
     t0 = time.perf_counter()
@@ -79,31 +128,47 @@ def main(argv=None) -> int:
     ap.add_argument("--calls", type=int, default=2000)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--out", default=None, help="results folder (default runs/benchmarks)")
+    ap.add_argument("--ops-from", default=None, metavar="CHECKOUT",
+                    help="time the fourdrvo_ops of this checkout (default: this tree's)")
     args = ap.parse_args(argv)
     if args.repeats < 1 or args.calls < 1:
         ap.error("--repeats and --calls must be >= 1")
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: no CUDA device is visible")
     torch.set_num_threads(args.threads)
+    ops = import_ops(args.ops_from)
     env = environment(args.device)
+    if args.ops_from is not None:
+        env["ops_from"] = os.path.abspath(args.ops_from)
+    grads = grad_cases(ops, args.device)
     rows = []
-    for name, public, direct in cases(args.device):
-        for fn in (public, direct):  # warm-up: lazy initialisation, allocator
+    for name, public, direct in cases(ops, args.device):
+        fns = {"public": public, "through autograd": direct}
+        if name in grads:
+            fns["grad fwd"], fns["fwd+bwd"] = grads[name]
+        for fn in fns.values():  # warm-up: lazy initialisation, allocator
             for _ in range(200):
                 fn()
-        times = {"public": [], "through autograd": []}
-        for _ in range(args.repeats):  # alternated, so drifts of the machine hit both alike
-            times["public"].append(per_call_us(public, args.calls, args.device))
-            times["through autograd"].append(per_call_us(direct, args.calls, args.device))
-        pub, aut = statistics.median(times["public"]), statistics.median(times["through autograd"])
-        rows.append({"op": name, "public_us": round(pub, 2), "through_autograd_us": round(aut, 2),
-                     "saved_us": round(aut - pub, 2)})
-        print(f"{name:26s} public {pub:7.2f} us   through autograd {aut:7.2f} us   saved {aut - pub:6.2f} us",
-              flush=True)
-    columns = ["op", "public_us", "through_autograd_us", "saved_us"]
+        times = {k: [] for k in fns}
+        for _ in range(args.repeats):  # alternated, so drifts of the machine hit all alike
+            for k, fn in fns.items():
+                times[k].append(per_call_us(fn, args.calls, args.device))
+        med = {k: statistics.median(v) for k, v in times.items()}
+        pub, aut = med["public"], med["through autograd"]
+        row = {"op": name, "public_us": round(pub, 2), "through_autograd_us": round(aut, 2),
+               "saved_us": round(aut - pub, 2)}
+        line = f"{name:26s} public {pub:7.2f} us   through autograd {aut:7.2f} us   saved {aut - pub:6.2f} us"
+        if name in grads:
+            row.update(grad_fwd_us=round(med["grad fwd"], 2), fwd_bwd_us=round(med["fwd+bwd"], 2))
+            line += f"   grad fwd {med['grad fwd']:7.2f} us   fwd+bwd {med['fwd+bwd']:7.2f} us"
+        rows.append(row)
+        print(line, flush=True)
+    columns = ["op", "public_us", "through_autograd_us", "saved_us", "grad_fwd_us", "fwd_bwd_us"]
     path = save_results("call-overhead", env, rows, columns, out_dir=args.out,
-                        notes=f"median of {args.repeats} rounds of {args.calls} calls, no gradients, "
-                              f"{args.threads} thread(s)")
+                        notes=f"median of {args.repeats} rounds of {args.calls} calls, {args.threads} thread(s); "
+                              "public / through autograd without gradients, grad fwd / fwd+bwd (cost-volume "
+                              "ops) with every floating input requiring grad"
+                              + (f"; fourdrvo_ops of {env['ops_from']}" if args.ops_from else ""))
     print(markdown_table(rows, columns))
     print(f"results: {path}.md")
     return 0

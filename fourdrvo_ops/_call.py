@@ -9,6 +9,10 @@ Two things the op alone does not do:
   when grad mode is off or no argument requires grad, ``call`` runs the op below autograd itself,
   which is exactly what the autograd kernel would do then (its ``forward_no_grad``). Under
   ``torch.compile`` tracing the op is called as it is: dynamo records the op, not this shortcut.
+  The backward formulas call their backward ops through ``call`` too: a plain backward runs with
+  grad mode off, so the backward op runs below autograd, without the round trip through its own
+  Python autograd kernel (registered only to raise on double backward; under ``create_graph`` the
+  op goes through it, which records the node that raises).
 * **Type errors as ``TypeError``.** The op library is built on the LibTorch stable ABI, which has no
   typed torch errors: its argument checks throw standard C++ exceptions, which reach Python as
   ``ValueError`` (std::invalid_argument) and ``IndexError`` (std::out_of_range) directly. No standard

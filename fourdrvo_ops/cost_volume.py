@@ -90,12 +90,15 @@ def _cv_setup_context(ctx, inputs, output):
 
 
 def _cv_backward(ctx, grad_out):
-    feat1, feat2, xyz1, xyz2, idx, geo_weight = ctx.saved_tensors
     need = ctx.needs_input_grad
     if not any(need):
         return (None,) * 7
-    grads = torch.ops.fourdrvo._cost_volume_preact_backward.default(
-        grad_out, feat1, feat2, xyz1, xyz2, idx, geo_weight, torch.are_deterministic_algorithms_enabled())
+    feat1, feat2, xyz1, xyz2, idx, geo_weight = ctx.saved_tensors
+    # through ``call``: a plain backward runs with grad mode off, so the backward op runs below
+    # autograd without a round trip through its own Python autograd kernel (which exists only to
+    # raise on double backward; under create_graph ``call`` goes through it and it records that node)
+    grads = call(torch.ops.fourdrvo._cost_volume_preact_backward.default,
+                 grad_out, feat1, feat2, xyz1, xyz2, idx, geo_weight, torch.are_deterministic_algorithms_enabled())
     g1, g2, gx1, gx2, gw, gb = grads
     return (g1 if need[0] else None, g2 if need[1] else None, gx1 if need[2] else None, gx2 if need[3] else None,
             None, gw if need[5] else None, gb if need[6] else None)
@@ -161,9 +164,9 @@ def _cvfl_backward(ctx, grad_out):
     if not any(need):
         return (None,) * 9
     feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight = ctx.saved_tensors
-    g = torch.ops.fourdrvo._cost_volume_first_layer_backward.default(
-        grad_out, feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight,
-        torch.are_deterministic_algorithms_enabled())
+    g = call(torch.ops.fourdrvo._cost_volume_first_layer_backward.default,  # below autograd: see _cv_backward
+             grad_out, feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight,
+             torch.are_deterministic_algorithms_enabled())
     # g: feat1, feat2, xyz1, xyz2, weight1, weight2, geo_weight, bias; the op's inputs have idx at 4
     return (g[0] if need[0] else None, g[1] if need[1] else None, g[2] if need[2] else None,
             g[3] if need[3] else None, None, g[4] if need[5] else None, g[5] if need[6] else None,
@@ -226,11 +229,13 @@ def _sa_setup_context(ctx, inputs, output):
 
 
 def _sa_backward(ctx, grad_out):
-    scores, values, idx = ctx.saved_tensors
-    if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]):
+    need = ctx.needs_input_grad
+    if not (need[0] or need[1]):
         return None, None, None
-    gs, gv = torch.ops.fourdrvo._softmax_aggregate_backward.default(grad_out, scores, values, idx)
-    return (gs if ctx.needs_input_grad[0] else None, gv if ctx.needs_input_grad[1] else None, None)
+    scores, values, idx = ctx.saved_tensors
+    # below autograd in a plain backward: see _cv_backward
+    gs, gv = call(torch.ops.fourdrvo._softmax_aggregate_backward.default, grad_out, scores, values, idx)
+    return (gs if need[0] else None, gv if need[1] else None, None)
 
 
 def _no_double_backward_cv(ctx, *grads):

@@ -81,7 +81,7 @@ def _backward(ctx, grad_out):
     need = ctx.needs_input_grad
     if not (need[0] or need[3] or need[4]):
         return None, None, None, None, None
-    gv, gl, gw = torch.ops.fourdrvo._deform_sample_backward.default(
+    gv, gl, gw = call(torch.ops.fourdrvo._deform_sample_backward.default,  # below autograd (see _call)
         grad_out.contiguous(), value, spatial_shapes, level_start_index, loc, weight,
         torch.are_deterministic_algorithms_enabled())
     return (gv if need[0] else None, None, None, gl if need[3] else None, gw if need[4] else None)

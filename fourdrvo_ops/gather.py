@@ -98,7 +98,7 @@ def _gather_backward(ctx, grad_out):
     if not ctx.needs_input_grad[0]:
         return None, None
     (idx,) = ctx.saved_tensors
-    gf = torch.ops.fourdrvo._gather_backward.default(
+    gf = call(torch.ops.fourdrvo._gather_backward.default,  # below autograd (see _call)
         grad_out.contiguous(), idx, ctx.n, torch.are_deterministic_algorithms_enabled())
     return gf, None
 
@@ -112,7 +112,7 @@ def _wgs_backward(ctx, grad_out):
     if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[2]):
         return None, None, None
     features, idx, weights = ctx.saved_tensors
-    gf, gw = torch.ops.fourdrvo._weighted_gather_sum_backward.default(
+    gf, gw = call(torch.ops.fourdrvo._weighted_gather_sum_backward.default,  # below autograd (see _call)
         grad_out.contiguous(), features, idx, weights, torch.are_deterministic_algorithms_enabled())
     return (gf if ctx.needs_input_grad[0] else None, None, gw if ctx.needs_input_grad[2] else None)
 

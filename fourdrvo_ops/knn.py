@@ -63,7 +63,7 @@ def _knn_backward(ctx, grad_dist2, _grad_idx):
     query, ref, idx = ctx.saved_tensors
     if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]):
         return None, None, None, None, None
-    gq, gr = torch.ops.fourdrvo._knn_backward.default(
+    gq, gr = call(torch.ops.fourdrvo._knn_backward.default,  # below autograd (see _call)
         grad_dist2.contiguous(), query, ref, idx, torch.are_deterministic_algorithms_enabled())
     return (gq if ctx.needs_input_grad[0] else None, gr if ctx.needs_input_grad[1] else None, None, None, None)
 
