@@ -31,6 +31,7 @@ CONFIGS = {
     "fusion_transformer": {"fusion": "transformer"},
     "unified_mlp": {"point_encoder": "unified_mlp"},
     "no_confidence": {"use_confidence": False},
+    "no_velocity": {"velocity_guidance": False},
     "refine0": {"refinement_levels": 0},
     "no_refine_ec": {"refine_embedding_and_confidence": False},
 }

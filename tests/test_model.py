@@ -15,7 +15,7 @@ from fourdrvo.inference import load_predictor
 from fourdrvo.model import (CheckpointMismatchError, FourDRVONet, ModelConfig, get_backend, load_checkpoint,
                             save_checkpoint)
 from fourdrvo.model.backend import OP_NAMES
-from fourdrvo.model.confidence import velocity_features
+from fourdrvo.model.confidence import PointConfidence, velocity_features
 from fourdrvo.model.fusion import project_to_level
 from fourdrvo.model.image_pyramid import feature_map_sizes
 from fourdrvo.model.refinement import compose_residual, warp_points
@@ -101,6 +101,7 @@ ABLATIONS = {
     "full": {},
     "unified_mlp": {"point_encoder": "unified_mlp"},
     "no_confidence": {"use_confidence": False},
+    "no_velocity": {"velocity_guidance": False},
     "concat": {"fusion": "concat"},
     "transformer": {"fusion": "transformer"},
     "radar_only": {"fusion": "none"},
@@ -359,6 +360,19 @@ def test_velocity_features_use_cloud_median():
     v_cloud = torch.tensor([[1.0, -2.0, 3.0, -4.0, 5.0]])
     f = velocity_features(v_cloud[:, :2], v_cloud)
     assert torch.equal(f, torch.tensor([[[1.0, 2.0], [2.0, 1.0]]]))
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_confidence_without_velocity_guidance_ignores_the_velocity(with_prior):
+    torch.manual_seed(0)
+    f, prior = torch.randn(2, 5, 8), torch.rand(2, 5, 1)
+    vel_a, vel_b = torch.rand(2, 5, 2), 10 * torch.rand(2, 5, 2)
+    guided = PointConfidence(8, 16, with_prior).eval()
+    plain = PointConfidence(8, 16, with_prior, with_velocity=False).eval()
+    args = (prior,) if with_prior else ()
+    assert not torch.equal(guided(f, vel_a, *args), guided(f, vel_b, *args))
+    assert torch.equal(plain(f, vel_a, *args), plain(f, vel_b, *args))
+    assert plain.hidden.linear.in_features == guided.hidden.linear.in_features - 2
 
 
 # ------------------------------------------------------------------------------------------------

@@ -34,16 +34,20 @@ def velocity_features(v_r: torch.Tensor, v_r_cloud: torch.Tensor = None, median:
 
 
 class PointConfidence(nn.Module):
-    """``(f_pc [B,n,c], vel [B,n,2], prior [B,n,1] or None) -> C [B,n,1]`` in (0, 1)."""
+    """``(f_pc [B,n,c], vel [B,n,2], prior [B,n,1] or None) -> C [B,n,1]`` in (0, 1); ``vel`` is
+    ignored when ``with_velocity`` is False."""
 
-    def __init__(self, c_feat: int, hidden: int, with_prior: bool) -> None:
+    def __init__(self, c_feat: int, hidden: int, with_prior: bool, with_velocity: bool = True) -> None:
         super().__init__()
         self.with_prior = with_prior
-        self.hidden = LBR(c_feat + 2 + int(with_prior), hidden)
+        # Without velocity guidance (an ablation) the MLP sees the point features only: what is left
+        # is a learned per-point weight, so the ablation isolates what the radial velocity adds.
+        self.with_velocity = with_velocity
+        self.hidden = LBR(c_feat + 2 * int(with_velocity) + int(with_prior), hidden)
         self.out = nn.Linear(hidden, 1)
 
     def forward(self, f_pc: torch.Tensor, vel: torch.Tensor, prior: torch.Tensor = None) -> torch.Tensor:
-        parts = [f_pc, vel] + ([prior] if self.with_prior else [])
+        parts = [f_pc] + ([vel] if self.with_velocity else []) + ([prior] if self.with_prior else [])
         return torch.sigmoid(self.out(self.hidden(torch.cat(parts, -1))))
 
 

@@ -14,6 +14,7 @@ Estimates are always ordered coarse -> fine: level 4, 3, 2, 1.
 Ablation switches (Table IV of the paper, plus radar-only):
     point_encoder="unified_mlp"            (a) one MLP on (S, V, P) instead of three branches
     use_confidence=False                   (b) no point confidence (plain average pooling)
+    velocity_guidance=False                (b') confidence from point features only (no v_r input)
     fusion="concat" | "transformer"        (c) feature concatenation / plain transformer attention
     refinement_levels=0 | 1 | 2            (d) fewer pose-warp refinement levels (3 = full)
     refine_embedding_and_confidence=False  (e) E and C estimated independently at every level
@@ -58,6 +59,7 @@ class ModelConfig:
     embed_mlp: Tuple[int, int, int] = (128, 64, 64)  # level-4 set-conv on the cost volume
     # ---- confidence / pose head ---------------------------------------------------------------
     use_confidence: bool = True
+    velocity_guidance: bool = True           # |v_r| and its deviation from the median feed the confidence
     confidence_hidden: int = 64
     pose_hidden: int = 256
     dropout: float = 0.5                     # PWCLO-Net's dropout before the pose regressors

@@ -69,7 +69,8 @@ class FourDRVONet(nn.Module):
         self.cost_volume = CostVolume(c3, c3, cfg.cv_mlp1, cfg.cv_mlp2, cfg.cv_nsample_q_initial, cfg.cv_nsample)
         self.embedding = EmbeddingSetConv(cfg.embedding_channels, cfg.fused_channels[POSE_LEVEL - 1], cfg.embed_mlp,
                                           cfg.k_group)
-        self.confidence = (PointConfidence(cfg.fused_channels[POSE_LEVEL - 1], cfg.confidence_hidden, False)
+        self.confidence = (PointConfidence(cfg.fused_channels[POSE_LEVEL - 1], cfg.confidence_hidden, False,
+                                           cfg.velocity_guidance)
                            if cfg.use_confidence else None)
         self.pose_head = PoseHead(cfg.embedding_channels, cfg.pose_hidden, cfg.dropout)
         self.refinement = nn.ModuleList(PoseWarpRefinement(cfg, lvl) for lvl in cfg.estimate_levels[1:])

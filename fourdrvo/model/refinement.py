@@ -62,7 +62,7 @@ class PoseWarpRefinement(nn.Module):
         ce = cfg.embedding_channels
         self.cost_volume = CostVolume(c_f, c_f, cfg.cv_mlp1, cfg.cv_mlp2, cfg.cv_nsample_q_refine, cfg.cv_nsample)
         self.embed = mlp(2 * ce if self.refine else ce, cfg.refine_mlp)
-        self.confidence = (PointConfidence(c_f, cfg.confidence_hidden, self.refine)
+        self.confidence = (PointConfidence(c_f, cfg.confidence_hidden, self.refine, cfg.velocity_guidance)
                            if cfg.use_confidence else None)
         self.pose = PoseHead(ce, cfg.pose_hidden, cfg.dropout)
 
