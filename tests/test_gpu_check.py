@@ -84,3 +84,17 @@ def test_train_stage_continues_a_run_with_its_own_settings(tmp_path, data_dir):
     cfg = json.load(open(run_dir / "config.json"))
     assert cfg["lr_step"] == 7 and cfg["epochs"] == 2  # the first call's setting survived the resume
     assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.name.startswith("train-runs"))
+
+
+def test_train_stage_returns_only_the_best_checkpoint_when_asked(tmp_path, data_dir):
+    runs = tmp_path / "runs"
+    sets = "device=cpu,max_steps_per_epoch=1,batch_size=2,workers=0,val_every=1,epochs=2"
+    r = run(tmp_path, "a", STAGES="train", TRAIN_DATA=data_dir, TRAIN_DIR=runs, TRAIN_MINUTES=2,
+            TRAIN_SETS=sets, TRAIN_RETURN="best")
+    assert r.returncode == 0, r.stdout + r.stderr
+    parts = sorted((tmp_path / "a").glob("train-runs.tgz.part-*"))
+    names = subprocess.run(f"cat {' '.join(map(str, parts))} | tar tzf -", shell=True, capture_output=True,
+                           text=True, check=True).stdout.split()
+    best = json.load(open(runs / "4drvo-net" / "checkpoints" / "best.json"))["checkpoint"]
+    assert any(n.endswith(f"{best}.safetensors") for n in names), names
+    assert not any(n.endswith(".state.pt") for n in names), names

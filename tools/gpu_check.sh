@@ -40,6 +40,8 @@
 #               at an epoch boundary); TRAIN_SETS (comma-separated) applies to every variant; the data
 #               stage runs first when TRAIN_DATA has no clips/split.json
 #                                   -> $OUT/train-NAME.log, $OUT/train-runs.tgz.part-* (logs, last/best)
+#               TRAIN_RETURN (default "last best"): the checkpoints that come back; "best" leaves out the
+#               last one and its optimizer state (runs that end in the call: several fit the 64 MiB)
 #
 # BENCH_DEVICE (default cuda) is the device of bench, oldbench (a CPU dry run: BENCH_DEVICE=cpu).
 # Each stage has a hard time limit in seconds (T_BUILD, T_TESTS, T_SAN, T_BENCH, T_PEERS, T_SYNTH; train:
@@ -217,7 +219,7 @@ stage_train() {
     for f in log.csv log.jsonl config.json checkpoints/last.json checkpoints/best.json; do
       [ -f "$run/$f" ] && list+=("$run/$f")
     done
-    for ptr in last best; do
+    for ptr in ${TRAIN_RETURN:-last best}; do
       [ -f "$ck/$ptr.json" ] || continue
       stem=$(python -c "import sys; from fourdrvo.train.state import find_checkpoint; print(find_checkpoint(sys.argv[1]))" "$ck/$ptr.json")
       list+=("$stem.safetensors" "$stem.json")
