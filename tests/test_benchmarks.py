@@ -253,3 +253,40 @@ def test_compare_ops_takes_each_sides_best_median_and_marks_slower_rows(tmp_path
     bad.write_text("{}")
     assert cmp_.main(["--new", str(bad), "--old", *old]) == 2
     assert "bad.json: not a bench_ops result file" in capsys.readouterr().err
+
+
+def test_validation_bn_sensitivity_reestimates_only_the_batchnorm_statistics(tmp_path, capsys):
+    from benchmarks.validation_bn_sensitivity import main, reestimate_batchnorm
+    from fourdrvo.data.synthetic.generate import SynthConfig, generate_dataset
+    from fourdrvo.model.checkpoint import save_checkpoint
+    from fourdrvo.model.config import ModelConfig
+    from fourdrvo.model.net import build_model
+    from fourdrvo.train.config import TrainConfig
+    from fourdrvo.train.loop import build_datasets
+
+    data = tmp_path / "syn"
+    generate_dataset(str(data), SynthConfig(n_clips=3, n_frames=5, seed=2, image_size=(320, 200), lidar_points=0),
+                     progress=False)
+    cfg = ModelConfig.from_dict({**ModelConfig().to_dict(), "num_points": 64, "image_size": [96, 160],
+                                 "point_channels": [16, 16, 24, 32], "image_channels": [8, 16, 16, 24],
+                                 "fusion_channels": 16, "k_group": 8, "dropout": 0.0})
+    model = build_model(cfg)
+    train_ds, _ = build_datasets(TrainConfig(data=str(data), augment=True), cfg)
+    weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "num_batches" not in k}
+    stats = {k: v.clone() for k, v in model.state_dict().items() if k.endswith("running_mean")}
+    assert reestimate_batchnorm(model, train_ds, batches=50, batch_size=2) == len(train_ds) // 2
+    after = model.state_dict()
+    assert not model.training
+    assert all(torch.equal(after[k], v) for k, v in weights.items())
+    assert any(not torch.equal(after[k], v) for k, v in stats.items())
+    again = build_model(cfg)
+    again.load_state_dict({k: v for k, v in weights.items()}, strict=False)
+    reestimate_batchnorm(again, train_ds, batches=50, batch_size=2)
+    # seeded batches and augmentation: the same statistics again
+    assert all(torch.equal(again.state_dict()[k], after[k]) for k in stats)
+
+    ckpt = tmp_path / "m.safetensors"
+    save_checkpoint(build_model(cfg), str(ckpt))
+    assert main([str(ckpt), "--data", str(data), "--batches", "2", "--batch-size", "2"]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| m.safetensors")]
+    assert [r.split(" | ")[1] for r in rows] == ["as saved", "re-estimated (2 batches)"]
