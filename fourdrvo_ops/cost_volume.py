@@ -94,9 +94,7 @@ def _cv_backward(ctx, grad_out):
     if not any(need):
         return (None,) * 7
     feat1, feat2, xyz1, xyz2, idx, geo_weight = ctx.saved_tensors
-    # through ``call``: a plain backward runs with grad mode off, so the backward op runs below
-    # autograd without a round trip through its own Python autograd kernel (which exists only to
-    # raise on double backward; under create_graph ``call`` goes through it and it records that node)
+    # below autograd in a plain backward (see _call)
     grads = call(torch.ops.fourdrvo._cost_volume_preact_backward.default,
                  grad_out, feat1, feat2, xyz1, xyz2, idx, geo_weight, torch.are_deterministic_algorithms_enabled())
     g1, g2, gx1, gx2, gw, gb = grads
@@ -164,7 +162,7 @@ def _cvfl_backward(ctx, grad_out):
     if not any(need):
         return (None,) * 9
     feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight = ctx.saved_tensors
-    g = call(torch.ops.fourdrvo._cost_volume_first_layer_backward.default,  # below autograd: see _cv_backward
+    g = call(torch.ops.fourdrvo._cost_volume_first_layer_backward.default,  # below autograd (see _call)
              grad_out, feat1, feat2, xyz1, xyz2, idx, weight1, weight2, geo_weight,
              torch.are_deterministic_algorithms_enabled())
     # g: feat1, feat2, xyz1, xyz2, weight1, weight2, geo_weight, bias; the op's inputs have idx at 4
@@ -233,7 +231,7 @@ def _sa_backward(ctx, grad_out):
     if not (need[0] or need[1]):
         return None, None, None
     scores, values, idx = ctx.saved_tensors
-    # below autograd in a plain backward: see _cv_backward
+    # below autograd in a plain backward (see _call)
     gs, gv = call(torch.ops.fourdrvo._softmax_aggregate_backward.default, grad_out, scores, values, idx)
     return (gs if need[0] else None, gv if need[1] else None, None)
 

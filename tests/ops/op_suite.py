@@ -303,6 +303,20 @@ class DifferentiableOpSuite(OpSuite):
             assert all(t is None or not t.requires_grad for t in as_tuple(o)), label
             assert_same(o, detached(as_tuple(out)) if isinstance(out, tuple) else out.detach(), None, label)
 
+    def test_plain_backward_runs_the_backward_op_below_autograd(self):
+        # A plain backward runs with grad mode off, so the backward op goes below autograd directly,
+        # not through its own Python autograd kernel (registered only to refuse double backward).
+        # CPU: the autograd engine runs a CPU backward on the calling thread, which sys.setprofile sees.
+        case = self.CASES.get("test_gradients_match_reference", [""])[0]
+        args, positions = self.grad_inputs("cpu", torch.float32, case)
+        full = list(detached(args))
+        for p in positions:
+            full[p] = full[p].clone().requires_grad_()
+        y = self.loss_output(self.fn(*full))
+        grads, names = python_calls(lambda: torch.autograd.grad(y.sum(), [full[p] for p in positions]))
+        assert AUTOGRAD_KERNEL not in names, "the backward op went through its Python autograd kernel"
+        assert all(g is not None for g in grads)
+
     @pytest.mark.parametrize("device", DEVICES)
     def test_gradcheck_float64(self, device, case):
         f, inputs, *kwargs = self.gradcheck_case(device, case)
