@@ -14,6 +14,7 @@ by more than the gap between two late checkpoints, the ranking of those checkpoi
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 import time
@@ -21,38 +22,31 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
+from torch.optim.swa_utils import update_bn  # noqa: E402
 from torch.utils.data import DataLoader  # noqa: E402
 
 
 def reestimate_batchnorm(model: torch.nn.Module, dataset, batches: int, batch_size: int, seed: int = 123) -> int:
     """Replace the running statistics of every BatchNorm in ``model`` by their average over
-    ``batches`` shuffled batches of ``dataset`` (train mode, no gradients); the model is left in eval
-    mode. Returns the number of batches used (fewer when the dataset is smaller)."""
+    ``batches`` shuffled batches of ``dataset`` (``torch.optim.swa_utils.update_bn``: train mode,
+    ``momentum=None``, no gradients); the model is left in eval mode. Returns the number of batches
+    used (fewer when the dataset is smaller)."""
     from fourdrvo.data.pairs import collate_pairs
     from fourdrvo.train.loop import to_device
 
-    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    if not norms:
+    if not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()):
         raise ValueError("the model has no BatchNorm layer")
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None
     device = next(model.parameters()).device
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, drop_last=True, collate_fn=collate_pairs,
                         generator=torch.Generator().manual_seed(seed))
-    # the training augmentation draws from torch's global generator (RadarPairDataset, train=True)
-    torch.manual_seed(seed)
-    model.train()
-    used = 0
-    with torch.no_grad():
-        for batch in loader:
-            if used >= batches:
-                break
-            model(to_device(batch, device))
-            used += 1
-    model.eval()
+    used = min(batches, len(loader))
     if used == 0:
         raise ValueError(f"the training split has fewer than --batch-size {batch_size} pairs")
+    # the training augmentation draws from torch's global generator (RadarPairDataset, train=True)
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        update_bn((to_device(b, device) for b in itertools.islice(loader, used)), model)
+    model.eval()
     return used
 
 
