@@ -12,11 +12,15 @@ Per op, in one process and alternated, the median over ``--repeats`` rounds of t
   the Python autograd kernel that ``torch.library.register_autograd`` installed on every call.
 
 Their difference is what the no-grad path saves per call. The cost-volume ops (the layers the
-attentive cost volume runs at radar size, bound by host time) get two more columns, with gradients:
+attentive cost volume runs at radar size, bound by host time) get four more columns, with gradients:
 the public function with every floating input a leaf that requires grad,
 
-* ``grad fwd``: the forward, which records the op's autograd node;
-* ``fwd+bwd``: that forward and ``torch.autograd.grad`` into every leaf (a fixed output gradient).
+* ``grad fwd``: the forward, which records the op's autograd node (its eager autograd.Function);
+* ``fwd+bwd``: that forward and ``torch.autograd.grad`` into every leaf (a fixed output gradient);
+
+and the same two through ``torch.ops.fourdrvo.<op>`` (``registered``: the dispatcher's autograd
+kernel that ``torch.library.register_autograd`` installed; in a tree before the stable-ABI port, the
+C++ autograd node).
 
 On CUDA the calls are not synchronised (one synchronisation per round): host time, as when a
 radar-size network runs eagerly. ``--ops-from`` times the ``fourdrvo_ops`` of another checkout with
@@ -72,8 +76,12 @@ def cases(fourdrvo_ops, device: str):
 
 
 def grad_cases(fourdrvo_ops, device: str):
-    """``{op name: (forward, forward + backward)}`` of the cost-volume ops at the sizes of ``cases``,
-    through the public function with every floating input a fresh leaf that requires grad."""
+    """``{op name: {column: fn}}`` of the cost-volume ops at the sizes of ``cases`` with every
+    floating input a fresh leaf that requires grad: the forward and forward + backward through the
+    public function (``grad fwd``, ``fwd+bwd``; its eager autograd.Function, fourdrvo_ops._call) and
+    through ``torch.ops.fourdrvo.<op>`` (``... registered``: the dispatcher's autograd kernel, the
+    formula registered with torch.library.register_autograd; in a tree before the stable-ABI port,
+    the C++ autograd node)."""
     g = torch.Generator().manual_seed(1)
     B, N, K, C = 1, 8, 4, 4
 
@@ -85,18 +93,22 @@ def grad_cases(fourdrvo_ops, device: str):
     w1, w2, gw, b = leaf(C, C), leaf(C, C), leaf(C, 10), leaf(C)
     s, v = leaf(B, N, K, C), leaf(B, N, K, C)
     fwds = {
-        "cost_volume_preact": (lambda: fourdrvo_ops.cost_volume_preact(f1, f2, x1, x2, idx, gw, b),
-                               [f1, f2, x1, x2, gw, b]),
-        "cost_volume_first_layer": (lambda: fourdrvo_ops.cost_volume_first_layer(f1, f2, x1, x2, idx, w1, w2, gw, b),
-                                    [f1, f2, x1, x2, w1, w2, gw, b]),
-        "softmax_aggregate": (lambda: fourdrvo_ops.softmax_aggregate(s, v, idx), [s, v]),
+        "cost_volume_preact": ((f1, f2, x1, x2, idx, gw, b), [f1, f2, x1, x2, gw, b]),
+        "cost_volume_first_layer": ((f1, f2, x1, x2, idx, w1, w2, gw, b), [f1, f2, x1, x2, w1, w2, gw, b]),
+        "softmax_aggregate": ((s, v, idx), [s, v]),
     }
 
     def fwd_bwd(fwd, leaves):
         grad_out = torch.randn(fwd().shape, generator=g).to(device)
         return lambda: torch.autograd.grad(fwd(), leaves, grad_out)
 
-    return {name: (fwd, fwd_bwd(fwd, leaves)) for name, (fwd, leaves) in fwds.items()}
+    out = {}
+    for name, (args, leaves) in fwds.items():
+        public = (lambda f=getattr(fourdrvo_ops, name), a=args: f(*a))
+        registered = (lambda f=getattr(OPS, name), a=args: f(*a))
+        out[name] = {"grad fwd": public, "fwd+bwd": fwd_bwd(public, leaves),
+                     "grad fwd registered": registered, "fwd+bwd registered": fwd_bwd(registered, leaves)}
+    return out
 
 
 def import_ops(checkout):
@@ -144,8 +156,7 @@ def main(argv=None) -> int:
     rows = []
     for name, public, direct in cases(ops, args.device):
         fns = {"public": public, "through autograd": direct}
-        if name in grads:
-            fns["grad fwd"], fns["fwd+bwd"] = grads[name]
+        fns.update(grads.get(name, {}))
         for fn in fns.values():  # warm-up: lazy initialisation, allocator
             for _ in range(200):
                 fn()
@@ -159,15 +170,18 @@ def main(argv=None) -> int:
                "saved_us": round(aut - pub, 2)}
         line = f"{name:26s} public {pub:7.2f} us   through autograd {aut:7.2f} us   saved {aut - pub:6.2f} us"
         if name in grads:
-            row.update(grad_fwd_us=round(med["grad fwd"], 2), fwd_bwd_us=round(med["fwd+bwd"], 2))
-            line += f"   grad fwd {med['grad fwd']:7.2f} us   fwd+bwd {med['fwd+bwd']:7.2f} us"
+            for k in grads[name]:
+                row[k.replace(" ", "_").replace("+", "_") + "_us"] = round(med[k], 2)
+                line += f"   {k} {med[k]:7.2f} us"
         rows.append(row)
         print(line, flush=True)
-    columns = ["op", "public_us", "through_autograd_us", "saved_us", "grad_fwd_us", "fwd_bwd_us"]
+    columns = ["op", "public_us", "through_autograd_us", "saved_us", "grad_fwd_us", "fwd_bwd_us",
+               "grad_fwd_registered_us", "fwd_bwd_registered_us"]
     path = save_results("call-overhead", env, rows, columns, out_dir=args.out,
                         notes=f"median of {args.repeats} rounds of {args.calls} calls, {args.threads} thread(s); "
                               "public / through autograd without gradients, grad fwd / fwd+bwd (cost-volume "
-                              "ops) with every floating input requiring grad"
+                              "ops) with every floating input requiring grad, through the public function and "
+                              "(registered) through torch.ops.fourdrvo"
                               + (f"; fourdrvo_ops of {env['ops_from']}" if args.ops_from else ""))
     print(markdown_table(rows, columns))
     print(f"results: {path}.md")

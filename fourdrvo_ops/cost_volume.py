@@ -20,7 +20,7 @@ from torch import nn
 
 from . import _validate as V
 from ._autocast import autocast_off
-from ._call import call
+from ._call import call, register_autograd
 from ._loader import require_kernels
 
 __all__ = ["cost_volume_preact", "cost_volume_first_layer", "softmax_aggregate", "geometric_code",
@@ -252,16 +252,16 @@ def _no_double_backward_cvfl(ctx, *grads):
     raise RuntimeError("fourdrvo::cost_volume_first_layer: double backward (gradients of gradients) is not supported")
 
 
-torch.library.register_autograd("fourdrvo::cost_volume_preact", _cv_backward, setup_context=_cv_setup_context)
-torch.library.register_autograd("fourdrvo::softmax_aggregate", _sa_backward, setup_context=_sa_setup_context)
-torch.library.register_autograd("fourdrvo::cost_volume_first_layer", _cvfl_backward,
+register_autograd("fourdrvo::cost_volume_preact", _cv_backward, setup_context=_cv_setup_context)
+register_autograd("fourdrvo::softmax_aggregate", _sa_backward, setup_context=_sa_setup_context)
+register_autograd("fourdrvo::cost_volume_first_layer", _cvfl_backward,
                                 setup_context=_cvfl_setup_context)
 # The backward ops: under create_graph the backward records them, and these raise.
-torch.library.register_autograd("fourdrvo::_cost_volume_preact_backward", _no_double_backward_cv,
+register_autograd("fourdrvo::_cost_volume_preact_backward", _no_double_backward_cv,
                                 setup_context=_save_nothing)
-torch.library.register_autograd("fourdrvo::_softmax_aggregate_backward", _no_double_backward_sa,
+register_autograd("fourdrvo::_softmax_aggregate_backward", _no_double_backward_sa,
                                 setup_context=_save_nothing)
-torch.library.register_autograd("fourdrvo::_cost_volume_first_layer_backward", _no_double_backward_cvfl,
+register_autograd("fourdrvo::_cost_volume_first_layer_backward", _no_double_backward_cvfl,
                                 setup_context=_save_nothing)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from . import _validate as V
-from ._call import call
+from ._call import call, register_autograd
 from ._loader import require_kernels
 
 __all__ = ["deform_sample"]
@@ -95,6 +95,6 @@ def _save_nothing(ctx, inputs, output):
     pass
 
 
-torch.library.register_autograd("fourdrvo::deform_sample", _backward, setup_context=_setup_context)
-torch.library.register_autograd("fourdrvo::_deform_sample_backward", _no_double_backward,
+register_autograd("fourdrvo::deform_sample", _backward, setup_context=_setup_context)
+register_autograd("fourdrvo::_deform_sample_backward", _no_double_backward,
                                 setup_context=_save_nothing)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from . import _validate as V
-from ._call import call
+from ._call import call, register_autograd
 from ._loader import require_kernels
 
 __all__ = ["gather", "weighted_gather_sum"]
@@ -127,9 +127,9 @@ def _save_nothing(ctx, inputs, output):
     pass
 
 
-torch.library.register_autograd("fourdrvo::gather", _gather_backward, setup_context=_gather_setup_context)
-torch.library.register_autograd("fourdrvo::_gather_backward", _no_double_backward("gather"),
+register_autograd("fourdrvo::gather", _gather_backward, setup_context=_gather_setup_context)
+register_autograd("fourdrvo::_gather_backward", _no_double_backward("gather"),
                                 setup_context=_save_nothing)
-torch.library.register_autograd("fourdrvo::weighted_gather_sum", _wgs_backward, setup_context=_wgs_setup_context)
-torch.library.register_autograd("fourdrvo::_weighted_gather_sum_backward",
+register_autograd("fourdrvo::weighted_gather_sum", _wgs_backward, setup_context=_wgs_setup_context)
+register_autograd("fourdrvo::_weighted_gather_sum_backward",
                                 _no_double_backward("weighted_gather_sum"), setup_context=_save_nothing)

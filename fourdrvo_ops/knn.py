@@ -6,7 +6,7 @@ from typing import Optional, Tuple
 import torch
 
 from . import _validate as V
-from ._call import call
+from ._call import call, register_autograd
 from ._loader import require_kernels
 
 __all__ = ["knn"]
@@ -76,5 +76,5 @@ def _save_nothing(ctx, inputs, output):
     pass
 
 
-torch.library.register_autograd("fourdrvo::knn", _knn_backward, setup_context=_knn_setup_context)
-torch.library.register_autograd("fourdrvo::_knn_backward", _no_double_backward, setup_context=_save_nothing)
+register_autograd("fourdrvo::knn", _knn_backward, setup_context=_knn_setup_context)
+register_autograd("fourdrvo::_knn_backward", _no_double_backward, setup_context=_save_nothing)

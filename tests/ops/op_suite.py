@@ -71,6 +71,14 @@ def python_calls(fn):
 AUTOGRAD_KERNEL = "autograd_impl"
 
 
+class _PassThroughMode(torch.overrides.TorchFunctionMode):
+    """A torch-function mode that changes nothing (``fourdrvo_ops._call`` then leaves every op to
+    the dispatcher)."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        return func(*args, **(kwargs or {}))
+
+
 def grads_wrt(call, inputs: Dict[str, torch.Tensor], keys: Sequence[str], w: torch.Tensor):
     """``call(inputs)`` with the tensors named by ``keys`` as fresh leaves: the output (detached) and
     the gradients of ``sum(out * w)`` with respect to each of them, as a dict."""
@@ -285,7 +293,9 @@ class DifferentiableOpSuite(OpSuite):
     @pytest.mark.parametrize("device", DEVICES)
     def test_autograd_kernel_runs_only_where_a_gradient_can_flow(self, device):
         # fourdrvo_ops._call runs the op below autograd when no gradient can flow, as the autograd
-        # kernel itself would, without its Python round trip: same values, no graph node.
+        # kernel itself would, without its Python round trip: same values, no graph node. Where a
+        # gradient flows it applies the op's eager autograd.Function: a graph node, and torch's
+        # generated Python kernel does not run either.
         case = self.CASES.get("test_gradients_match_reference", [""])[0]
         args, positions = self.grad_inputs(device, torch.float32, case)
         full = list(detached(args))
@@ -293,7 +303,8 @@ class DifferentiableOpSuite(OpSuite):
             full[p] = full[p].clone().requires_grad_()
         out, names = python_calls(lambda: self.fn(*full))
         y = self.loss_output(out)
-        assert AUTOGRAD_KERNEL in names and y.grad_fn is not None, "inputs that require grad: a graph node"
+        assert y.grad_fn is not None, "inputs that require grad: a graph node"
+        assert AUTOGRAD_KERNEL not in names, "inputs that require grad: the generated autograd kernel ran"
         with torch.no_grad():
             no_grad_out, no_grad_names = python_calls(lambda: self.fn(*full))
         plain_out, plain_names = python_calls(lambda: self.fn(*detached(args)))
@@ -302,6 +313,28 @@ class DifferentiableOpSuite(OpSuite):
             assert AUTOGRAD_KERNEL not in n, f"{label}: the Python autograd kernel ran"
             assert all(t is None or not t.requires_grad for t in as_tuple(o)), label
             assert_same(o, detached(as_tuple(out)) if isinstance(out, tuple) else out.detach(), None, label)
+
+    @pytest.mark.parametrize("device", DEVICES)
+    def test_eager_autograd_equals_the_registered_autograd(self, device):
+        # The eager autograd.Function (fourdrvo_ops._call.register_autograd) and the formula
+        # registered with torch.library.register_autograd, which the dispatcher runs (here forced by
+        # an active torch-function mode, under which call() leaves the op to the dispatcher), are
+        # built from the same setup_context and backward: the same outputs and gradients, bit for bit.
+        case = self.CASES.get("test_gradients_match_reference", [""])[0]
+        args, positions = self.grad_inputs(device, torch.float32, case)
+        shape = self.loss_output(self.call(detached(args))).shape
+        w = torch.randn(shape, generator=torch.Generator().manual_seed(4321), dtype=torch.float64).to(device)
+        torch.use_deterministic_algorithms(True)  # one summation order on both paths (CUDA atomics)
+        try:
+            eager, eager_names = python_calls(lambda: self._grads(self.fn, args, positions, w))
+            with _PassThroughMode():
+                registered, names = python_calls(lambda: self._grads(self.fn, args, positions, w))
+        finally:
+            torch.use_deterministic_algorithms(False)
+        assert AUTOGRAD_KERNEL not in eager_names, "eager: the generated autograd kernel ran"
+        assert AUTOGRAD_KERNEL in names, "under a torch-function mode the op must go through the dispatcher"
+        assert all(g.abs().sum() > 0 for g in eager), "an all-zero gradient would not show a difference"
+        assert_same(eager, registered, None, "eager against registered autograd")
 
     def test_plain_backward_runs_the_backward_op_below_autograd(self):
         # A plain backward runs with grad mode off, so the backward op goes below autograd directly,

@@ -180,7 +180,7 @@ def test_cost_volume_linear_is_one_autograd_node():
     out = fourdrvo_ops.cost_volume_linear(lin, f1, f2, torch.randn(2, 7, 3), torch.randn(2, 9, 3),
                                           torch.randint(0, 9, (2, 7, 4)))
     node = out.grad_fn
-    # one node: the op's own (torch.library.register_autograd), not a composition of matmuls
+    # one node: the op's own (fourdrvo_ops._call.register_autograd), not a composition of matmuls
     assert "fourdrvo_cost_volume_first_layer" in node.name(), node.name()
     nexts = {type(fn).__name__ for fn, _ in node.next_functions if fn is not None}
     assert nexts <= {"AccumulateGrad", "SplitWithSizesBackward0"}, nexts
