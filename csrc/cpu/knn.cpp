@@ -31,6 +31,7 @@
 
 #include "common/distance.h"
 #include "common/knn_checks.h"
+#include "common/knn_grid.h"
 
 namespace fourdrvo {
 namespace {
@@ -46,17 +47,10 @@ constexpr int64_t kKnnGridMinRefs = 384;
 // ... and only while k is small next to the cloud: a k that is a large share of the references
 // makes every query visit most cells, where the plain scan is cheaper.
 constexpr int64_t kKnnGridMaxKShare = 8;  // grid only when k * kKnnGridMaxKShare <= N
-// Mean references per grid cell a point sees: a query's 27 nearest cells then hold a few dozen,
-// about what k = 16 needs (1, 2, 4 and 8 were within the machine's noise at 4 x 4096^2, k = 16;
-// 1 was slower at 8 x 4096^2).
-constexpr double kKnnPointsPerCell = 2.0;
 // Calls with fewer queries in all (D = 3) run on one thread: each parallel region waits for its
 // slowest thread, and on the shared 2-core benchmark machine 8 x 256 queries (k = 16, 256
 // references) took twice as long on two threads as on one.
 constexpr int64_t kKnnMinParallelQueries = 4096;
-// Memory bound of the grid: cells per reference point at most (empty cells cost 8 bytes each).
-constexpr double kKnnMaxCellsPerPoint = 4.0;
-
 template <typename acc_t>
 acc_t point_dist(const acc_t* q, const acc_t* r, int64_t D) {
   return D == 3 ? sqdist<3>(q, r) : sqdist_dyn(q, 1, r, 1, int(D));
@@ -186,43 +180,29 @@ struct TopK {
   }
 };
 
-// A bound on squared float distances, loosened so that it is below every distance sqdist can
-// round to for points it bounds: a relative margin far above sqdist's few ulps and an absolute
-// one for squares that underflow. `lb` is the exact-arithmetic bound computed in double.
-template <typename acc_t>
-double safe_lower_bound(double lb) {
-  const double eps = std::numeric_limits<acc_t>::epsilon();
-  return lb * (1.0 - 64 * eps) - 16 * double(std::numeric_limits<acc_t>::min());
-}
-
-// The same margins the other way: above every distance sqdist can round to for points whose
-// exact squared distance is at most `ub`.
+// The margins of knn_safe_lower_bound (common/knn_grid.h) the other way: above every distance
+// sqdist can round to for points whose exact squared distance is at most `ub`.
 template <typename acc_t>
 double safe_upper_bound(double ub) {
   const double eps = std::numeric_limits<acc_t>::epsilon();
   return ub * (1.0 + 64 * eps) + 16 * double(std::numeric_limits<acc_t>::min());
 }
 
-// Uniform grid over the finite references [0, nr) of one cloud (D = 3).
+// Uniform grid over the finite references [0, nr) of one cloud (D = 3), built by the rules of
+// common/knn_grid.h and searched with its knn_grid_search (the CUDA grid's code).
 template <typename acc_t>
 struct KnnGrid {
-  double lo[3] = {0, 0, 0};
-  double h = 1, inv_h = 1;
-  double slack = 0;  // per-axis slop of a cell's bounds: a point's cell comes from rounded arithmetic
-  int64_t dims[3] = {1, 1, 1};
+  KnnGridGeom geom;
   std::vector<int64_t> cell_start;  // cell c holds sorted points [cell_start[c], cell_start[c + 1])
   std::vector<acc_t> xs, ys, zs;    // coordinates, sorted by cell (ascending index within a cell)
   std::vector<int64_t> ids;         // reference index of each sorted point
 
-  int64_t cell_of(double v, int j) const {
-    const double c = std::floor((v - lo[j]) * inv_h);
-    return c <= 0 ? 0 : (c >= double(dims[j] - 1) ? dims[j] - 1 : int64_t(c));
-  }
+  int64_t cell_id(const acc_t* p) const { return geom.cell_id(double(p[0]), double(p[1]), double(p[2])); }
 
   void build(const acc_t* r, int64_t nr) {
     std::vector<int64_t> fin;
     fin.reserve(nr);
-    double hi[3];
+    double lo[3], hi[3];
     for (int j = 0; j < 3; ++j) {
       lo[j] = std::numeric_limits<double>::infinity();
       hi[j] = -std::numeric_limits<double>::infinity();
@@ -237,62 +217,35 @@ struct KnnGrid {
       }
     }
     const int64_t nf = int64_t(fin.size());
+    geom = KnnGridGeom();
     if (nf == 0) {
-      for (int j = 0; j < 3; ++j) lo[j] = 0;
-      dims[0] = dims[1] = dims[2] = 1;
       cell_start.assign(2, 0);
       xs.clear(), ys.clear(), zs.clear(), ids.clear();
       return;
     }
-    // Cell edge h such that the cells over the box hold kKnnPointsPerCell points on average;
-    // an axis narrower than h counts as one cell, so flat or linear clouds get 2-D or 1-D grids.
     double ext[3];
-    for (int j = 0; j < 3; ++j) ext[j] = hi[j] - lo[j];
-    const double want = std::max(1.0, double(nf) / kKnnPointsPerCell);
-    const double max_ext = std::max({ext[0], ext[1], ext[2]});
-    h = max_ext > 0 ? max_ext : 1.0;
-    for (int pass = 0; pass < 3 && max_ext > 0; ++pass) {
-      double vol = 1;
-      int wide = 0;
-      for (int j = 0; j < 3; ++j)
-        if (ext[j] >= h) {
-          vol *= ext[j];
-          ++wide;
-        }
-      if (wide == 0) break;
-      const double hn = std::pow(vol / want, 1.0 / wide);
-      if (!(hn > 0) || !std::isfinite(hn)) break;
-      h = hn;
+    for (int j = 0; j < 3; ++j) {
+      geom.lo[j] = lo[j];
+      ext[j] = hi[j] - lo[j];
     }
-    // Clouds are rarely uniform in their box (a dense core, sparse outskirts), so h is then
-    // refined from the mean occupancy a point sees (sum of squared cell counts / points): up to
-    // two rescalings towards kKnnPointsPerCell, never above kKnnMaxCellsPerPoint cells per point.
+    double h = knn_grid_initial_edge(ext, nf);
     std::vector<int64_t> cid(nf);
     for (int pass = 0;; ++pass) {
-      for (;;) {  // memory bound on the cell count, whatever h came out as
-        double cells = 1;
-        for (int j = 0; j < 3; ++j) cells *= std::floor(ext[j] / h) + 1;
-        if (cells <= kKnnMaxCellsPerPoint * double(nf) + 8) break;
-        h *= 1.25;
-      }
-      inv_h = 1.0 / h;
-      slack = 1e-4 * h;
-      for (int j = 0; j < 3; ++j) dims[j] = int64_t(std::floor(ext[j] / h)) + 1;
-      const int64_t ncell = dims[0] * dims[1] * dims[2];
+      geom.set_edge(h, ext, nf);
+      const int64_t ncell = geom.cells();
       cell_start.assign(ncell + 1, 0);
       for (int64_t t = 0; t < nf; ++t) {
-        const acc_t* p = r + fin[t] * 3;
-        const int64_t c = (cell_of(p[0], 0) * dims[1] + cell_of(p[1], 1)) * dims[2] + cell_of(p[2], 2);
+        const int64_t c = cell_id(r + fin[t] * 3);
         cid[t] = c;
         ++cell_start[c + 1];
       }
       double occ = 0;
       for (int64_t c = 1; c <= ncell; ++c) occ += double(cell_start[c]) * double(cell_start[c]);
       occ /= double(nf);
-      if (pass == 2 || occ <= 2 * kKnnPointsPerCell || ncell >= kKnnMaxCellsPerPoint * double(nf)) break;
-      h *= std::cbrt(kKnnPointsPerCell / occ);
+      h = geom.h;
+      if (knn_grid_refine(pass, occ, ncell, nf, h)) break;
     }
-    const int64_t ncell = dims[0] * dims[1] * dims[2];
+    const int64_t ncell = geom.cells();
     for (int64_t c = 0; c < ncell; ++c) cell_start[c + 1] += cell_start[c];
     std::vector<int64_t> pos(cell_start.begin(), cell_start.end() - 1);
     xs.resize(nf), ys.resize(nf), zs.resize(nf), ids.resize(nf);
@@ -306,66 +259,8 @@ struct KnnGrid {
 
   template <int KT>
   void query(const acc_t* q, TopK<KT, acc_t>& top) const {
-    int64_t qc[3];
-    for (int j = 0; j < 3; ++j) qc[j] = cell_of(double(q[j]), j);
-    const int64_t rmax = std::max({qc[0], dims[0] - 1 - qc[0], qc[1], dims[1] - 1 - qc[1], qc[2], dims[2] - 1 - qc[2]});
-    for (int64_t ring = 0; ring <= rmax; ++ring) {
-      if (ring > 0) {
-        // Everything unvisited lies outside the cube of rings < `ring`, i.e. in a cell past one of
-        // its faces; such a point is at least that face's distance away, less the cell slack.
-        double o = std::numeric_limits<double>::infinity();
-        for (int j = 0; j < 3; ++j) {
-          const double qj = double(q[j]);
-          if (qc[j] - (ring - 1) > 0) o = std::min(o, qj - (lo[j] + double(qc[j] - ring + 1) * h) - slack);
-          if (qc[j] + (ring - 1) < dims[j] - 1) o = std::min(o, (lo[j] + double(qc[j] + ring) * h) - qj - slack);
-        }
-        o = std::max(o, 0.0);
-        if (safe_lower_bound<acc_t>(o * o) > double(top.bound())) return;
-      }
-      int64_t c0[3], c1[3];
-      for (int j = 0; j < 3; ++j) {
-        c0[j] = std::max<int64_t>(0, qc[j] - ring);
-        c1[j] = std::min<int64_t>(dims[j] - 1, qc[j] + ring);
-      }
-      // Cells are z-fastest, so the cells of one (x, y) over a z range are one contiguous run of
-      // points. A row or cell is skipped when even its axis-wise bound exceeds the k-th distance.
-      for (int64_t x = c0[0]; x <= c1[0]; ++x) {
-        const double ex = axis_bound(q, 0, x);
-        if (safe_lower_bound<acc_t>(ex) > double(top.bound())) continue;
-        const bool xe = x == qc[0] - ring || x == qc[0] + ring;
-        for (int64_t y = c0[1]; y <= c1[1]; ++y) {
-          const double exy = ex + axis_bound(q, 1, y);
-          if (safe_lower_bound<acc_t>(exy) > double(top.bound())) continue;
-          const int64_t row = (x * dims[1] + y) * dims[2];
-          if (xe || y == qc[1] - ring || y == qc[1] + ring) {
-            // A face row of the ring's cube: every z. The passing z form one interval (the bound
-            // grows away from the query's cell), found from both ends.
-            int64_t za = c0[2], zb = c1[2];
-            const double lim = double(top.bound());
-            while (za <= zb && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, za)) > lim) ++za;
-            while (zb >= za && safe_lower_bound<acc_t>(exy + axis_bound(q, 2, zb)) > lim) --zb;
-            if (za <= zb) scan(q, cell_start[row + za], cell_start[row + zb + 1], top);
-          } else {
-            // Inside the cube's x-y square: only the two z ends are new.
-            for (const int64_t z : {qc[2] - ring, qc[2] + ring}) {
-              if (z < 0 || z >= dims[2]) continue;
-              if (safe_lower_bound<acc_t>(exy + axis_bound(q, 2, z)) > double(top.bound())) continue;
-              scan(q, cell_start[row + z], cell_start[row + z + 1], top);
-            }
-          }
-        }
-      }
-    }
-  }
-
-  // Squared distance bound from q to the slab of cells with index c along axis j.
-  double axis_bound(const acc_t* q, int j, int64_t c) const {
-    const double qj = double(q[j]);
-    // The outermost cells also hold points past the grid's nominal edge (clamped): unbounded there.
-    const double below = c > 0 ? lo[j] + double(c) * h - slack - qj : 0.0;
-    const double above = c < dims[j] - 1 ? qj - (lo[j] + double(c + 1) * h + slack) : 0.0;
-    const double e = std::max({below, above, 0.0});
-    return e * e;
+    knn_grid_search<acc_t>(geom, cell_start.data(), q, [&] { return top.bound(); },
+                           [&](int64_t s0, int64_t s1) { scan(q, s0, s1, top); });
   }
 
   template <int KT>
@@ -464,9 +359,7 @@ std::tuple<Tensor, Tensor> knn_cpu(const Tensor& query_in, const Tensor& ref_in,
           for (int64_t m = 0; m < M; ++m) {
             const acc_t* qq = qp + (b * M + m) * 3;
             const bool fin = m < nq && is_finite_val(qq[0]) && is_finite_val(qq[1]) && is_finite_val(qq[2]);
-            const int64_t key = fin ? (gr.cell_of(qq[0], 0) * gr.dims[1] + gr.cell_of(qq[1], 1)) * gr.dims[2] +
-                                          gr.cell_of(qq[2], 2)
-                                    : std::numeric_limits<int64_t>::max();
+            const int64_t key = fin ? gr.cell_id(qq) : std::numeric_limits<int64_t>::max();
             keyed.emplace_back(key, m);
           }
           std::sort(keyed.begin(), keyed.end());

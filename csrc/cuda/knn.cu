@@ -1,11 +1,20 @@
 // knn and its backward on CUDA.
 //
-// Forward: one thread per query, the queries of a block share each tile of TR reference points that
-// the block stages through shared memory (coalesced loads, every point then read by all threads
-// from shared memory as a broadcast). For k <= 32 the sorted top-k lives in registers (compile-time
-// K, common/topk.h); for larger k a generic kernel keeps it in global memory. Reference points are
-// visited in ascending index with a strict "closer than the k-th" test, so ties keep the smaller
-// index, as on the CPU. No host synchronisation: lengths are read on the device.
+// Forward, two exact searches:
+//  * brute force: one thread per query, the queries of a block share each tile of TR reference
+//    points that the block stages through shared memory (coalesced loads, every point then read by
+//    all threads from shared memory as a broadcast). For k <= 32 the sorted top-k lives in
+//    registers (compile-time K, common/topk.h); for larger k a generic kernel keeps it in global
+//    memory. Reference points are visited in ascending index with a strict "closer than the k-th"
+//    test, so ties keep the smaller index, as on the CPU.
+//  * the grid (D = 3, k <= 32, float32/16/bf16, large clouds): one block per cloud buckets its
+//    finite references into the uniform grid of common/knn_grid.h (the CPU's rules: cell edge from
+//    the box, refined from the occupancy, counting sort), then one thread per query runs
+//    knn_grid_search, the CPU's ring search, keeping the k smallest (distance, index) pairs in
+//    registers whatever order the cells come in (so the brute force's result, ties included).
+//    Everything stays on the device: the grid's buffers are sized for the largest grid the rules
+//    allow (4 N + 8 cells), so no count comes back to the host.
+// No host synchronisation: lengths are read on the device.
 //
 // Backward: a thread per query accumulates its own grad_query row; grad_ref is a scatter. The default
 // path uses atomicAdd (flagged with alertNotDeterministic); under torch.use_deterministic_algorithms
@@ -16,6 +25,7 @@
 
 #include "common/distance.h"
 #include "common/knn_checks.h"
+#include "common/knn_grid.h"
 #include "common/topk.h"
 #include "cuda/deterministic_scatter.h"
 #include "cuda/utils.cuh"
@@ -173,6 +183,281 @@ int register_k(int64_t k) {
   return 0;
 }
 
+// ---- the grid -----------------------------------------------------------------------------------
+
+// References per cloud from which the grid search is taken (and k * 8 <= N, as on the CPU): below
+// it the brute force's shared-memory scan is cheaper than building a grid.
+constexpr int64_t kGridMinRefs = 4096;
+constexpr int64_t kGridMaxKShare = 8;
+constexpr int kGridBuildThreads = 1024;
+// Per-cloud geometry in the geom buffer: lo[3], h, inv_h, slack (doubles), then dims[3] and the
+// finite count nf (int32, in the meta buffer).
+constexpr int kGeomDoubles = 6;
+constexpr int kMetaInts = 4;
+
+template <typename T, typename Op>
+__device__ T block_allreduce(T v, Op op, T* slots /* [32] */) {
+#pragma unroll
+  for (int off = 16; off > 0; off >>= 1) v = op(v, __shfl_xor_sync(0xffffffffu, v, off));
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nwarps = (blockDim.x + 31) >> 5;
+  if (lane == 0) slots[warp] = v;
+  __syncthreads();
+  T r = slots[0];
+  for (int w = 1; w < nwarps; ++w) r = op(r, slots[w]);
+  __syncthreads();  // the slots are free again
+  return r;
+}
+
+// Exclusive prefix sum of a[0, n) in place (one block); returns the total.
+__device__ int block_exclusive_scan(int* a, int n, int* slots /* [32] */) {
+  const int per = (n + int(blockDim.x) - 1) / int(blockDim.x);
+  const int b0 = min(n, int(threadIdx.x) * per), b1 = min(n, b0 + per);
+  int local = 0;
+  for (int i = b0; i < b1; ++i) local += a[i];
+  // inclusive scan of the per-thread sums: within the warp, then over the warp totals
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nwarps = (blockDim.x + 31) >> 5;
+  int incl = local;
+#pragma unroll
+  for (int off = 1; off < 32; off <<= 1) {
+    const int o = __shfl_up_sync(0xffffffffu, incl, off);
+    if (lane >= off) incl += o;
+  }
+  if (lane == 31) slots[warp] = incl;
+  __syncthreads();
+  int before = 0, total = 0;
+  for (int w = 0; w < nwarps; ++w) {
+    if (w < warp) before += slots[w];
+    total += slots[w];
+  }
+  int run = before + incl - local;
+  for (int i = b0; i < b1; ++i) {
+    const int c = a[i];
+    a[i] = run;
+    run += c;
+  }
+  __syncthreads();
+  return total;
+}
+
+// One block per cloud: the grid of its finite references [0, nr). cell_start [B, C + 1], cursor
+// [B, C], cid [B, N] (each reference's cell, -1 if not finite), pts [B, N] float4 (x, y, z, index
+// bits) sorted by cell.
+template <typename scalar_t>
+__global__ void __launch_bounds__(kGridBuildThreads) knn_grid_build_kernel(
+    const scalar_t* __restrict__ ref, const int64_t* __restrict__ rlen, int N, int C, double* __restrict__ geom,
+    int* __restrict__ meta, int* __restrict__ cell_start, int* __restrict__ cursor, int* __restrict__ cid,
+    float4* __restrict__ pts) {
+  __shared__ float fslots[32];
+  __shared__ int islots[32];
+  __shared__ unsigned long long uslots[32];
+  const int64_t b = blockIdx.x;
+  const int nr = rlen ? int(min(max(rlen[b], int64_t(0)), int64_t(N))) : N;
+  const scalar_t* R = ref + b * int64_t(N) * 3;
+  int* cs = cell_start + b * int64_t(C + 1);
+  int* cur = cursor + b * int64_t(C);
+  int* ci = cid + b * int64_t(N);
+  float4* P = pts + b * int64_t(N);
+  const float inf = std::numeric_limits<float>::infinity();
+
+  float lo[3] = {inf, inf, inf}, hi[3] = {-inf, -inf, -inf};
+  int count = 0;
+  for (int n = threadIdx.x; n < nr; n += blockDim.x) {
+    float p[3];
+    bool fin = true;
+#pragma unroll
+    for (int j = 0; j < 3; ++j) {
+      p[j] = static_cast<float>(R[int64_t(n) * 3 + j]);
+      fin = fin && is_finite_val(p[j]);
+    }
+    if (!fin) continue;
+    ++count;
+#pragma unroll
+    for (int j = 0; j < 3; ++j) {
+      lo[j] = fminf(lo[j], p[j]);
+      hi[j] = fmaxf(hi[j], p[j]);
+    }
+  }
+  auto fmin_op = [](float a, float c) { return fminf(a, c); };
+  auto fmax_op = [](float a, float c) { return fmaxf(a, c); };
+  auto isum = [](int a, int c) { return a + c; };
+  for (int j = 0; j < 3; ++j) {
+    lo[j] = block_allreduce(lo[j], fmin_op, fslots);
+    hi[j] = block_allreduce(hi[j], fmax_op, fslots);
+  }
+  const int nf = block_allreduce(count, isum, islots);
+
+  // Every thread derives the same geometry from the reduced box (no broadcast needed).
+  KnnGridGeom g;
+  double ext[3] = {0, 0, 0};
+  if (nf > 0) {
+    for (int j = 0; j < 3; ++j) {
+      g.lo[j] = double(lo[j]);
+      ext[j] = double(hi[j]) - double(lo[j]);
+    }
+    double h = knn_grid_initial_edge(ext, nf);
+    for (int pass = 0;; ++pass) {
+      g.set_edge(h, ext, nf);
+      const int ncell = int(g.cells());
+      for (int c = threadIdx.x; c <= ncell; c += blockDim.x) cs[c] = 0;
+      __syncthreads();
+      for (int n = threadIdx.x; n < nr; n += blockDim.x) {
+        double p[3];
+        bool fin = true;
+#pragma unroll
+        for (int j = 0; j < 3; ++j) {
+          const float v = static_cast<float>(R[int64_t(n) * 3 + j]);
+          fin = fin && is_finite_val(v);
+          p[j] = double(v);
+        }
+        const int c = fin ? int(g.cell_id(p[0], p[1], p[2])) : -1;
+        ci[n] = c;
+        if (c >= 0) atomicAdd(&cs[c + 1], 1);
+      }
+      __syncthreads();
+      unsigned long long sq = 0;
+      for (int c = threadIdx.x; c < ncell; c += blockDim.x) {
+        const unsigned long long v = unsigned(cs[c + 1]);
+        sq += v * v;
+      }
+      sq = block_allreduce(sq, [](unsigned long long a, unsigned long long c) { return a + c; }, uslots);
+      const double occ = double(sq) / double(nf);
+      h = g.h;
+      if (knn_grid_refine(pass, occ, ncell, nf, h)) break;
+      __syncthreads();
+    }
+  } else {
+    if (threadIdx.x < 2) cs[threadIdx.x] = 0;
+  }
+  const int ncell = int(g.cells());
+  if (nf > 0) {
+    block_exclusive_scan(cs + 1, ncell, islots);  // cs[c + 1] = start of cell c ...
+    if (threadIdx.x == 0) cs[0] = 0;
+    __syncthreads();
+    for (int c = threadIdx.x; c < ncell; c += blockDim.x) cur[c] = cs[c + 1];
+    __syncthreads();
+    for (int n = threadIdx.x; n < nr; n += blockDim.x) {
+      const int c = ci[n];
+      if (c < 0) continue;
+      const int s = atomicAdd(&cur[c], 1);
+      P[s] = make_float4(static_cast<float>(R[int64_t(n) * 3]), static_cast<float>(R[int64_t(n) * 3 + 1]),
+                         static_cast<float>(R[int64_t(n) * 3 + 2]), __int_as_float(n));
+    }
+    __syncthreads();
+    // ... and after the scatter cur[c] is its end, i.e. the start of cell c + 1: the layout
+    // knn_grid_search reads is cs[c] = start, cs[c + 1] = end.
+    for (int c = threadIdx.x; c < ncell; c += blockDim.x) cs[c + 1] = cur[c];
+  }
+  if (threadIdx.x == 0) {
+    double* gp = geom + b * kGeomDoubles;
+    for (int j = 0; j < 3; ++j) gp[j] = g.lo[j];
+    gp[3] = g.h;
+    gp[4] = g.inv_h;
+    gp[5] = g.slack;
+    int* mp = meta + b * kMetaInts;
+    for (int j = 0; j < 3; ++j) mp[j] = int(g.dims[j]);
+    mp[3] = nf;
+  }
+}
+
+template <typename scalar_t, int KT>
+__global__ void __launch_bounds__(kQueriesPerBlock) knn_grid_query_kernel(
+    const scalar_t* __restrict__ query, const int64_t* __restrict__ qlen, const double* __restrict__ geom,
+    const int* __restrict__ meta, const int* __restrict__ cell_start, const float4* __restrict__ pts,
+    scalar_t* __restrict__ dout, int64_t* __restrict__ iout, int M, int N, int C, int k, int blocks_per_batch) {
+  const int64_t b = blockIdx.x / blocks_per_batch;
+  const int m = (blockIdx.x % blocks_per_batch) * kQueriesPerBlock + threadIdx.x;
+  if (m >= M) return;  // no barrier in this kernel
+  const int nq = qlen ? int(min(max(qlen[b], int64_t(0)), int64_t(M))) : M;
+  const float inf = std::numeric_limits<float>::infinity();
+  float q[3];
+  bool valid = m < nq;
+#pragma unroll
+  for (int j = 0; j < 3; ++j) {
+    q[j] = valid ? static_cast<float>(query[(b * M + m) * 3 + j]) : 0.f;
+    valid = valid && is_finite_val(q[j]);
+  }
+  float bd[KT];
+  int bi[KT];
+#pragma unroll
+  for (int s = 0; s < KT; ++s) {
+    bd[s] = inf;
+    bi[s] = -1;
+  }
+  const int* mp = meta + b * kMetaInts;
+  if (valid && mp[3] > 0) {
+    KnnGridGeom g;
+    const double* gp = geom + b * kGeomDoubles;
+    for (int j = 0; j < 3; ++j) {
+      g.lo[j] = gp[j];
+      g.dims[j] = mp[j];
+    }
+    g.h = gp[3];
+    g.inv_h = gp[4];
+    g.slack = gp[5];
+    const float4* P = pts + b * int64_t(N);
+    knn_grid_search<float>(g, cell_start + b * int64_t(C + 1), q, [&] { return bd[KT - 1]; },
+                           [&](int64_t s0, int64_t s1) {
+                             for (int s = int(s0); s < int(s1); ++s) {
+                               const float4 p = P[s];
+                               const float pp[3] = {p.x, p.y, p.z};
+                               const float d = sqdist<3>(q, pp);
+                               if (d <= bd[KT - 1]) topk_insert_any_order<KT>(bd, bi, d, __float_as_int(p.w));
+                             }
+                           });
+  }
+  scalar_t* dp = dout + (b * M + m) * int64_t(k);
+  int64_t* ip = iout + (b * M + m) * int64_t(k);
+#pragma unroll
+  for (int s = 0; s < KT; ++s) {
+    if (s < k) {
+      ip[s] = bi[s];
+      dp[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
+    }
+  }
+}
+
+template <typename scalar_t>
+void launch_grid(int kt, int64_t B, int M, int N, int k, cudaStream_t stream, const Tensor& query, const Tensor& ref,
+                 const int64_t* qlp, const int64_t* rlp, Tensor& dist, Tensor& idx) {
+  const int C = int(knn_grid_max_cells(N));
+  Tensor geom = empty({B, kGeomDoubles}, options(query).dtype(kDouble));
+  Tensor meta = empty({B, kMetaInts}, options(query).dtype(kInt));
+  Tensor cell_start = empty({B, int64_t(C) + 1}, options(query).dtype(kInt));
+  Tensor cursor = empty({B, int64_t(C)}, options(query).dtype(kInt));
+  Tensor cid = empty({B, int64_t(N)}, options(query).dtype(kInt));
+  Tensor pts = empty({B, int64_t(N), 4}, options(query).dtype(kFloat));
+  knn_grid_build_kernel<scalar_t><<<unsigned(B), kGridBuildThreads, 0, stream>>>(
+      ref.const_data_ptr<scalar_t>(), rlp, N, C, geom.mutable_data_ptr<double>(), meta.mutable_data_ptr<int>(),
+      cell_start.mutable_data_ptr<int>(), cursor.mutable_data_ptr<int>(), cid.mutable_data_ptr<int>(),
+      reinterpret_cast<float4*>(pts.mutable_data_ptr<float>()));
+  FDR_CUDA_KERNEL_LAUNCH_CHECK();
+  const int bpb = int(ceil_div<int64_t>(M, kQueriesPerBlock));
+  const unsigned blocks = unsigned(B * bpb);
+  const scalar_t* qp = query.const_data_ptr<scalar_t>();
+  const double* gp = geom.const_data_ptr<double>();
+  const int* mp = meta.const_data_ptr<int>();
+  const int* cp = cell_start.const_data_ptr<int>();
+  const float4* pp = reinterpret_cast<const float4*>(pts.const_data_ptr<float>());
+  scalar_t* dp = dist.mutable_data_ptr<scalar_t>();
+  int64_t* ip = idx.mutable_data_ptr<int64_t>();
+#define FDR_KNN_GRID_CASE(KV)                                                                             \
+  case KV:                                                                                               \
+    knn_grid_query_kernel<scalar_t, KV><<<blocks, kQueriesPerBlock, 0, stream>>>(qp, qlp, gp, mp, cp, pp, dp, ip, \
+                                                                                 M, N, C, k, bpb);        \
+    break;
+  switch (kt) {
+    FDR_KNN_GRID_CASE(1)
+    FDR_KNN_GRID_CASE(2)
+    FDR_KNN_GRID_CASE(3)
+    FDR_KNN_GRID_CASE(4)
+    FDR_KNN_GRID_CASE(8)
+    FDR_KNN_GRID_CASE(16)
+    FDR_KNN_GRID_CASE(32)
+  }
+#undef FDR_KNN_GRID_CASE
+  FDR_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
 std::tuple<Tensor, Tensor> knn_cuda(const Tensor& query_in, const Tensor& ref_in, int64_t k,
                                             const std::optional<Tensor>& qlen,
                                             const std::optional<Tensor>& rlen) {
@@ -196,7 +481,12 @@ std::tuple<Tensor, Tensor> knn_cuda(const Tensor& query_in, const Tensor& ref_in
     using acc_t = std::conditional_t<std::is_same<scalar_t, double>::value, double, float>;
     const scalar_t* qp = query.const_data_ptr<scalar_t>();
     const scalar_t* rp = ref.const_data_ptr<scalar_t>();
-    if (kt > 0 && D <= kMaxRegD && D >= 1) {
+    const bool grid = D == 3 && kt > 0 && !std::is_same<scalar_t, double>::value && N >= kGridMinRefs &&
+                      k * kGridMaxKShare <= N;
+    if (grid) {
+      if constexpr (!std::is_same<scalar_t, double>::value)
+        launch_grid<scalar_t>(kt, B, int(M), int(N), int(k), stream, query, ref, qlp, rlp, dist, idx);
+    } else if (kt > 0 && D <= kMaxRegD && D >= 1) {
       if (D == 3) {
         launch_reg<scalar_t, acc_t, 3>(kt, blocks, stream, qp, rp, qlp, rlp, dist.mutable_data_ptr<scalar_t>(),
                                        idx.mutable_data_ptr<int64_t>(), int(M), int(N), int(D), int(k), bpb);
