@@ -5,17 +5,21 @@
 // (PPT points per thread, compile-time), so an iteration touches no global memory at all. The
 // argmax is a warp-shuffle reduction on a packed 64-bit key (distance bits << 32 | ~index): one
 // integer max gives "largest distance, then smallest index", the tie rule that makes CPU and CUDA
-// agree. The winner's coordinates travel with the key through the reduction, so no thread has to
-// read them back from memory. One __syncthreads per iteration (double-buffered warp slots).
+// agree. Only the key goes through the shuffles; the winner's coordinates then come from the lane
+// that holds it, so no thread reads them back from memory. One barrier per iteration
+// (double-buffered slots of the warp winners, which every warp then reduces itself).
 //
 // A cloud of B=1 would leave all but one SM idle; when B is small and N large, a cloud is split
-// over a thread-block cluster (Hopper, sm_90) of up to 16 CTAs that exchange their block winners
-// through distributed shared memory with one cluster barrier per iteration. This also multiplies
-// the register capacity: 16 CTAs x 512 threads x 16 points = 131072 points without any memory
-// traffic. Clouds beyond that, or D != 3, take a generic kernel (coordinates from global memory,
-// min-distances in a global scratch buffer).
+// over a thread-block cluster (Hopper, sm_90) of up to 16 CTAs: every warp writes its winner into
+// every CTA's shared memory (distributed shared memory) and the one barrier of the iteration is the
+// cluster's. This also multiplies the register capacity: 16 CTAs x 512 threads x 16 points = 131072
+// points without any memory traffic. The barrier of a larger cluster costs more
+// (benchmarks/fps_cluster_sweep.py), so a cloud is split over at most 4 CTAs unless its points need
+// more registers. Clouds beyond that, or D != 3, take a generic kernel (coordinates from global
+// memory, min-distances in a global scratch buffer).
 #include <cooperative_groups.h>
 
+#include <cstdlib>
 #include <limits>
 
 #include "common/distance.h"
@@ -42,6 +46,7 @@ struct FpsKey<float> {
     return (Key(hi) << 32) | Key(0xFFFFFFFFu - unsigned(idx));
   }
   static __device__ __forceinline__ bool greater(Key a, Key b) { return a > b; }
+  static __device__ __forceinline__ bool same(Key a, Key b) { return a == b; }
   static __device__ __forceinline__ int index(Key k) { return int(0xFFFFFFFFu - unsigned(k & 0xFFFFFFFFull)); }
   static __device__ __forceinline__ Key shfl_xor(Key k, int m) { return __shfl_xor_sync(0xffffffffu, k, m); }
   static __device__ __forceinline__ Key lowest() { return 0ull; }
@@ -58,6 +63,7 @@ struct FpsKey<double> {
   static __device__ __forceinline__ bool greater(Key a, Key b) {
     return a.d > b.d || (a.d == b.d && a.idx < b.idx);
   }
+  static __device__ __forceinline__ bool same(Key a, Key b) { return a.d == b.d && a.idx == b.idx; }
   static __device__ __forceinline__ int index(Key k) { return k.idx; }
   static __device__ __forceinline__ Key shfl_xor(Key k, int m) {
     return Key{__shfl_xor_sync(0xffffffffu, k.d, m), __shfl_xor_sync(0xffffffffu, k.idx, m)};
@@ -71,21 +77,30 @@ struct Cand {
   acc_t c[D];
 };
 
+// The largest key of the warp, in every lane, with its candidate's coordinates. Keys are unique
+// (the index is part of them), so only the key travels through the butterfly and the coordinates
+// come from the one lane that holds the winner: 2 shuffles per step instead of 5, which matters
+// because every warp of the CTA reduces at the same time and shares the SM's shuffle throughput.
 template <typename acc_t, int D>
 __device__ __forceinline__ void warp_argmax(Cand<acc_t, D>& x) {
   using Ops = FpsKey<acc_t>;
+  auto k = x.key;
 #pragma unroll
   for (int off = 16; off > 0; off >>= 1) {
-    Cand<acc_t, D> o;
-    o.key = Ops::shfl_xor(x.key, off);
-#pragma unroll
-    for (int j = 0; j < D; ++j) o.c[j] = __shfl_xor_sync(0xffffffffu, x.c[j], off);
-    if (Ops::greater(o.key, x.key)) x = o;
+    const auto o = Ops::shfl_xor(k, off);
+    if (Ops::greater(o, k)) k = o;
   }
+  const int src = __ffs(__ballot_sync(0xffffffffu, Ops::same(x.key, k))) - 1;
+#pragma unroll
+  for (int j = 0; j < D; ++j) x.c[j] = __shfl_sync(0xffffffffu, x.c[j], src);
+  x.key = k;
 }
 
+constexpr int kRegThreadsMax = 512;
+constexpr int kMaxClusterCtas = 16;
+
 template <typename scalar_t, typename acc_t, int PPT>
-__global__ void __launch_bounds__(512) fps_reg_kernel(const scalar_t* __restrict__ pts,
+__global__ void __launch_bounds__(kRegThreadsMax) fps_reg_kernel(const scalar_t* __restrict__ pts,
                                                       const int64_t* __restrict__ lengths,
                                                       const int64_t* __restrict__ start_idx,
                                                       int64_t* __restrict__ out, int N, int k, int csize,
@@ -93,8 +108,9 @@ __global__ void __launch_bounds__(512) fps_reg_kernel(const scalar_t* __restrict
   constexpr int D = 3;
   using Ops = FpsKey<acc_t>;
   using C = Cand<acc_t, D>;
-  __shared__ C warp_slot[2][32];
-  __shared__ C cta_slot[2];
+  // The warp winners of one iteration, [rank * warps + warp], double-buffered: each warp writes its
+  // own into every CTA of its cluster (into this CTA alone without a cluster).
+  __shared__ C slot[2][kMaxClusterCtas * (kRegThreadsMax / 32)];
   int rank = 0;
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
   if (csize > 1) rank = int(cg::this_cluster().block_rank());
@@ -135,10 +151,10 @@ __global__ void __launch_bounds__(512) fps_reg_kernel(const scalar_t* __restrict
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nwarps = blockDim.x >> 5;
   int buf = 0;
   for (int it = 1; it < kk; ++it) {
-    C best;
-    best.key = Ops::lowest();
-#pragma unroll
-    for (int j = 0; j < D; ++j) best.c[j] = acc_t(0);
+    // This thread's best point as a plain (distance, slot) pair: strict > keeps the first of
+    // equal ones, i.e. the smaller index; the key and coordinates are formed once, after the loop.
+    acc_t bestd = acc_t(-3);  // below every state (-2: no point in the slot)
+    int besti = 0;
 #pragma unroll
     for (int i = 0; i < PPT; ++i) {
       if (mind[i] >= acc_t(0)) {
@@ -146,43 +162,49 @@ __global__ void __launch_bounds__(512) fps_reg_kernel(const scalar_t* __restrict
         if (d != d) d = inf;  // distance to a non-finite start point: no information
         mind[i] = d < mind[i] ? d : mind[i];
       }
-      const auto key = Ops::make(mind[i], base + int(threadIdx.x) + i * int(blockDim.x));
-      if (Ops::greater(key, best.key)) {
-        best.key = key;
-#pragma unroll
-        for (int j = 0; j < D; ++j) best.c[j] = px[i][j];
+      if (mind[i] > bestd) {
+        bestd = mind[i];
+        besti = i;
       }
     }
-    warp_argmax<acc_t, D>(best);
-    if (lane == 0) warp_slot[buf][warp] = best;
-    __syncthreads();
-    // Every warp reduces the warp winners itself: no second barrier, every thread learns the winner.
-    if (lane < nwarps) {
-      best = warp_slot[buf][lane];
-    } else {
-      best.key = Ops::lowest();
+    C best;
+    best.key = Ops::make(bestd, base + int(threadIdx.x) + besti * int(blockDim.x));
+#pragma unroll
+    for (int j = 0; j < D; ++j) {
+      acc_t c = px[0][j];
+#pragma unroll
+      for (int i = 1; i < PPT; ++i) c = i == besti ? px[i][j] : c;
+      best.c[j] = c;
     }
     warp_argmax<acc_t, D>(best);
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
     if (csize > 1) {
+      // One cluster barrier per iteration and no CTA barrier: the remote writes before it are
+      // visible after it (cluster.sync is a release / acquire), and every CTA then reads its own
+      // copy of all the warp winners.
       cg::cluster_group cluster = cg::this_cluster();
-      if (threadIdx.x == 0) cta_slot[buf] = best;
+      if (lane < csize) cluster.map_shared_rank(&slot[buf][0], lane)[rank * nwarps + warp] = best;
       cluster.sync();
-      if (lane < csize) {
-        best = *cluster.map_shared_rank(&cta_slot[buf], lane);
-      } else {
-        best.key = Ops::lowest();
-      }
-      warp_argmax<acc_t, D>(best);
-    }
+    } else
 #endif
+    {
+      if (lane == 0) slot[buf][warp] = best;
+      __syncthreads();
+    }
+    // Every warp reduces the winners itself: no second barrier, every thread learns the winner.
+    best.key = Ops::lowest();
+    for (int e = lane; e < csize * nwarps; e += 32) {
+      const C o = slot[buf][e];
+      if (Ops::greater(o.key, best.key)) best = o;
+    }
+    warp_argmax<acc_t, D>(best);
 #pragma unroll
     for (int j = 0; j < D; ++j) sel[j] = best.c[j];
     if (rank == 0 && threadIdx.x == 0) ob[it] = Ops::index(best.key);
     buf ^= 1;
   }
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
-  // A CTA's shared memory must outlive the remote reads of the last iteration.
+  // No CTA may leave while another can still write into its shared memory.
   if (csize > 1) cg::this_cluster().sync();
 #endif
 }
@@ -262,7 +284,7 @@ struct FpsPlan {
 };
 
 constexpr int kMaxPPT = 16;
-constexpr int kRegThreads = 512;
+constexpr int kRegThreads = kRegThreadsMax;
 
 FpsPlan plan_fps(int64_t B, int64_t N, int64_t D, int device) {
   FpsPlan p;
@@ -272,11 +294,19 @@ FpsPlan plan_fps(int64_t B, int64_t N, int64_t D, int device) {
   }
   const bool clusters = cc_major(device) >= 9;
   const int sms = sm_count(device);
-  // Split a cloud over more CTAs while the GPU has idle SMs and each CTA keeps >= 1024 points,
+  // Split a cloud over up to 4 CTAs while the GPU has idle SMs and each CTA keeps >= 1024 points,
   // and further if the cloud does not fit one CTA's registers.
   if (clusters) {
-    while (p.csize < 8 && B * p.csize * 2 <= sms && N / (p.csize * 2) >= 1024) p.csize *= 2;
+    while (p.csize < 4 && B * p.csize * 2 <= sms && N / (p.csize * 2) >= 1024) p.csize *= 2;
     while (p.csize < 16 && ceil_div<int64_t>(N, p.csize) > int64_t(kRegThreads) * kMaxPPT) p.csize *= 2;
+    // Tuning only (benchmarks/fps_cluster_sweep.py): FOURDRVO_FPS_CLUSTER=1|2|4|8|16 forces the
+    // cluster size where the cloud still fits the CTAs' registers.
+    if (const char* forced = std::getenv("FOURDRVO_FPS_CLUSTER")) {
+      const int c = std::atoi(forced);
+      if ((c == 1 || c == 2 || c == 4 || c == 8 || c == 16) &&
+          ceil_div<int64_t>(N, c) <= int64_t(kRegThreads) * kMaxPPT)
+        p.csize = c;
+    }
   }
   p.per_cta = int(ceil_div<int64_t>(N, p.csize));
   if (p.per_cta > kRegThreads * kMaxPPT) {

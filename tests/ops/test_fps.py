@@ -119,6 +119,21 @@ def test_cuda_cluster_and_large_paths_equal_cpu(B, N, k):
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("cluster", ["1", "2", "4", "8", "16"])
+def test_cuda_every_cluster_size_equals_cpu(monkeypatch, cluster):
+    """The kernel's tuning override (benchmarks/fps_cluster_sweep.py): every cluster size, with a
+    short last cloud, non-finite points and a start index."""
+    p = random_points(2, 8192, seed=31)
+    p[0, 17, 2] = float("nan")
+    p[1, 4000, 0] = float("inf")
+    lengths = torch.tensor([8192, 8000])
+    start = torch.tensor([5, 7000])
+    monkeypatch.setenv("FOURDRVO_FPS_CLUSTER", cluster)
+    gpu = fps(p.cuda(), 700, lengths.cuda(), start.cuda())
+    assert torch.equal(fps(p, 700, lengths, start), gpu.cpu())
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_cuda_graph_capture_and_replay():
     p = random_points(8, 256, device="cuda")
     static_out = fps(p, 128)
