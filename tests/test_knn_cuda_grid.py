@@ -1,5 +1,5 @@
 """The CUDA grid search of knn (csrc/cuda/knn.cu, D = 3, k <= 32, clouds of at least kGridMinRefs =
-4096 references) returns exactly what the CPU returns, bit for bit, on the inputs that break spatial
+6144 references) returns exactly what the CPU returns, bit for bit, on the inputs that break spatial
 pruning (the clouds of test_knn_cpu_paths.py: clustered, lattice points on cell edges that tie,
 duplicates, flat and collinear clouds), with padding, NaN/Inf points, queries far outside, huge and
 tiny coordinates and half-precision input; and the CPU itself agrees with the reference there."""
@@ -16,7 +16,7 @@ from test_knn_cpu_paths import CLOUDS, clustered, lattice
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not CUDA, reason="needs a CUDA device")]
 
 knn = fourdrvo_ops.knn
-N_GRID = 4500  # above the CUDA grid's switch (kGridMinRefs)
+N_GRID = 6500  # above the CUDA grid's switch (kGridMinRefs)
 
 
 def assert_cuda_equals_cpu(q, r, k, ql=None, rl=None):
@@ -51,13 +51,15 @@ def test_cuda_grid_queries_far_outside_the_references():
 
 
 def test_cuda_grid_lengths_and_k_beyond_valid_refs():
+    """Padded and non-finite queries are ordered last by the cell sort: their rows still come out."""
     r = clustered(3, N_GRID, 7)
     q = random_points(3, 150, seed=8) * 5
+    q[0, 3] = float("nan")
     ql = torch.tensor([150, 40, 0])
     rl = torch.tensor([N_GRID, 20, 0])  # cloud 1: fewer valid refs than k; cloud 2: none
     d, i = assert_cuda_equals_cpu(q, r, 32, ql, rl)
     assert (i[1, :40, 20:] == -1).all() and (i[1, :40, :20] >= 0).all() and (i[1, 40:] == -1).all()
-    assert (i[2] == -1).all() and torch.isinf(d[2]).all()
+    assert (i[2] == -1).all() and torch.isinf(d[2]).all() and (i[0, 3] == -1).all()
 
 
 def test_cuda_grid_non_finite_points():
@@ -93,9 +95,9 @@ def test_cuda_grid_half_precision(dtype):
 
 def test_cuda_grid_and_brute_force_agree_across_the_switch():
     """The same queries against clouds just below and just above the switch (brute force, grid)."""
-    r = lattice(2, 4200, 19)
+    r = lattice(2, 6300, 19)
     q = lattice(2, 90, 20)
-    for n in (4000, 4095, 4096, 4200):
+    for n in (6000, 6143, 6144, 6300):
         assert_cuda_equals_cpu(q, r[:, :n].contiguous(), 12)
 
 

@@ -7,11 +7,12 @@
 //    registers (compile-time K, common/topk.h); for larger k a generic kernel keeps it in global
 //    memory. Reference points are visited in ascending index with a strict "closer than the k-th"
 //    test, so ties keep the smaller index, as on the CPU.
-//  * the grid (D = 3, k <= 32, float32/16/bf16, large clouds): one block per cloud buckets its
-//    finite references into the uniform grid of common/knn_grid.h (the CPU's rules: cell edge from
-//    the box, refined from the occupancy, counting sort), then one thread per query runs
-//    knn_grid_search, the CPU's ring search, keeping the k smallest (distance, index) pairs in
-//    registers whatever order the cells come in (so the brute force's result, ties included).
+//  * the grid (D = 3, k <= 32, float32/16/bf16, clouds of at least kGridMinRefs references): one
+//    block per cloud buckets its finite references into the uniform grid of common/knn_grid.h (the
+//    CPU's rules: cell edge from the box, refined from the occupancy, counting sort), then one
+//    thread per query (in input order) runs knn_grid_search, the CPU's ring search, keeping the k
+//    smallest (distance, index) pairs in registers whatever order the cells come in (so the brute
+//    force's result, ties included).
 //    Everything stays on the device: the grid's buffers are sized for the largest grid the rules
 //    allow (4 N + 8 cells), so no count comes back to the host.
 // No host synchronisation: lengths are read on the device.
@@ -186,8 +187,11 @@ int register_k(int64_t k) {
 // ---- the grid -----------------------------------------------------------------------------------
 
 // References per cloud from which the grid search is taken (and k * 8 <= N, as on the CPU): below
-// it the brute force's shared-memory scan is cheaper than building a grid.
-constexpr int64_t kGridMinRefs = 4096;
+// it the brute force's shared-memory scan is cheaper than building and searching a grid. On an H100
+// at B = 8, k = 16, Gaussian clouds (the grid's harder case: a dense core, sparse outskirts) took
+// 0.54 ms by brute force at N = 4095 and 0.77 ms on the grid at 4096, the grid 0.76 ms at 8192,
+// where the brute force's N^2 comes to about 2.1 ms: the two meet near N = 5000.
+constexpr int64_t kGridMinRefs = 6144;
 constexpr int64_t kGridMaxKShare = 8;
 constexpr int kGridBuildThreads = 1024;
 // Per-cloud geometry in the geom buffer: lo[3], h, inv_h, slack (doubles), then dims[3] and the
