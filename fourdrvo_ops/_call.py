@@ -68,11 +68,6 @@ def register_autograd(qualname: str, backward, setup_context) -> None:
     _EAGER_AUTOGRAD[op] = _apply.__get__(None, function)
 
 
-def eager_autograd(op):
-    """The eager autograd entry of ``op`` (a bound ``apply``), or None if it has none."""
-    return _EAGER_AUTOGRAD.get(op)
-
-
 def call(op, *args):
     """``op(*args)``: below autograd when no gradient can flow, through the op's eager
     autograd.Function when one does (module docstring); a RuntimeError tagged as a type error is

@@ -187,11 +187,13 @@ int register_k(int64_t k) {
 // ---- the grid -----------------------------------------------------------------------------------
 
 // References per cloud from which the grid search is taken (and k * 8 <= N, as on the CPU): below
-// it the brute force's shared-memory scan is cheaper than building and searching a grid. On an H100
-// at B = 8, k = 16, Gaussian clouds (the grid's harder case: a dense core, sparse outskirts) took
-// 0.54 ms by brute force at N = 4095 and 0.77 ms on the grid at 4096, the grid 0.76 ms at 8192,
-// where the brute force's N^2 comes to about 2.1 ms: the two meet near N = 5000.
+// it the brute force's shared-memory scan is cheaper than building and searching a grid. Set above
+// where the two met on Gaussian clouds (the grid's harder case: a dense core, sparse outskirts;
+// docs/benchmarks/nvidia-h100.md, "KNN"): the grid's time barely grows with N there, the brute
+// force's grows as N^2.
 constexpr int64_t kGridMinRefs = 6144;
+// ... and up to the cloud size whose grid (4 N + 8 cells) still has int32 cell offsets.
+constexpr int64_t kGridMaxRefs = (int64_t(INT32_MAX) - 8) / 4;
 constexpr int64_t kGridMaxKShare = 8;
 constexpr int kGridBuildThreads = 1024;
 // Per-cloud geometry in the geom buffer: lo[3], h, inv_h, slack (doubles), then dims[3] and the
@@ -486,7 +488,7 @@ std::tuple<Tensor, Tensor> knn_cuda(const Tensor& query_in, const Tensor& ref_in
     const scalar_t* qp = query.const_data_ptr<scalar_t>();
     const scalar_t* rp = ref.const_data_ptr<scalar_t>();
     const bool grid = D == 3 && kt > 0 && !std::is_same<scalar_t, double>::value && N >= kGridMinRefs &&
-                      k * kGridMaxKShare <= N;
+                      N <= kGridMaxRefs && k * kGridMaxKShare <= N;
     if (grid) {
       if constexpr (!std::is_same<scalar_t, double>::value)
         launch_grid<scalar_t>(kt, B, int(M), int(N), int(k), stream, query, ref, qlp, rlp, dist, idx);
