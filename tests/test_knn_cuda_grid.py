@@ -51,7 +51,8 @@ def test_cuda_grid_queries_far_outside_the_references():
 
 
 def test_cuda_grid_lengths_and_k_beyond_valid_refs():
-    """Padded and non-finite queries are ordered last by the cell sort: their rows still come out."""
+    """Padded queries, a non-finite query, a cloud with fewer valid references than k and one with
+    none: their rows come out as padding."""
     r = clustered(3, N_GRID, 7)
     q = random_points(3, 150, seed=8) * 5
     q[0, 3] = float("nan")
