@@ -137,6 +137,30 @@ def test_ground_truth_warps_frame2_onto_frame1(tmp_path, augment):
         np.testing.assert_allclose(cam2, transform_points(VOD_T_CAM_RADAR @ invert_pose(T_gt), warped), atol=1e-4)
 
 
+def test_default_augmentation_keeps_the_translation_that_the_doppler_measures(synth_root):
+    """v_r is kept under the augmentation, so only a motion that v_r still describes is a valid
+    one: a rotation of frame k+1 about the radar (the default) keeps the translation; a translation
+    augmentation (aug_trans > 0) would teach the network that Doppler says nothing about it."""
+    from fourdrvo.baselines.doppler import fit_ego_velocity
+
+    plain = RadarPairDataset(synth_root, num_points=256, image=False, train=False, augment=False)
+    default = RadarPairDataset(synth_root, num_points=256, image=False, train=True)
+    shifted = RadarPairDataset(synth_root, num_points=256, image=False, train=True, aug_trans=(0.5, 0.3, 0.1))
+    torch.manual_seed(0)
+    err_default, err_shifted, turned = [], [], 0
+    for i in range(len(plain)):
+        a, b, c = plain[i], default[i], shifted[i]
+        np.testing.assert_allclose(b["t_gt"].numpy(), a["t_gt"].numpy(), atol=1e-5)
+        turned += not np.allclose(b["euler_gt"].numpy(), a["euler_gt"].numpy(), atol=1e-4)
+        for s, errs in ((b, err_default), (c, err_shifted)):
+            pc1 = s["pc1"].double().numpy()
+            v = fit_ego_velocity(pc1[:, :3], pc1[:, 3]).v       # frame k's Doppler: its velocity
+            errs.append(np.linalg.norm(v * 0.1 - s["t_gt"].double().numpy()))   # 10 Hz
+    assert turned == len(plain)                                  # the rotation augmentation is on
+    assert max(err_default) < 0.08, err_default                  # Doppler noise and the turn's chord
+    assert np.mean(err_shifted) > 2 * np.mean(err_default) + 0.05, (err_shifted, err_default)
+
+
 def test_no_points_after_filter_is_an_error(tmp_path):
     T = np.eye(4)
     _write_consistent_pair(str(tmp_path), T)

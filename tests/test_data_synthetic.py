@@ -209,3 +209,16 @@ def test_cli(tmp_path, capsys):
     assert rc == 0
     assert "wrote 1 clips x 3 frames" in capsys.readouterr().out
     assert VodReader(str(tmp_path)).frame_ids("synth_000") == [0, 1, 2]
+
+
+def test_split_fractions_choose_the_clips_of_each_split(tmp_path):
+    """Training data needs no test split (the held-out test set is its own seed space)."""
+    import json
+
+    out = str(tmp_path / "d")
+    generate_dataset(out, SynthConfig(n_clips=4, n_frames=2, seed=3, image_size=(64, 40), lidar_points=0,
+                                      split=(0.75, 0.25, 0.0)), progress=False)
+    with open(os.path.join(out, "clips", "split.json")) as f:
+        split = json.load(f)
+    assert split == {"train": ["synth_000", "synth_001", "synth_002"], "val": ["synth_003"], "test": []}
+    assert VodReader(out).sequences("train") == split["train"]

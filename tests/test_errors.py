@@ -295,7 +295,9 @@ def test_synth_disk_error_at_each_write_is_one_line_naming_the_file(tmp_path, mo
     (["--clips", "-1"], "n_clips: must be an integer >= 1, got -1"),
     (["--clips", "0"], "n_clips: must be an integer >= 1, got 0"),
     (["--image-size", "0", "10"], "image_size: expected two integers >= 16 (W, H), got (0, 10)"),
-    (["--workers", "0"], "--workers: expected a positive integer, got 0")])
+    (["--workers", "0"], "--workers: expected a positive integer, got 0"),
+    (["--split", "0.9", "0.2", "0"], "split: expected three fractions in [0, 1] summing to 1 (train, val, test), "
+                                     "got (0.9, 0.2, 0.0)")])
 def test_synth_refuses_bad_counts_and_sizes_in_one_line_writing_nothing(tmp_path, capsys, args, says):
     out = tmp_path / "o"
     assert main(SYNTH + ["--out", str(out)] + args) == 2

@@ -27,7 +27,8 @@
 #               Deformable-DETR's MSDA; PEERS_DIR overrides where it lives, PEERS_ARGS e.g. --quick)
 #                                                                            -> $OUT/peers.log
 #   data        the training data of the train stage: SYNTH_CLIPS (default 32) x SYNTH_FRAMES (default
-#               150) synthetic clips, seed 1, 640x400, no LiDAR, one worker per core, into TRAIN_DATA
+#               150) synthetic clips, seed SYNTH_SEED (default 1), split SYNTH_SPLIT (default
+#               "0.6 0.15 0.25"), 640x400, no LiDAR, one worker per core, into TRAIN_DATA
 #               (default /tmp/fourdrvo-synth-train) unless it already holds clips/split.json
 #                                                                            -> $OUT/train-data.log
 #   train       resumable training runs side by side on the one GPU: for each NAME:OVERRIDE[,OVERRIDE...]
@@ -180,7 +181,8 @@ stage_data() {
   # thread each, so the synthesis can share the machine with a build or the CUDA tests.
   local s0; s0=$(date +%s)
   timeout 300 python -m fourdrvo synth --out "$TRAIN_DATA" --clips "${SYNTH_CLIPS:-32}" --frames "${SYNTH_FRAMES:-150}" \
-    --seed 1 --image-size 640 400 --lidar-points 0 --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
+    --seed "${SYNTH_SEED:-1}" --split ${SYNTH_SPLIT:-0.6 0.15 0.25} --image-size 640 400 --lidar-points 0 \
+    --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
     || { stamp "synthesis failed (exit $?)"; tail -5 "$OUT/train-data.log"; return 1; }
   stamp "data: ${SYNTH_CLIPS:-32} x ${SYNTH_FRAMES:-150} frames in $(( $(date +%s) - s0 )) s: $TRAIN_DATA"
 }

@@ -24,6 +24,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--missing-start-poses", type=int, default=0,
                         help="empty pose files at each clip start (reproduces a VoD quirk)")
     parser.add_argument("--lidar-points", type=int, default=4096, help="size of the LiDAR stand-in scans")
+    parser.add_argument("--split", type=float, nargs=3, metavar=("TRAIN", "VAL", "TEST"), default=None,
+                        help="fractions of the clips in clips/split.json (default 0.6 0.15 0.25; the "
+                             "held-out test set is --testset, so training data can use e.g. 0.85 0.15 0)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a dataset an earlier fourdrvo synth wrote in --out (only the files its "
@@ -53,7 +56,8 @@ def run(args) -> int:
                       image_size=tuple(args.image_size) if args.image_size else VOD_IMAGE_SIZE,
                       missing_start_poses=args.missing_start_poses, lidar_points=args.lidar_points,
                       randomize=not args.no_randomize, clip_specs=specs,
-                      allow_test_seeds=args.allow_test_seeds)
+                      allow_test_seeds=args.allow_test_seeds,
+                      **({"split": tuple(args.split)} if args.split else {}))
     t0 = time.perf_counter()
     generate_dataset(args.out, cfg, workers=args.workers, progress=not args.no_progress,
                      overwrite=args.overwrite)

@@ -13,8 +13,14 @@ worker); in training mode it is drawn from torch's RNG, which DataLoader seeds d
 Training augmentation (``augment``): a small random rigid transform ``T_aug`` (yaw within
 +-``aug_rot_deg[2]``, roll/pitch within +-``aug_rot_deg[0/1]``, translation within
 +-``aug_trans``) moves frame k+1's points, ``pc2 <- T_aug pc2``, and the ground truth follows:
-``T_gt <- T_gt @ inv(T_aug)``. v_r and RCS are kept (a small sensor displacement barely changes
-radial speeds).
+``T_gt <- T_gt @ inv(T_aug)``; so does frame k+1's camera extrinsic. v_r and RCS are kept.
+
+A rotation about the radar is exact for the Doppler: it turns frame k+1's axes, the radial speed of
+every point (static or moving) is a scalar and does not change, and the translation between the
+two frames, which frame k's v_r measures, stays what it was. A translation is not: it changes the
+motion by up to ``aug_trans`` per frame while v_r still says what the sensor really did, and a
+network trained so learns that Doppler does not tell the translation. ``aug_trans`` is therefore 0
+by default (no translation augmentation).
 """
 from __future__ import annotations
 
@@ -59,7 +65,7 @@ class RadarPairDataset(Dataset):
                  image_uint8: bool = False,
                  seed: int = 0, z_max: Optional[float] = 3.0,
                  aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0),
-                 aug_trans: Tuple[float, float, float] = (0.5, 0.3, 0.1)):
+                 aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0)):
         self.reader = data if isinstance(data, VodReader) else VodReader(os.fspath(data))
         if sequences is not None and split is not None:
             raise ValueError("give either split or sequences, not both")

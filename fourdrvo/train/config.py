@@ -13,7 +13,7 @@ import math
 import os
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Dict, Sequence
+from typing import Any, Dict, Sequence, Tuple
 
 
 @dataclass
@@ -37,6 +37,8 @@ class TrainConfig:
     bf16: bool = False                  # autocast to bfloat16 on CUDA
     sync_bn: bool = False
     augment: bool = True
+    aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0)  # roll, pitch, yaw of frame k+1 (fourdrvo.data.pairs)
+    aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0)    # m; non-zero breaks the Doppler (fourdrvo.data.pairs)
     max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
     max_val_pairs: int = 0              # 0 = all validation pairs
     time_limit_min: float = 0.0         # 0 = none; else stop at the last epoch boundary that fits
@@ -60,6 +62,13 @@ class TrainConfig:
             if not ok:
                 raise ValueError(f"train config: {name} must be a finite number {'> 0' if positive else '>= 0'}, "
                                  f"got {v!r}")
+
+        for name in ("aug_rot_deg", "aug_trans"):
+            v = getattr(self, name)
+            ok = isinstance(v, (list, tuple)) and len(v) == 3 and all(
+                not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in v)
+            if not ok:
+                raise ValueError(f"train config: {name} must be 3 finite numbers >= 0 (x, y, z), got {v!r}")
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)

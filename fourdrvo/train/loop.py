@@ -46,7 +46,8 @@ def build_datasets(cfg: TrainConfig, mcfg):
     H, W = mcfg.image_size
     common = dict(num_points=mcfg.num_points, image=mcfg.uses_images, image_size=(W, H), seed=cfg.seed,
                   image_uint8=True)
-    train = RadarPairDataset(cfg.data, split=cfg.train_split, train=True, augment=cfg.augment, **common)
+    train = RadarPairDataset(cfg.data, split=cfg.train_split, train=True, augment=cfg.augment,
+                             aug_rot_deg=tuple(cfg.aug_rot_deg), aug_trans=tuple(cfg.aug_trans), **common)
     val = None
     if cfg.val_split:
         try:

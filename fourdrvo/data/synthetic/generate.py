@@ -143,6 +143,12 @@ class SynthConfig:
                                      for v in size):
             raise ValueError(f"image_size: expected two integers >= 16 (W, H), got {self.image_size!r}")
         self.image_size = (int(size[0]), int(size[1]))
+        sp = tuple(self.split) if isinstance(self.split, (tuple, list)) else ()
+        if len(sp) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1
+                                   for v in sp) or abs(sum(sp) - 1.0) > 1e-6:
+            raise ValueError(f"split: expected three fractions in [0, 1] summing to 1 (train, val, test), "
+                             f"got {self.split!r}")
+        self.split = tuple(float(v) for v in sp)
 
     def frames_of(self, c: int) -> int:
         return self.clip_specs[c].n_frames if self.clip_specs else self.n_frames
