@@ -26,9 +26,9 @@
 #   peers       ../shared/peers/bench_side_by_side.py (fourdrvo_ops against pointnet2_ops and
 #               Deformable-DETR's MSDA; PEERS_DIR overrides where it lives, PEERS_ARGS e.g. --quick)
 #                                                                            -> $OUT/peers.log
-#   data        the training data of the train stage: SYNTH_CLIPS (default 32) x SYNTH_FRAMES (default
-#               150) synthetic clips, seed SYNTH_SEED (default 1), split SYNTH_SPLIT (default
-#               "0.6 0.15 0.25"), 640x400, no LiDAR, one worker per core, into TRAIN_DATA
+#   data        the training data of the train stage (the bundled model's): SYNTH_CLIPS (default 120) x
+#               SYNTH_FRAMES (default 80) synthetic clips, seed SYNTH_SEED (default 1), split SYNTH_SPLIT
+#               (default "0.9 0.1 0": the test set is its own), 640x400, no LiDAR, one worker per core, into TRAIN_DATA
 #               (default /tmp/fourdrvo-synth-train) unless it already holds clips/split.json
 #                                                                            -> $OUT/train-data.log
 #   train       resumable training runs side by side on the one GPU: for each NAME:OVERRIDE[,OVERRIDE...]
@@ -180,11 +180,11 @@ stage_data() {
   # The model's input size: the loader then only decodes, it never resizes. The workers run one
   # thread each, so the synthesis can share the machine with a build or the CUDA tests.
   local s0; s0=$(date +%s)
-  timeout 300 python -m fourdrvo synth --out "$TRAIN_DATA" --clips "${SYNTH_CLIPS:-32}" --frames "${SYNTH_FRAMES:-150}" \
-    --seed "${SYNTH_SEED:-1}" --split ${SYNTH_SPLIT:-0.6 0.15 0.25} --image-size 640 400 --lidar-points 0 \
+  timeout 300 python -m fourdrvo synth --out "$TRAIN_DATA" --clips "${SYNTH_CLIPS:-120}" --frames "${SYNTH_FRAMES:-80}" \
+    --seed "${SYNTH_SEED:-1}" --split ${SYNTH_SPLIT:-0.9 0.1 0} --image-size 640 400 --lidar-points 0 \
     --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
     || { stamp "synthesis failed (exit $?)"; tail -5 "$OUT/train-data.log"; return 1; }
-  stamp "data: ${SYNTH_CLIPS:-32} x ${SYNTH_FRAMES:-150} frames in $(( $(date +%s) - s0 )) s: $TRAIN_DATA"
+  stamp "data: ${SYNTH_CLIPS:-120} x ${SYNTH_FRAMES:-80} frames in $(( $(date +%s) - s0 )) s: $TRAIN_DATA"
 }
 
 stage_train() {
@@ -218,7 +218,7 @@ stage_train() {
     name=${v%%:*}; run="$dir/$name"; ck="$run/checkpoints"
     stamp "$name: $(tail -1 "$OUT/train-$name.log")"
     cut -d, -f1-6 "$run/log.csv" 2>/dev/null | tail -3 | tr , "\t"
-    for f in log.csv log.jsonl config.json checkpoints/last.json checkpoints/best.json; do
+    for f in log.csv log.jsonl config.json curves.png checkpoints/last.json checkpoints/best.json; do
       [ -f "$run/$f" ] && list+=("$run/$f")
     done
     for ptr in ${TRAIN_RETURN:-last best}; do
