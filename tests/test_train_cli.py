@@ -56,6 +56,26 @@ def test_a_copied_run_resumes_into_its_copy(trained):
     assert not [f for f in os.listdir(run2) if f.startswith(".") or f.endswith(".tmp")]
 
 
+def test_a_run_from_before_the_augmentation_fields_resumes_with_the_augmentation_it_had(trained, tmp_path):
+    """Its config.json has no aug_trans: it trained with the translation augmentation of that time,
+    and an exact resume keeps it (a new run gets aug_trans 0)."""
+    import argparse
+
+    from fourdrvo.cli.train import add_arguments, config_from_args
+
+    root, run = trained
+    old = tmp_path / "old"
+    shutil.copytree(run, old, symlinks=True)
+    stored = json.load(open(old / "config.json"))
+    assert stored["aug_trans"] == [0.0, 0.0, 0.0]
+    json.dump({k: v for k, v in stored.items() if k not in ("aug_trans", "aug_rot_deg")}, open(old / "config.json", "w"))
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = config_from_args(parser.parse_args(["--resume", str(old)]))
+    assert list(cfg.aug_trans) == [0.5, 0.3, 0.1] and list(cfg.aug_rot_deg) == [0.5, 0.5, 3.0]
+    assert list(config_from_args(parser.parse_args(["--resume", str(run)])).aug_trans) == [0.0, 0.0, 0.0]
+
+
 def test_training_curves_draw_every_epoch_and_leave_gaps_where_validation_was_skipped():
     import numpy as np
     from fourdrvo.eval.plots import training_curves_figure

@@ -14,7 +14,7 @@ import os
 import torch
 
 from fourdrvo.cli.threads import add_threads_argument, apply_threads
-from fourdrvo.train.config import TrainConfig, apply_overrides, load_config_file
+from fourdrvo.train.config import FIELDS_ADDED_LATER, TrainConfig, apply_overrides, load_config_file
 from fourdrvo.train.loop import train
 from fourdrvo.train.state import find_checkpoint, run_dir_of
 
@@ -63,7 +63,8 @@ def config_from_args(args) -> TrainConfig:
         if os.path.isfile(run_cfg):
             # The stored out path is the directory the run was started in: a copied run continues in
             # the copy.
-            d.update({k: v for k, v in load_config_file(run_cfg).items() if k != "out"})
+            stored = {**FIELDS_ADDED_LATER, **load_config_file(run_cfg)}
+            d.update({k: v for k, v in stored.items() if k != "out"})
         d["out"] = run
     for name in ("data", "out", "epochs", "batch_size", "lr", "device", "backend", "bf16", "workers", "seed", "init",
                  "cuda_graph"):

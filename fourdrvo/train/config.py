@@ -82,6 +82,11 @@ class TrainConfig:
         return cls(**d)
 
 
+#: The values a run's config.json means by a field it lacks because the field came later: a run
+#: started before aug_trans existed trained with a translation augmentation, and a resume that
+#: silently switched it off would not continue that run exactly.
+FIELDS_ADDED_LATER = {"aug_rot_deg": [0.5, 0.5, 3.0], "aug_trans": [0.5, 0.3, 0.1]}
+
 #: TrainConfig's counts and their minimum; its rates (True: must be > 0, False: >= 0)
 _INT_MIN = {"epochs": 1, "batch_size": 1, "lr_step": 1, "val_every": 1, "workers": 0, "seed": 0,
             "max_steps_per_epoch": 0, "max_val_pairs": 0}
