@@ -70,7 +70,7 @@ def test_eval_sampling_is_deterministic_and_duplicates_when_short(synth_root):
 
 
 def test_train_sampling_varies(synth_root):
-    ds = RadarPairDataset(synth_root, num_points=64, image=False, train=True)
+    ds = RadarPairDataset(synth_root, num_points=64, image=False, train=True, aug_rot_deg=(0.5, 0.5, 3.0))
     assert ds.augment
     torch.manual_seed(0)
     x = ds[0]
@@ -137,28 +137,41 @@ def test_ground_truth_warps_frame2_onto_frame1(tmp_path, augment):
         np.testing.assert_allclose(cam2, transform_points(VOD_T_CAM_RADAR @ invert_pose(T_gt), warped), atol=1e-4)
 
 
-def test_default_augmentation_keeps_the_translation_that_the_doppler_measures(synth_root):
+def test_a_rotation_keeps_the_translation_that_the_doppler_measures_and_a_shift_does_not(synth_root):
     """v_r is kept under the augmentation, so only a motion that v_r still describes is a valid
-    one: a rotation of frame k+1 about the radar (the default) keeps the translation; a translation
+    one: a rotation of frame k+1 about the radar keeps the translation; a translation
     augmentation (aug_trans > 0) would teach the network that Doppler says nothing about it."""
     from fourdrvo.baselines.doppler import fit_ego_velocity
 
     plain = RadarPairDataset(synth_root, num_points=256, image=False, train=False, augment=False)
-    default = RadarPairDataset(synth_root, num_points=256, image=False, train=True)
+    rotated = RadarPairDataset(synth_root, num_points=256, image=False, train=True, aug_rot_deg=(0.5, 0.5, 3.0))
     shifted = RadarPairDataset(synth_root, num_points=256, image=False, train=True, aug_trans=(0.5, 0.3, 0.1))
     torch.manual_seed(0)
-    err_default, err_shifted, turned = [], [], 0
+    err_rotated, err_shifted, turned = [], [], 0
     for i in range(len(plain)):
-        a, b, c = plain[i], default[i], shifted[i]
+        a, b, c = plain[i], rotated[i], shifted[i]
         np.testing.assert_allclose(b["t_gt"].numpy(), a["t_gt"].numpy(), atol=1e-5)
         turned += not np.allclose(b["euler_gt"].numpy(), a["euler_gt"].numpy(), atol=1e-4)
-        for s, errs in ((b, err_default), (c, err_shifted)):
+        for s, errs in ((b, err_rotated), (c, err_shifted)):
             pc1 = s["pc1"].double().numpy()
             v = fit_ego_velocity(pc1[:, :3], pc1[:, 3]).v       # frame k's Doppler: its velocity
             errs.append(np.linalg.norm(v * 0.1 - s["t_gt"].double().numpy()))   # 10 Hz
-    assert turned == len(plain)                                  # the rotation augmentation is on
-    assert max(err_default) < 0.08, err_default                  # Doppler noise and the turn's chord
-    assert np.mean(err_shifted) > 2 * np.mean(err_default) + 0.05, (err_shifted, err_default)
+    assert turned == len(plain)
+    assert max(err_rotated) < 0.08, err_rotated                  # Doppler noise and the turn's chord
+    assert np.mean(err_shifted) > 2 * np.mean(err_rotated) + 0.05, (err_shifted, err_rotated)
+
+
+def test_training_samples_keep_the_true_motion_by_default(synth_root):
+    """No augmentation by default: the car's kinematics (no turn at a standstill, the yaw rate tied
+    to the lateral speed the radar measures) stay what the data says."""
+    plain = RadarPairDataset(synth_root, num_points=64, image=False, train=False, augment=False)
+    default = RadarPairDataset(synth_root, num_points=64, image=False, train=True)
+    assert default.augment
+    torch.manual_seed(0)
+    for i in range(len(plain)):
+        a, b = plain[i], default[i]
+        for key in ("T_gt", "T_cam_radar2", "euler_gt", "t_gt"):
+            torch.testing.assert_close(b[key], a[key], rtol=0, atol=1e-6)
 
 
 def test_no_points_after_filter_is_an_error(tmp_path):
