@@ -36,6 +36,20 @@ def lattice(B, N, seed, step=0.5):
     return torch.randint(-6, 7, (B, N, 3), generator=g).float() * step
 
 
+def lattice_with_non_finite(N, seed):
+    """Two lattice clouds with 5 % NaN coordinates and single +-inf ones, and two random query
+    clouds (120 points) with a NaN query (cloud 0, row 5) and an inf one (cloud 1, row 6)."""
+    r = lattice(2, N, seed)
+    q = random_points(2, 120, seed=seed + 1)
+    g = torch.Generator().manual_seed(seed + 2)
+    r[torch.rand(r.shape, generator=g) < 0.05] = float("nan")
+    r[0, 10, 1] = float("inf")
+    r[1, 11, 0] = -float("inf")
+    q[0, 5, 2] = float("nan")
+    q[1, 6, 0] = float("inf")
+    return q, r
+
+
 def flat(B, N, seed):
     p = random_points(B, N, seed=seed)
     p[..., 2] = 0.0
@@ -103,14 +117,7 @@ def test_knn_grid_lengths_padding_and_k_beyond_valid_refs():
 
 
 def test_knn_grid_non_finite_points():
-    r = lattice(2, N_LARGE, 7)
-    q = random_points(2, 120, seed=8)
-    g = torch.Generator().manual_seed(9)
-    r[torch.rand(r.shape, generator=g) < 0.05] = float("nan")
-    r[0, 10, 1] = float("inf")
-    r[1, 11, 0] = -float("inf")
-    q[0, 5, 2] = float("nan")
-    q[1, 6, 0] = float("inf")
+    q, r = lattice_with_non_finite(N_LARGE, 7)
     d, i = knn(q, r, 16)
     assert_knn_equal(q, r, 16)
     bad = ~torch.isfinite(r).all(-1)

@@ -11,7 +11,7 @@ from fourdrvo_ops import reference as R
 
 from conftest import CUDA
 from helpers import random_points
-from test_knn_cpu_paths import CLOUDS, clustered, lattice
+from test_knn_cpu_paths import CLOUDS, clustered, lattice, lattice_with_non_finite
 
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not CUDA, reason="needs a CUDA device")]
 
@@ -64,14 +64,7 @@ def test_cuda_grid_lengths_and_k_beyond_valid_refs():
 
 
 def test_cuda_grid_non_finite_points():
-    r = lattice(2, N_GRID, 9)
-    q = random_points(2, 120, seed=10)
-    g = torch.Generator().manual_seed(11)
-    r[torch.rand(r.shape, generator=g) < 0.05] = float("nan")
-    r[0, 10, 1] = float("inf")
-    r[1, 11, 0] = -float("inf")
-    q[0, 5, 2] = float("nan")
-    q[1, 6, 0] = float("inf")
+    q, r = lattice_with_non_finite(N_GRID, 9)
     d, i = assert_cuda_equals_cpu(q, r, 16)
     assert (i[0, 5] == -1).all() and (i[1, 6] == -1).all()
 
