@@ -31,7 +31,7 @@ def drive(n, dx, yaw_deg=0.0):
 @pytest.fixture
 def traj_dirs(tmp_path):
     gt, a, b = tmp_path / "gt", tmp_path / "a", tmp_path / "b"
-    seqs = {"03": (drive(300, 0.5, 0.4), drive(300, 0.53, 0.45), drive(300, 0.5, 0.0)),
+    seqs = {"03": (drive(300, 0.5, 0.6), drive(300, 0.53, 0.65), drive(300, 0.5, 0.0)),
             "short": (drive(30, 0.5), drive(30, 0.6), drive(30, 0.5))}     # 14.5 m: no 20 m segment
     for s, (g, p, q) in seqs.items():
         write_kitti(gt / f"{s}.txt", g)
@@ -59,10 +59,16 @@ def test_eval_files_mode_end_to_end(traj_dirs, capsys):
     assert table["methods"]["mine"]["mean"]["t_rel"] == pytest.approx(exp.t_rel)   # mean over the valid one
     # b predicts no rotation on a turning drive: its r_rel is the rotation of the GT itself
     zero_rot = table["methods"]["b"]["per_sequence"]["03"]["r_rel"]
-    assert zero_rot == pytest.approx(0.4 / 0.5, rel=0.05)
+    assert zero_rot == pytest.approx(0.6 / 0.5, rel=0.05)
+    # ... and it turns none of the 0.6 deg per frame: turn gain 0, where "mine" turns 0.65 / 0.6
+    assert table["methods"]["b"]["mean"]["turn_gain"] == pytest.approx(0.0, abs=1e-9)
+    assert table["methods"]["mine"]["mean"]["turn_gain"] == pytest.approx(0.65 / 0.6, rel=1e-6)
+    assert table["methods"]["mine"]["per_sequence"]["short"]["turn_gain"] is None   # a straight clip
     md = (run / "table.md").read_text()
     assert "| Method | 03 t_rel | 03 r_rel | short t_rel | short r_rel | Mean t_rel | Mean r_rel |" in md
     assert f"| mine | {exp.t_rel:.3f} | {exp.r_rel:.3f} | n/a | n/a |" in md
+    assert "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] |" in md
+    assert re.search(r"\| b \| [0-9.]+ \| 0\.6000 \| 0\.000 \| n/a \|", md), md
     for name in ("trajectory_03.png", "trajectory_short.png", "errors_vs_length.png"):
         assert (run / "plots" / name).read_bytes()[:8] == PNG
     assert np.array_equal(read_kitti(run / "trajectories" / "03" / "mine.kitti"), seqs["03"][1])

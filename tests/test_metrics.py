@@ -165,6 +165,30 @@ def test_per_frame_errors():
     assert fe.rae == pytest.approx(0.5)
 
 
+def test_rotation_split_by_motion_sees_a_model_that_does_not_turn():
+    """Straight frames dominate: a model that never turns keeps a low mean RAE, and turn_gain,
+    rae_turn and rae_still tell it apart from one that turns right but wobbles at a standstill."""
+    gt_rel = np.stack([rel_motion(0.4)] * 80 + [rel_motion(0.3, 1.5)] * 10 + [rel_motion(0.0)] * 10)
+    no_turn = np.stack([rel_motion(0.4)] * 90 + [rel_motion(0.0)] * 10)
+    wobbly = gt_rel @ np.stack([rel_motion(0.0, 0.3)] * 100)        # right turns, +0.3 deg every frame
+    wrong_way = np.stack([rel_motion(0.4)] * 80 + [rel_motion(0.3, -1.5)] * 10 + [rel_motion(0.0)] * 10)
+    a, b, c = (M.frame_errors_relative(gt_rel, p) for p in (no_turn, wobbly, wrong_way))
+    assert a.rae == pytest.approx(0.15, abs=1e-6) and a.rae < b.rae       # the mean prefers no turn
+    assert a.turn_gain == pytest.approx(0.0, abs=1e-9) and a.rae_turn == pytest.approx(1.5, abs=1e-6)
+    assert b.turn_gain == pytest.approx(1.2, abs=1e-6) and b.rae_still == pytest.approx(0.3, abs=1e-6)
+    assert c.turn_gain == pytest.approx(-1.0, abs=1e-6) and c.rae_turn == pytest.approx(3.0, abs=1e-6)
+    assert a.rae_still == pytest.approx(0.0, abs=1e-9)
+    # in a camera-like frame (axes permuted) the gain is the same: it does not assume yaw is z
+    Q = make_pose(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), np.zeros(3))
+    to_cam = lambda T: np.linalg.inv(Q) @ T @ Q
+    assert M.frame_errors_relative(to_cam(gt_rel), to_cam(wobbly)).turn_gain == pytest.approx(1.2, abs=1e-6)
+    # without turning or standing frames they are NaN, and the table says n/a (None in JSON)
+    straight = M.frame_errors_relative(np.stack([rel_motion(0.4)] * 5), np.stack([rel_motion(0.4)] * 5))
+    assert math.isnan(straight.turn_gain) and math.isnan(straight.rae_turn) and math.isnan(straight.rae_still)
+    d = M.evaluate_sequence("x", path(6, 0.4), path(6, 0.4)).as_dict()
+    assert d["turn_gain"] is None and d["rae_turn_deg"] is None and d["rae_still_deg"] is None
+
+
 def test_evaluate_sequence_bundle():
     gt, pred = path(500, 0.5, 0.3), path(500, 0.52, 0.35)
     sm = M.evaluate_sequence("x", gt, pred)

@@ -195,15 +195,40 @@ def mean_over_sequences(values: Iterable[float]) -> float:
     return float(v.mean()) if v.size else float("nan")
 
 
+#: A frame "turns" when its true rotation is at least this (deg per frame; 5 deg/s at 10 Hz: a
+#: clear turn, far above the yaw of straight driving) and "stands" when its true translation is
+#: below STILL_M (m per frame; 0.1 m/s at 10 Hz).
+TURN_DEG = 0.5
+STILL_M = 0.01
+
+
+def rotation_vectors(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis x angle, radians) ``[..., 3]`` of ``R[..., 3, 3]`` (angles below pi)."""
+    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    th = rotation_angle(R)
+    s = np.linalg.norm(w, axis=-1)
+    scale = np.where(s > 1e-12, th / np.maximum(s, 1e-12), 1.0)
+    return w * scale[..., None]
+
+
 @dataclass
 class FrameErrors:
     """Per-frame errors of the relative motions ``T_{k<-k+1}``, ``k = 0..n-2``.
 
     ``t_err[n-1]`` metres (``||t(E_k)||``), ``r_err[n-1]`` degrees (``angle(E_k)``) with
     ``E_k = inv(P_rel_k) @ G_rel_k``; ``rte``/``rae`` are their means (CMFlow's RTE/RAE).
+    ``gt_t[n-1]`` (m), ``gt_rotvec`` / ``pred_rotvec`` ``[n-1, 3]`` (deg): the true and the
+    estimated motion of each frame, for the errors split by motion (``turn_gain``, ``rae_turn``,
+    ``rae_still``); without them those are NaN.
+
+    The means hide what a model does in turns when most frames are straight: a model that never
+    turns keeps a low RAE on such data. ``turn_gain`` measures it directly.
     """
     t_err: np.ndarray
     r_err: np.ndarray
+    gt_t: Optional[np.ndarray] = None
+    gt_rotvec: Optional[np.ndarray] = None
+    pred_rotvec: Optional[np.ndarray] = None
 
     @property
     def rte(self) -> float:
@@ -213,12 +238,44 @@ class FrameErrors:
     def rae(self) -> float:
         return float(self.r_err.mean()) if self.r_err.size else float("nan")
 
+    def _turning(self) -> Optional[np.ndarray]:
+        if self.gt_rotvec is None:
+            return None
+        return np.linalg.norm(self.gt_rotvec, axis=-1) >= TURN_DEG
+
+    @property
+    def turn_gain(self) -> float:
+        """How much of the true rotation the estimate turns, on the frames that turn: the
+        least-squares scale ``sum <w_est, w_gt> / sum |w_gt|^2`` of the rotation vectors. 1: the
+        right amount, 0: no turn, below 0: the wrong way. NaN without turning frames."""
+        m = self._turning()
+        if m is None or not m.any():
+            return float("nan")
+        g, p = self.gt_rotvec[m], self.pred_rotvec[m]
+        return float((p * g).sum() / (g * g).sum())
+
+    @property
+    def rae_turn(self) -> float:
+        """Mean rotation error (deg/frame) of the frames that turn; NaN without any."""
+        m = self._turning()
+        return float(self.r_err[m].mean()) if m is not None and m.any() else float("nan")
+
+    @property
+    def rae_still(self) -> float:
+        """Mean rotation error (deg/frame) of the frames that stand (a car at a standstill does not
+        turn: this is the estimate's own rotation there); NaN without any."""
+        if self.gt_t is None or not (self.gt_t < STILL_M).any():
+            return float("nan")
+        return float(self.r_err[self.gt_t < STILL_M].mean())
+
 
 def frame_errors_relative(gt_rel, pred_rel) -> FrameErrors:
     """Per-frame errors from relative poses ``gt_rel[m, 4, 4]``, ``pred_rel[m, 4, 4]`` (``T_{k<-k+1}``)."""
     G, P = check_pair(gt_rel, pred_rel, "gt_rel", "pred_rel")
     E = invert_pose(P) @ G
-    return FrameErrors(np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3]) * RAD2DEG)
+    return FrameErrors(np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3]) * RAD2DEG,
+                       np.linalg.norm(G[:, :3, 3], axis=1), rotation_vectors(G[:, :3, :3]) * RAD2DEG,
+                       rotation_vectors(P[:, :3, :3]) * RAD2DEG)
 
 
 def frame_errors(gt, pred) -> FrameErrors:
@@ -252,7 +309,10 @@ class SequenceMetrics:
         return {"name": self.name, "n_frames": self.n_frames, "path_length_m": self.path_length,
                 "t_rel": _nan_to_none(self.paper.t_rel), "r_rel": _nan_to_none(self.paper.r_rel),
                 "paper": self.paper.as_dict(), "kitti": self.kitti.as_dict(),
-                "rte_m": _nan_to_none(self.frames.rte), "rae_deg": _nan_to_none(self.frames.rae)}
+                "rte_m": _nan_to_none(self.frames.rte), "rae_deg": _nan_to_none(self.frames.rae),
+                "turn_gain": _nan_to_none(self.frames.turn_gain),
+                "rae_turn_deg": _nan_to_none(self.frames.rae_turn),
+                "rae_still_deg": _nan_to_none(self.frames.rae_still)}
 
 
 def evaluate_sequence(name: str, gt, pred, lengths: Sequence[float] = PAPER_LENGTHS,

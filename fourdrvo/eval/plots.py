@@ -190,6 +190,7 @@ def plot_confidence_overlay(image, uv, confidence, path: PathLike, depth=None, t
 TRAINING_CURVES = (("training loss", ("train_loss",)),
                    ("loss terms (train and validation)", ("train_L_t", "val_L_t", "train_L_e", "val_L_e")),
                    ("validation drift", ("val_t_rel", "val_r_rel", "val_score")),
+                   ("validation rotation by motion (turn gain: 1 = right)", ("val_turn_gain", "val_rae_still")),
                    ("learning rate", ("lr",)))
 
 
@@ -210,7 +211,7 @@ def training_curves_figure(rows: Sequence[Mapping[str, object]], title: str = ""
             vals.append(float(v) if isinstance(v, (int, float)) and math.isfinite(v) else np.nan)
         return np.array(vals)
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharex=True)
     scores = column("val_score")
     best = int(np.nanargmin(scores)) if np.isfinite(scores).any() else None
     for ax, (label, keys) in zip(axes.ravel(), TRAINING_CURVES):
@@ -225,7 +226,11 @@ def training_curves_figure(rows: Sequence[Mapping[str, object]], title: str = ""
         ax.set_title(label)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-    for ax in axes[1]:
+    for col, ax in enumerate(axes[1]):
+        if axes.shape[1] + col >= len(TRAINING_CURVES):     # unused: the panel above gets the axis
+            ax.set_visible(False)
+            ax = axes[0][col]
+            ax.xaxis.set_tick_params(labelbottom=True)
         ax.set_xlabel("epoch")
     if title:
         fig.suptitle(title)

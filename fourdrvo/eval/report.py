@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 from typing import Dict, List, Mapping, Optional, Sequence
 
-from fourdrvo.eval.metrics import SequenceMetrics, mean_over_sequences
+from fourdrvo.eval.metrics import STILL_M, TURN_DEG, SequenceMetrics, mean_over_sequences
 from fourdrvo.io import atomic_write_text
 
 UNITS = {
@@ -22,6 +22,9 @@ UNITS = {
     "kitti_r": "deg/100 m (KITTI 100..800 m)",
     "rte": "m per frame (mean ||t|| of the per-frame error pose)",
     "rae": "deg per frame (mean angle of the per-frame error pose)",
+    "turn_gain": f"fraction of the true rotation turned, on frames turning >= {TURN_DEG:g} deg (1 = right, 0 = no turn)",
+    "rae_turn": f"deg per frame, the frames turning >= {TURN_DEG:g} deg",
+    "rae_still": f"deg per frame, the frames moving < {STILL_M:g} m (the car stands: the estimate's own rotation)",
     "runtime": "ms per frame (time.perf_counter around the estimator only)",
 }
 
@@ -65,7 +68,9 @@ def build_table(results: Mapping[str, Mapping[str, SequenceMetrics]], sequences:
                      "kitti_t_rel": _num(mean_over_sequences(rows[s]["kitti"]["t_rel"] for s in seqs)),
                      "kitti_r_rel": _num(mean_over_sequences(rows[s]["kitti"]["r_rel"] for s in seqs)),
                      "rte_m": _num(mean_over_sequences(rows[s]["rte_m"] for s in seqs)),
-                     "rae_deg": _num(mean_over_sequences(rows[s]["rae_deg"] for s in seqs))},
+                     "rae_deg": _num(mean_over_sequences(rows[s]["rae_deg"] for s in seqs)),
+                     **{k: _num(mean_over_sequences(rows[s].get(k) for s in seqs))
+                        for k in ("turn_gain", "rae_turn_deg", "rae_still_deg")}},
             "excluded_from_mean": excluded,
         }
         if runtime and m in runtime:
@@ -98,8 +103,16 @@ def format_markdown(table: dict, digits: int = 3) -> str:
     if excl:
         lines += ["", "Sequences shorter than the shortest segment (n/a) are left out of the Mean: "
                   + "; ".join(f"{m}: {', '.join(v)}" for m, v in excl.items())]
+    # The means of RAE hide what a method does in turns when most frames are straight
+    lines += ["", "## Rotation by motion (means over sequences that have such frames)", "",
+              "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] |", "|---|---|---|---|---|"]
+    for m, d in table["methods"].items():
+        mean = d["mean"]
+        lines.append(f"| {m} | {_f(mean['rae_deg'], 4)} | {_f(mean.get('rae_turn_deg'), 4)} | "
+                     f"{_f(mean.get('turn_gain'), digits)} | {_f(mean.get('rae_still_deg'), 4)} |")
     head2 = ["Method", "Sequence", "frames", "GT length [m]", "segments", "t_rel", "r_rel",
-             "KITTI t [%]", "KITTI r [deg/100m]", "RTE [m]", "RAE [deg]"]
+             "KITTI t [%]", "KITTI r [deg/100m]", "RTE [m]", "RAE [deg]", "RAE turning [deg]", "turn gain",
+             "RAE standing [deg]"]
     lines += ["", "## Details per sequence", "", "| " + " | ".join(head2) + " |", "|" + "---|" * len(head2)]
     for m, d in table["methods"].items():
         for s in seqs:
@@ -108,7 +121,8 @@ def format_markdown(table: dict, digits: int = 3) -> str:
                 m, s, str(r["n_frames"]), f"{r['path_length_m']:.1f}", str(r["paper"]["n_segments"]),
                 _f(r["t_rel"], digits), _f(r["r_rel"], digits),
                 _f(r["kitti"]["t_rel"], 2, 100.0), _f(r["kitti"]["r_rel"], 2, 100.0),
-                _f(r["rte_m"], 4), _f(r["rae_deg"], 4)]) + " |")
+                _f(r["rte_m"], 4), _f(r["rae_deg"], 4), _f(r.get("rae_turn_deg"), 4), _f(r.get("turn_gain"), digits),
+                _f(r.get("rae_still_deg"), 4)]) + " |")
     rt = {m: d["runtime"] for m, d in table["methods"].items() if "runtime" in d}
     if rt:
         lines += ["", "## Runtime per frame [ms]", "", "| Method | mean | median | max |", "|---|---|---|---|"]
