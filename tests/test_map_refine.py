@@ -13,7 +13,7 @@ from fourdrvo.records import PairPrediction, SequenceData
 from fourdrvo.geometry import euler_to_matrix, invert_pose, make_pose, rotation_angle
 from fourdrvo.geometry import relative_to_absolute
 
-from test_baselines import make_clip
+from test_baselines import make_clip, make_world, observe, twist_pose
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +65,46 @@ def test_refiner_uses_the_guess(clip):
     off = B.refine_sequence(frames, bad)
     assert np.isfinite(off).all()
     assert 0.3 < M.frame_errors_relative(gt, off).rte < 1.5
+
+
+def stop_clip(seed=3, noise=0.15, keep=0.6):
+    """Drive 12 frames, stand 15, drive 12, through the street of the baseline tests; the scans are
+    noisier and sparser than the other clip's, as a radar's detections are (each scan draws anew)."""
+    rng, world = np.random.default_rng(seed), make_world(seed)
+    speeds = [6.0] * 12 + [0.0] * 15 + [6.0] * 12
+    frames, rel, T = [], [], np.eye(4)
+    for k, sp in enumerate(speeds):
+        v, w = np.array([sp, 0.0, 0.0]), np.array([0.0, 0.0, math.radians(6.0) if sp else 0.0])
+        frames.append(observe(world, T, v, rng, noise=noise, keep=keep))
+        if k < len(speeds) - 1:
+            rel.append(twist_pose(v, w))
+            T = T @ rel[-1]
+    return frames, np.stack(rel), np.asarray(speeds[:-1]) == 0.0
+
+
+def test_a_standing_guess_holds_the_pose_and_the_map(clip):
+    """The zero-velocity update: where the guess moves less than still_m per frame the refined pose
+    is the identity (a standing car does not turn; a registration there fits detection noise),
+    and the registration after the stop continues against the map of the scans before it."""
+    frames, gt, still = stop_clip()
+    # a network's guess: 5 cm / 0.3 deg of noise while driving, 4 mm / 0.2 deg at rest
+    init = np.where(still[:, None, None], noisy(gt, seed=4, sigma_t=0.004, sigma_r_deg=0.2), noisy(gt, seed=5))
+    assert np.linalg.norm(init[still][:, :3, 3], axis=1).max() < 0.03 < np.linalg.norm(init[~still][:, :3, 3], axis=1).min()
+    refiner = B.MapRefiner()
+    held = B.refine_sequence(frames, init, refiner)
+    free = B.refine_sequence(frames, init, B.MapRefiner(still_m=0.0))
+    assert np.array_equal(held[still], np.tile(np.eye(4), (int(still.sum()), 1, 1)))
+    fe_held, fe_free, fe_init = (M.frame_errors_relative(gt, r) for r in (held, free, init))
+    assert fe_held.rae_still == 0.0 and fe_free.rae_still > 0.0
+    # the frames that move are refined as before: better than the guess, and after the stop too
+    after = np.arange(len(gt)) > np.flatnonzero(still).max()
+    assert fe_held.t_err[after].mean() < fe_init.t_err[after].mean()
+    assert fe_held.rte <= fe_free.rte + 0.01
+    (t_h, r_h), (t_f, r_f) = end_error(gt, held), end_error(gt, free)
+    assert t_h <= t_f + 0.05 and r_h <= r_f + 0.1, (t_h, t_f, r_h, r_f)
+    assert refiner.settings()["zero_velocity_below_m"] == 0.03
+    with pytest.raises(ValueError, match="still_m: expected a finite number >= 0"):
+        B.MapRefiner(still_m=-1.0)
 
 
 def test_map_refined_predictor_wraps_a_predictor(clip):

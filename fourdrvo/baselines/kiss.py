@@ -60,6 +60,18 @@ class KissIcpBaseline(Baseline):
     def reset(self) -> None:
         self._odom = None
 
+    def hold(self, prev_points, T) -> None:
+        """Advance the odometry by ``T[4, 4]`` (``T_{k<-k+1}``) without registering a scan: the map,
+        the adaptive threshold and KISS-ICP's motion model stay as they were, so the next
+        :meth:`estimate` registers against the map of the scans before. The first call starts the
+        map with ``prev_points``, as :meth:`estimate` does."""
+        prev = check_points(prev_points, "prev_points")
+        T = check_init(T)
+        if self._odom is None:
+            self._odom = self._make()
+            self._odom.register_frame(prev, np.zeros(0))
+        self._odom.last_pose = self._odom.last_pose @ T
+
     def estimate(self, prev_points, cur_points, prev_vr=None, cur_vr=None, dt: float = DEFAULT_DT,
                  init=None) -> np.ndarray:
         prev = check_points(prev_points, "prev_points")

@@ -24,6 +24,7 @@ evaluation pipeline (``fourdrvo eval``) so that its pose is refined before it is
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -41,33 +42,53 @@ class MapRefiner:
     Stateful like KISS-ICP: call :meth:`reset` at the start of a sequence, then :meth:`refine` for
     pairs (0, 1), (1, 2), ... in order; the first call starts the map with ``prev_points``.
 
+    A zero-velocity update: where the guess moves less than ``still_m`` per frame the car is taken
+    to stand, and the pose is the identity, with no registration and no map update. Two scans of a
+    standing radar are two draws of different detections, so a scan-to-map registration there only
+    fits that noise (KISS-ICP alone turns 1.5 deg per frame while standing on the synthetic test
+    set, where the Doppler fit, which sees no motion, turns 0.01). A car does not turn in place.
+
     Args:
         kiss: the registration (default: the ``kiss-icp`` baseline with its default settings).
+        still_m: the zero-velocity threshold on the guess's translation (m per frame; default
+            0.03 m, i.e. 0.3 m/s at 10 Hz, above the network's own translation at a standstill);
+            0 turns the update off.
     """
 
-    def __init__(self, kiss: Optional[KissIcpBaseline] = None):
+    def __init__(self, kiss: Optional[KissIcpBaseline] = None, still_m: float = 0.03):
         self.kiss = kiss if kiss is not None else KissIcpBaseline()
+        if not (math.isfinite(still_m) and still_m >= 0):
+            raise ValueError(f"still_m: expected a finite number >= 0 (m per frame), got {still_m!r}")
+        self.still_m = float(still_m)
         self.last_converged = True
+        self.last_held = False
 
     def reset(self) -> None:
         """Forget the map (start of a sequence)."""
         self.kiss.reset()
 
     def settings(self) -> dict:
-        return {"registration": "kiss-icp scan-to-local-map", "kiss": self.kiss.settings()}
+        return {"registration": "kiss-icp scan-to-local-map", "kiss": self.kiss.settings(),
+                "zero_velocity_below_m": self.still_m}
 
     def refine(self, prev_points, cur_points, initial) -> np.ndarray:
         """Refined ``T_{k<-k+1}`` (float64 4x4) of frames k (``prev_points``) and k+1
         (``cur_points``, ``[N, >=3]``, extra columns ignored) from the guess ``initial[4, 4]``
         (its rotation is orthonormalised first: network poses are float32). ValueError naming the
         argument for malformed input. Where the registration gives a non-finite pose, the guess is
-        returned and :attr:`last_converged` is False."""
+        returned and :attr:`last_converged` is False; where the guess stands (``still_m``), the
+        identity is, and :attr:`last_held` is True."""
         if initial is None:
             raise ValueError("initial: expected a finite 4x4 pose, got None")
         T0 = check_init(initial).copy()
         T0[:3, :3] = orthonormalize(T0[:3, :3])
-        T = self.kiss.estimate(check_points(prev_points, "prev_points"), check_points(cur_points, "cur_points"),
-                               init=T0)
+        prev, cur = check_points(prev_points, "prev_points"), check_points(cur_points, "cur_points")
+        self.last_held = bool(np.linalg.norm(T0[:3, 3]) < self.still_m)
+        if self.last_held:
+            self.kiss.hold(prev, np.eye(4))
+            self.last_converged = True
+            return np.eye(4)
+        T = self.kiss.estimate(prev, cur, init=T0)
         self.last_converged = self.kiss.last_converged
         return T
 
