@@ -161,17 +161,21 @@ def test_a_rotation_keeps_the_translation_that_the_doppler_measures_and_a_shift_
     assert np.mean(err_shifted) > 2 * np.mean(err_rotated) + 0.05, (err_shifted, err_rotated)
 
 
-def test_training_samples_keep_the_true_motion_by_default(synth_root):
-    """No augmentation by default: the car's kinematics (no turn at a standstill, the yaw rate tied
-    to the lateral speed the radar measures) stay what the data says."""
+def test_training_samples_rotate_frame2_and_keep_the_translation_by_default(synth_root):
+    """The default augmentation rotates frame k+1 (without it the network learns not to turn:
+    fourdrvo.data.pairs) and never shifts it (a shift contradicts the Doppler)."""
     plain = RadarPairDataset(synth_root, num_points=64, image=False, train=False, augment=False)
     default = RadarPairDataset(synth_root, num_points=64, image=False, train=True)
     assert default.augment
+    np.testing.assert_allclose(np.rad2deg(default.aug_rot), [0.5, 0.5, 3.0])
+    assert not default.aug_trans.any()
     torch.manual_seed(0)
+    yaw = []
     for i in range(len(plain)):
         a, b = plain[i], default[i]
-        for key in ("T_gt", "T_cam_radar2", "euler_gt", "t_gt"):
-            torch.testing.assert_close(b[key], a[key], rtol=0, atol=1e-6)
+        torch.testing.assert_close(b["t_gt"], a["t_gt"], rtol=0, atol=1e-5)
+        yaw.append(abs(float(b["euler_gt"][2] - a["euler_gt"][2])))
+    assert max(yaw) <= np.deg2rad(3.0) + 1e-6 and np.mean(yaw) > np.deg2rad(0.5), np.rad2deg(yaw)
 
 
 def test_no_points_after_filter_is_an_error(tmp_path):

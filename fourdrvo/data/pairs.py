@@ -15,14 +15,17 @@ Training augmentation (``augment``): a small random rigid transform ``T_aug`` (y
 +-``aug_trans``) moves frame k+1's points, ``pc2 <- T_aug pc2``, and the ground truth follows:
 ``T_gt <- T_gt @ inv(T_aug)``; so does frame k+1's camera extrinsic. v_r and RCS are kept.
 
-Both ranges are 0 by default: no augmentation. A translation contradicts the Doppler: it changes
-the motion by up to ``aug_trans`` per frame while v_r still says what the sensor really did, so a
-network trained so learns that Doppler does not tell the translation. A rotation about the radar
-keeps every radial speed and the translation, but not the car's kinematics: a standing car does
-not turn, and the yaw rate of a moving one is tied to the lateral speed its radar measures (the
-lever arm); a random yaw of a few degrees per frame teaches the network to ignore both. Measured
-(CPU, radar-only, `docs/training/augmentation-doppler-cpu/`): dropping the translation halved the
-validation RTE; dropping the rotation too lowered the validation RAE by 39 % and made it steady.
+By default frame k+1 is rotated (within +-0.5 / 0.5 / 3 deg of roll / pitch / yaw) and not shifted
+(``aug_trans`` 0). A translation contradicts the Doppler: it changes the motion by up to
+``aug_trans`` per frame while v_r still says what the sensor really did, so a network trained so
+learns that Doppler does not tell the translation (measured: `docs/training/augmentation-doppler-cpu/`).
+A rotation about the radar keeps every radial speed and the translation; it does break the car's
+kinematics (a standing car does not turn), and the bundled model turns about 0.4 deg per frame while
+standing. Without it, though, the network does not learn to turn: on the synthetic test set it
+turns a quarter to a third of each true rotation (turn gain 0.26-0.34 after 3,750-7,500 GPU steps,
+against 0.95 with it), while its mean RAE and the validation numbers look as good
+(`docs/training/no-rotation-augmentation-gpu/`). Most training frames are straight, and the random
+yaw is what makes rotation worth learning.
 """
 from __future__ import annotations
 
@@ -66,7 +69,7 @@ class RadarPairDataset(Dataset):
                  image_size: Tuple[int, int] = (640, 400), train: bool = False, augment: Optional[bool] = None,
                  image_uint8: bool = False,
                  seed: int = 0, z_max: Optional[float] = 3.0,
-                 aug_rot_deg: Tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0),
                  aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0)):
         self.reader = data if isinstance(data, VodReader) else VodReader(os.fspath(data))
         if sequences is not None and split is not None:

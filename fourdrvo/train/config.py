@@ -37,7 +37,7 @@ class TrainConfig:
     bf16: bool = False                  # autocast to bfloat16 on CUDA
     sync_bn: bool = False
     augment: bool = True
-    aug_rot_deg: Tuple[float, float, float] = (0.0, 0.0, 0.0)  # roll, pitch, yaw of frame k+1; 0: see fourdrvo.data.pairs
+    aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0)  # roll, pitch, yaw of frame k+1 (fourdrvo.data.pairs)
     aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0)    # m; non-zero contradicts the Doppler (fourdrvo.data.pairs)
     max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
     max_val_pairs: int = 0              # 0 = all validation pairs
