@@ -149,6 +149,11 @@ __global__ void __launch_bounds__(kRegThreadsMax) fps_reg_kernel(const scalar_t*
   if (rank == 0 && threadIdx.x == 0) ob[0] = s;
 
   const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, nwarps = blockDim.x >> 5;
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  // A CTA may write into another's shared memory only once that CTA has started (compute-sanitizer
+  // racecheck: "a block that might not have entered yet"); the first iteration's writes need this.
+  if (csize > 1) cg::this_cluster().sync();
+#endif
   int buf = 0;
   for (int it = 1; it < kk; ++it) {
     // This thread's best point as a plain (distance, slot) pair: strict > keeps the first of
