@@ -60,17 +60,23 @@ class KissIcpBaseline(Baseline):
     def reset(self) -> None:
         self._odom = None
 
-    def hold(self, prev_points, T) -> None:
-        """Advance the odometry by ``T[4, 4]`` (``T_{k<-k+1}``) without registering a scan: the map,
-        the adaptive threshold and KISS-ICP's motion model stay as they were, so the next
-        :meth:`estimate` registers against the map of the scans before. The first call starts the
-        map with ``prev_points``, as :meth:`estimate` does."""
+    def hold(self, prev_points, cur_points, T) -> None:
+        """Advance the odometry by ``T[4, 4]`` (``T_{k<-k+1}``) without registering ``cur_points``:
+        the scan goes into the map at the pose ``T`` gives, and the adaptive threshold and KISS-ICP's
+        motion model stay as they were. The first call starts the map with ``prev_points``, as
+        :meth:`estimate` does."""
         prev = check_points(prev_points, "prev_points")
+        cur = check_points(cur_points, "cur_points")
         T = check_init(T)
         if self._odom is None:
             self._odom = self._make()
             self._odom.register_frame(prev, np.zeros(0))
-        self._odom.last_pose = self._odom.last_pose @ T
+        odom = self._odom
+        pose = odom.last_pose @ T
+        frame = odom.preprocessor.preprocess(cur, np.zeros(0), odom.last_delta)
+        _, frame_downsample = odom.voxelize(frame)
+        odom.local_map.update(frame_downsample, pose)
+        odom.last_pose = pose
 
     def estimate(self, prev_points, cur_points, prev_vr=None, cur_vr=None, dt: float = DEFAULT_DT,
                  init=None) -> np.ndarray:

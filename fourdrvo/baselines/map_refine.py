@@ -43,10 +43,11 @@ class MapRefiner:
     pairs (0, 1), (1, 2), ... in order; the first call starts the map with ``prev_points``.
 
     A zero-velocity update: where the guess moves less than ``still_m`` per frame the car is taken
-    to stand, and the pose is the identity, with no registration and no map update. Two scans of a
+    to stand, and the pose is the identity, with no registration (the scan still goes into the map,
+    at that pose: the map gains the detections a standing radar draws anew). Two scans of a
     standing radar are two draws of different detections, so a scan-to-map registration there only
-    fits that noise (KISS-ICP alone turns 1.5 deg per frame while standing on the synthetic test
-    set, where the Doppler fit, which sees no motion, turns 0.01). A car does not turn in place.
+    fits that noise (the tables' "RAE standing" column: every scan matcher turns there, the Doppler
+    fit, which sees no motion, does not). A car does not turn in place.
 
     Args:
         kiss: the registration (default: the ``kiss-icp`` baseline with its default settings).
@@ -85,7 +86,7 @@ class MapRefiner:
         prev, cur = check_points(prev_points, "prev_points"), check_points(cur_points, "cur_points")
         self.last_held = bool(np.linalg.norm(T0[:3, 3]) < self.still_m)
         if self.last_held:
-            self.kiss.hold(prev, np.eye(4))
+            self.kiss.hold(prev, cur, np.eye(4))
             self.last_converged = True
             return np.eye(4)
         T = self.kiss.estimate(prev, cur, init=T0)

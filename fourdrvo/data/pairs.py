@@ -20,12 +20,11 @@ By default frame k+1 is rotated (within +-0.5 / 0.5 / 3 deg of roll / pitch / ya
 ``aug_trans`` per frame while v_r still says what the sensor really did, so a network trained so
 learns that Doppler does not tell the translation (measured: `docs/training/augmentation-doppler-cpu/`).
 A rotation about the radar keeps every radial speed and the translation; it does break the car's
-kinematics (a standing car does not turn), and the bundled model turns about 0.4 deg per frame while
-standing. Without it, though, the network does not learn to turn: on the synthetic test set it
-turns a quarter to a third of each true rotation (turn gain 0.26-0.34 after 3,750-7,500 GPU steps,
-against 0.95 with it), while its mean RAE and the validation numbers look as good
-(`docs/training/no-rotation-augmentation-gpu/`). Most training frames are straight, and the random
-yaw is what makes rotation worth learning.
+kinematics (a standing car does not turn), and a network trained with it turns a little while
+standing. Without it, though, the network does not learn to turn: it turns a fraction of each true
+rotation on held-out clips (the tables' turn gain), while its mean RAE and the validation numbers
+look as good (`docs/training/no-rotation-augmentation-gpu/`). Most training frames are straight,
+and the random yaw is what makes rotation worth learning.
 """
 from __future__ import annotations
 
