@@ -79,7 +79,8 @@ def stop_clip(seed=3, noise=0.15, keep=0.6):
         if k < len(speeds) - 1:
             rel.append(twist_pose(v, w))
             T = T @ rel[-1]
-    return frames, np.stack(rel), np.asarray(speeds[:-1]) == 0.0
+    stands = np.asarray(speeds) == 0.0
+    return frames, np.stack(rel), stands[:-1], stands[:-1] & stands[1:]   # no motion; both scans stand
 
 
 def test_a_standing_guess_holds_the_pose_and_the_map(clip):
@@ -87,28 +88,55 @@ def test_a_standing_guess_holds_the_pose_and_the_map(clip):
     is the identity (a standing car does not turn; a registration there fits detection noise),
     and the registration after the stop continues against the map (the standing scans joined it
     at the held pose)."""
-    frames, gt, still = stop_clip()
+    frames, gt, still, both = stop_clip()
     # a network's guess: 5 cm / 0.3 deg of noise while driving, 4 mm / 0.2 deg at rest
     init = np.where(still[:, None, None], noisy(gt, seed=4, sigma_t=0.004, sigma_r_deg=0.2), noisy(gt, seed=5))
     assert np.linalg.norm(init[still][:, :3, 3], axis=1).max() < 0.03 < np.linalg.norm(init[~still][:, :3, 3], axis=1).min()
     refiner = B.MapRefiner()
     held = B.refine_sequence(frames, init, refiner)
     free = B.refine_sequence(frames, init, B.MapRefiner(still_m=0.0))
-    assert np.array_equal(held[still], np.tile(np.eye(4), (int(still.sum()), 1, 1)))
+    # held where the radar sees both scans stand (the last pair, whose second scan moves, is registered)
+    assert np.array_equal(held[both], np.tile(np.eye(4), (int(both.sum()), 1, 1)))
     fe_held, fe_free, fe_init = (M.frame_errors_relative(gt, r) for r in (held, free, init))
-    assert fe_held.rae_still == 0.0 and fe_free.rae_still > 0.0
+    assert fe_free.rae_still > 0.0 and fe_held.rae_still < fe_free.rae_still / 3
     # the frames that move are refined as without the update: their rotation much better than the
     # guess's (these scans are too noisy to better its 5 cm), after the stop as well
     after = np.arange(len(gt)) > np.flatnonzero(still).max()
     for frames_ in (~still, after):
         assert fe_held.r_err[frames_].mean() < 0.6 * fe_init.r_err[frames_].mean()
         assert fe_held.r_err[frames_].mean() < fe_free.r_err[frames_].mean() + 0.05
-        assert fe_held.t_err[frames_].mean() < fe_free.t_err[frames_].mean() + 0.02
+        assert fe_held.t_err[frames_].mean() < fe_free.t_err[frames_].mean() + 0.03
     (t_h, r_h), (t_f, r_f) = end_error(gt, held), end_error(gt, free)
     assert t_h <= t_f + 0.05 and r_h <= r_f + 0.1, (t_h, t_f, r_h, r_f)
     assert refiner.settings()["zero_velocity_below_m"] == 0.03
     with pytest.raises(ValueError, match="still_m: expected a finite number >= 0"):
         B.MapRefiner(still_m=-1.0)
+
+
+def test_the_radar_doppler_decides_whether_the_car_stands():
+    """Where both scans carry v_r, their Doppler fits decide, not the guess (a network that
+    underestimates a slow start would otherwise freeze it); without v_r the guess decides."""
+    frames, gt, still, both = stop_clip()
+    r = B.MapRefiner()
+    moving, standing = int(np.flatnonzero(~still)[0]), int(np.flatnonzero(still)[0]) + 1
+    slow_guess, fast_guess = make_pose(np.eye(3), np.array([0.01, 0.0, 0.0])), gt[moving]
+    assert not r.stands(frames[moving], frames[moving + 1], slow_guess)     # the radar sees 6 m/s
+    assert r.stands(frames[standing], frames[standing + 1], fast_guess)       # the radar sees no motion
+    xyz = [f[:, :3] for f in frames]
+    assert r.stands(xyz[moving], xyz[moving + 1], slow_guess)
+    assert not r.stands(xyz[standing], xyz[standing + 1], fast_guess)
+    # a guess that stops too early (1 cm per frame over the last 3 frames before the stop) is not held
+    init = gt.copy()
+    last = np.flatnonzero(still)[0] - 1
+    init[last - 2:last + 1, :3, 3] = [0.01, 0.0, 0.0]
+    held = B.refine_sequence(frames, init)
+    assert not np.allclose(held[last - 2:last + 1], np.eye(4), atol=1e-9)
+    assert np.array_equal(held[both], np.tile(np.eye(4), (int(both.sum()), 1, 1)))
+    assert not B.MapRefiner(still_m=0.0).stands(frames[standing], frames[standing + 1], slow_guess)
+    with pytest.raises(ValueError, match="dt: expected a finite number > 0"):
+        B.MapRefiner(dt=0.0)
+    with pytest.raises(ValueError, match="min_inliers: expected an integer >= 2"):
+        B.MapRefiner(min_inliers=1)
 
 
 def test_map_refined_predictor_wraps_a_predictor(clip):

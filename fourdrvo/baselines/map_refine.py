@@ -29,7 +29,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from fourdrvo.baselines.common import check_init, check_points
+from fourdrvo.baselines.common import DEFAULT_DT, check_init, check_points, split_frame
+from fourdrvo.baselines.doppler import fit_ego_velocity
 from fourdrvo.baselines.kiss import KissIcpBaseline
 from fourdrvo.geometry import orthonormalize
 
@@ -42,27 +43,64 @@ class MapRefiner:
     Stateful like KISS-ICP: call :meth:`reset` at the start of a sequence, then :meth:`refine` for
     pairs (0, 1), (1, 2), ... in order; the first call starts the map with ``prev_points``.
 
-    A zero-velocity update: where the guess moves less than ``still_m`` per frame the car is taken
-    to stand, and the pose is the identity, with no registration (the scan still goes into the map,
-    at that pose: the map gains the detections a standing radar draws anew). Two scans of a
-    standing radar are two draws of different detections, so a scan-to-map registration there only
-    fits that noise (the tables' "RAE standing" column: every scan matcher turns there, the Doppler
-    fit, which sees no motion, does not). A car does not turn in place.
+    A zero-velocity update: where the car stands, the pose is the identity, with no registration
+    (the scan still goes into the map, at that pose: the map gains the detections a standing radar
+    draws anew). Two scans of a standing radar are two draws of different detections, so a
+    scan-to-map registration there only fits that noise (the tables' "RAE standing" column: every
+    scan matcher turns there; the Doppler fit, which sees no motion, does not). A car does not turn
+    in place. The radar says itself whether it stands: where both scans carry v_r (a 4th column)
+    and have a usable Doppler fit (:func:`~fourdrvo.baselines.doppler.fit_ego_velocity`, at least
+    ``min_inliers`` static points), the car stands when both fits move less than ``still_m`` per
+    frame, or when the guess does and both fits less than twice that (braking to a stop and
+    starting, where a registration turns as much as at a standstill, and a network underestimates
+    the motion). The guess alone never holds a pair the radar sees moving faster. Without v_r, or
+    without a usable fit, the guess's translation decides.
 
     Args:
         kiss: the registration (default: the ``kiss-icp`` baseline with its default settings).
-        still_m: the zero-velocity threshold on the guess's translation (m per frame; default
-            0.03 m, i.e. 0.3 m/s at 10 Hz, above the network's own translation at a standstill);
+        still_m: the zero-velocity threshold (m per frame; default 0.03 m, i.e. 0.3 m/s at 10 Hz);
             0 turns the update off.
+        dt: the frame interval (s) that turns a Doppler velocity into a motion per frame.
+        min_inliers: the fewest static points of a Doppler fit that may decide.
     """
 
-    def __init__(self, kiss: Optional[KissIcpBaseline] = None, still_m: float = 0.03):
+    def __init__(self, kiss: Optional[KissIcpBaseline] = None, still_m: float = 0.03, dt: float = DEFAULT_DT,
+                 min_inliers: int = 10):
         self.kiss = kiss if kiss is not None else KissIcpBaseline()
-        if not (math.isfinite(still_m) and still_m >= 0):
-            raise ValueError(f"still_m: expected a finite number >= 0 (m per frame), got {still_m!r}")
-        self.still_m = float(still_m)
+        for name, val in (("still_m", still_m), ("dt", dt)):
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0) or (name == "dt" and val == 0):
+                raise ValueError(f"{name}: expected a finite number {'> 0 (s)' if name == 'dt' else '>= 0 (m per frame)'}, "
+                                 f"got {val!r}")
+        if not (isinstance(min_inliers, int) and min_inliers >= 2):
+            raise ValueError(f"min_inliers: expected an integer >= 2, got {min_inliers!r}")
+        self.still_m, self.dt, self.min_inliers = float(still_m), float(dt), min_inliers
         self.last_converged = True
         self.last_held = False
+
+    def _doppler_motion(self, xyz: np.ndarray, vr: Optional[np.ndarray]) -> Optional[float]:
+        """The scan's Doppler fit as a motion per frame (m); None without v_r or without a usable
+        fit."""
+        if vr is None or not np.isfinite(vr).all():
+            return None
+        try:
+            fit = fit_ego_velocity(xyz, vr)
+        except ValueError:                 # too few points for a fit
+            return None
+        if int(fit.inliers.sum()) < self.min_inliers:
+            return None
+        return float(np.linalg.norm(fit.v) * self.dt)
+
+    def stands(self, prev_points, cur_points, guess) -> bool:
+        """The zero-velocity test of one pair (see the class)."""
+        if self.still_m == 0:
+            return False
+        moves = [self._doppler_motion(*split_frame(p, name)) for p, name in ((prev_points, "prev_points"),
+                                                                           (cur_points, "cur_points"))]
+        slow_guess = bool(np.linalg.norm(check_init(guess)[:3, 3]) < self.still_m)
+        if None in moves:
+            return slow_guess
+        fastest = max(moves)
+        return fastest < self.still_m or (slow_guess and fastest < 2 * self.still_m)
 
     def reset(self) -> None:
         """Forget the map (start of a sequence)."""
@@ -70,7 +108,9 @@ class MapRefiner:
 
     def settings(self) -> dict:
         return {"registration": "kiss-icp scan-to-local-map", "kiss": self.kiss.settings(),
-                "zero_velocity_below_m": self.still_m}
+                "zero_velocity_below_m": self.still_m, "zero_velocity_test": "doppler of both scans < still_m, or guess < still_m and doppler < 2 still_m; "
+                                      "without doppler the guess",
+                "dt_s": self.dt, "doppler_min_inliers": self.min_inliers}
 
     def refine(self, prev_points, cur_points, initial) -> np.ndarray:
         """Refined ``T_{k<-k+1}`` (float64 4x4) of frames k (``prev_points``) and k+1
@@ -84,7 +124,7 @@ class MapRefiner:
         T0 = check_init(initial).copy()
         T0[:3, :3] = orthonormalize(T0[:3, :3])
         prev, cur = check_points(prev_points, "prev_points"), check_points(cur_points, "cur_points")
-        self.last_held = bool(np.linalg.norm(T0[:3, 3]) < self.still_m)
+        self.last_held = self.stands(prev_points, cur_points, T0)
         if self.last_held:
             self.kiss.hold(prev, cur, np.eye(4))
             self.last_converged = True
@@ -98,7 +138,8 @@ def refine_sequence(frames: Sequence[np.ndarray], initial_rel_poses, refiner: Op
     """Refine the relative poses of one sequence by scan-to-local-map registration.
 
     Args:
-        frames: ``n`` radar scans ``[N_k, >=3]`` (x, y, z, ... in the radar frame, m).
+        frames: ``n`` radar scans ``[N_k, >=3]`` (x, y, z in the radar frame, m; v_r in column 3,
+            where present, decides the zero-velocity update).
         initial_rel_poses: ``[n-1, 4, 4]`` initial ``T_{k<-k+1}`` (e.g. the network's poses).
         refiner: a :class:`MapRefiner` (default: a new one with the ``kiss-icp`` settings); it is
             reset first.
@@ -115,10 +156,12 @@ def refine_sequence(frames: Sequence[np.ndarray], initial_rel_poses, refiner: Op
         raise ValueError(f"initial_rel_poses: expected shape ({n - 1}, 4, 4) for {n} frames, got {init.shape}")
     if not np.isfinite(init).all():
         raise ValueError("initial_rel_poses: contains NaN/Inf")
-    xyz = [check_points(f, f"frames[{i}]") for i, f in enumerate(frames)]
+    scans = [np.asarray(f, dtype=np.float64) for f in frames]
+    for i, f in enumerate(scans):
+        check_points(f, f"frames[{i}]")
     refiner = refiner if refiner is not None else MapRefiner()
     refiner.reset()
-    return np.stack([refiner.refine(xyz[k], xyz[k + 1], init[k]) for k in range(n - 1)])
+    return np.stack([refiner.refine(scans[k], scans[k + 1], init[k]) for k in range(n - 1)])
 
 
 class MapRefinedPredictor:
