@@ -133,6 +133,11 @@ def test_the_radar_doppler_decides_whether_the_car_stands():
     assert not np.allclose(held[last - 2:last + 1], np.eye(4), atol=1e-9)
     assert np.array_equal(held[both], np.tile(np.eye(4), (int(both.sum()), 1, 1)))
     assert not B.MapRefiner(still_m=0.0).stands(frames[standing], frames[standing + 1], slow_guess)
+    # one buffer refilled with the next scans: each pair is judged on what the buffer holds now
+    buf_a, buf_b = frames[moving].copy(), frames[moving + 1].copy()
+    assert not r.stands(buf_a, buf_b, slow_guess)
+    buf_a[:], buf_b[:] = frames[standing][:len(buf_a)], frames[standing + 1][:len(buf_b)]
+    assert r.stands(buf_a, buf_b, fast_guess)
     with pytest.raises(ValueError, match="dt: expected a finite number > 0"):
         B.MapRefiner(dt=0.0)
     with pytest.raises(ValueError, match="min_inliers: expected an integer >= 2"):

@@ -60,6 +60,14 @@ class KissIcpBaseline(Baseline):
     def reset(self) -> None:
         self._odom = None
 
+    def _started(self, prev: np.ndarray):
+        """KISS-ICP's odometry, its map started with ``prev`` (checked xyz) on the first call of a
+        sequence."""
+        if self._odom is None:
+            self._odom = self._make()
+            self._odom.register_frame(prev, np.zeros(0))
+        return self._odom
+
     def hold(self, prev_points, cur_points, T) -> None:
         """Advance the odometry by ``T[4, 4]`` (``T_{k<-k+1}``) without registering ``cur_points``:
         the scan goes into the map at the pose ``T`` gives, and the adaptive threshold and KISS-ICP's
@@ -68,10 +76,7 @@ class KissIcpBaseline(Baseline):
         prev = check_points(prev_points, "prev_points")
         cur = check_points(cur_points, "cur_points")
         T = check_init(T)
-        if self._odom is None:
-            self._odom = self._make()
-            self._odom.register_frame(prev, np.zeros(0))
-        odom = self._odom
+        odom = self._started(prev)
         pose = odom.last_pose @ T
         frame = odom.preprocessor.preprocess(cur, np.zeros(0), odom.last_delta)
         _, frame_downsample = odom.voxelize(frame)
@@ -83,9 +88,7 @@ class KissIcpBaseline(Baseline):
         prev = check_points(prev_points, "prev_points")
         cur = check_points(cur_points, "cur_points")
         T0 = check_init(init)
-        if self._odom is None:
-            self._odom = self._make()
-            self._odom.register_frame(prev, np.zeros(0))
+        self._started(prev)
         before = self._odom.last_pose.copy()
         # KISS-ICP predicts last_pose @ last_delta; setting last_delta makes our guess its guess
         self._odom.last_delta = T0.copy()

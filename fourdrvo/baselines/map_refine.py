@@ -67,44 +67,59 @@ class MapRefiner:
     def __init__(self, kiss: Optional[KissIcpBaseline] = None, still_m: float = 0.03, dt: float = DEFAULT_DT,
                  min_inliers: int = 10):
         self.kiss = kiss if kiss is not None else KissIcpBaseline()
-        for name, val in (("still_m", still_m), ("dt", dt)):
-            if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0) or (name == "dt" and val == 0):
-                raise ValueError(f"{name}: expected a finite number {'> 0 (s)' if name == 'dt' else '>= 0 (m per frame)'}, "
-                                 f"got {val!r}")
-        if not (isinstance(min_inliers, int) and min_inliers >= 2):
+        if not (math.isfinite(still_m) and still_m >= 0):
+            raise ValueError(f"still_m: expected a finite number >= 0 (m per frame), got {still_m!r}")
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: expected a finite number > 0 (s), got {dt!r}")
+        if isinstance(min_inliers, bool) or not isinstance(min_inliers, int) or min_inliers < 2:
             raise ValueError(f"min_inliers: expected an integer >= 2, got {min_inliers!r}")
         self.still_m, self.dt, self.min_inliers = float(still_m), float(dt), min_inliers
         self.last_converged = True
         self.last_held = False
+        self._last_scan = None             # (xyz, vr, Doppler motion) of the last scan fitted
 
     def _doppler_motion(self, xyz: np.ndarray, vr: Optional[np.ndarray]) -> Optional[float]:
         """The scan's Doppler fit as a motion per frame (m); None without v_r or without a usable
-        fit."""
-        if vr is None or not np.isfinite(vr).all():
+        fit. Pairs come in order, so a scan is fitted once: as the second scan of one pair, and
+        the first of the next reuses that fit when its points are the same (compared by value:
+        a caller may refill one buffer)."""
+        if vr is None:
             return None
-        try:
-            fit = fit_ego_velocity(xyz, vr)
-        except ValueError:                 # too few points for a fit
-            return None
-        if int(fit.inliers.sum()) < self.min_inliers:
-            return None
-        return float(np.linalg.norm(fit.v) * self.dt)
+        last = self._last_scan
+        if last is not None and np.array_equal(last[0], xyz) and np.array_equal(last[1], vr):
+            return last[2]
+        motion = None
+        if np.isfinite(vr).all():
+            try:
+                fit = fit_ego_velocity(xyz, vr)
+                if int(fit.inliers.sum()) >= self.min_inliers:
+                    motion = float(np.linalg.norm(fit.v) * self.dt)
+            except ValueError:             # too few points for a fit
+                pass
+        self._last_scan = (xyz.copy(), vr.copy(), motion)
+        return motion
 
-    def stands(self, prev_points, cur_points, guess) -> bool:
-        """The zero-velocity test of one pair (see the class)."""
+    def _stands(self, prev, cur, guess: np.ndarray) -> bool:
+        """The zero-velocity test of one pair (see the class); ``prev`` / ``cur`` are ``(xyz, vr)``."""
         if self.still_m == 0:
             return False
-        moves = [self._doppler_motion(*split_frame(p, name)) for p, name in ((prev_points, "prev_points"),
-                                                                           (cur_points, "cur_points"))]
-        slow_guess = bool(np.linalg.norm(check_init(guess)[:3, 3]) < self.still_m)
+        moves = [self._doppler_motion(*prev), self._doppler_motion(*cur)]
+        slow_guess = bool(np.linalg.norm(guess[:3, 3]) < self.still_m)
         if None in moves:
             return slow_guess
         fastest = max(moves)
         return fastest < self.still_m or (slow_guess and fastest < 2 * self.still_m)
 
+    def stands(self, prev_points, cur_points, guess) -> bool:
+        """Whether the pair (``prev_points``, ``cur_points``, ``[N, >=3]``, v_r in column 3 where
+        present) with the guess ``guess[4, 4]`` is taken to stand (see the class)."""
+        return self._stands(split_frame(prev_points, "prev_points"), split_frame(cur_points, "cur_points"),
+                            check_init(guess))
+
     def reset(self) -> None:
         """Forget the map (start of a sequence)."""
         self.kiss.reset()
+        self._last_scan = None
 
     def settings(self) -> dict:
         return {"registration": "kiss-icp scan-to-local-map", "kiss": self.kiss.settings(),
@@ -114,17 +129,18 @@ class MapRefiner:
 
     def refine(self, prev_points, cur_points, initial) -> np.ndarray:
         """Refined ``T_{k<-k+1}`` (float64 4x4) of frames k (``prev_points``) and k+1
-        (``cur_points``, ``[N, >=3]``, extra columns ignored) from the guess ``initial[4, 4]``
-        (its rotation is orthonormalised first: network poses are float32). ValueError naming the
-        argument for malformed input. Where the registration gives a non-finite pose, the guess is
-        returned and :attr:`last_converged` is False; where the guess stands (``still_m``), the
-        identity is, and :attr:`last_held` is True."""
+        (``cur_points``, ``[N, >=3]``; v_r in column 3, where present, for the zero-velocity test,
+        further columns ignored) from the guess ``initial[4, 4]`` (its rotation is orthonormalised
+        first: network poses are float32). ValueError naming the argument for malformed input.
+        Where the registration gives a non-finite pose, the guess is returned and
+        :attr:`last_converged` is False; where the car stands (:meth:`stands`), the identity is,
+        and :attr:`last_held` is True."""
         if initial is None:
             raise ValueError("initial: expected a finite 4x4 pose, got None")
         T0 = check_init(initial).copy()
         T0[:3, :3] = orthonormalize(T0[:3, :3])
-        prev, cur = check_points(prev_points, "prev_points"), check_points(cur_points, "cur_points")
-        self.last_held = self.stands(prev_points, cur_points, T0)
+        (prev, prev_vr), (cur, cur_vr) = split_frame(prev_points, "prev_points"), split_frame(cur_points, "cur_points")
+        self.last_held = self._stands((prev, prev_vr), (cur, cur_vr), T0)
         if self.last_held:
             self.kiss.hold(prev, cur, np.eye(4))
             self.last_converged = True
