@@ -335,6 +335,16 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th ** 2 * K @ K
 
 
+def rotation_vectors(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis x angle, radians) ``[..., 3]`` of ``R[..., 3, 3]`` (numpy; angles below
+    pi): :func:`so3_log` over a batch, accurate near 0 (the angle from :func:`rotation_angle`)."""
+    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    th = rotation_angle(R)
+    s = np.linalg.norm(w, axis=-1)
+    scale = np.where(s > 1e-12, th / np.maximum(s, 1e-12), 1.0)
+    return w * scale[..., None]
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vector ``phi[3]`` (rad) of ``R[3, 3]`` (angle < pi; inaccurate close to pi,
     where ``sin`` of the angle vanishes)."""

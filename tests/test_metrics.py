@@ -165,6 +165,17 @@ def test_per_frame_errors():
     assert fe.rae == pytest.approx(0.5)
 
 
+def test_rotation_vectors_invert_the_exponential_in_a_batch():
+    from fourdrvo.geometry import rotation_vectors, so3_exp
+
+    phis = np.random.default_rng(0).normal(0.0, 0.8, (50, 3))
+    phis[0] = [0.0, 0.0, 0.0]
+    phis[1] = [1e-9, 0.0, -2e-9]                                     # tiny angles stay accurate
+    R = np.stack([so3_exp(p) for p in phis])
+    np.testing.assert_allclose(rotation_vectors(R), phis, atol=1e-12)
+    np.testing.assert_allclose(rotation_vectors(R.reshape(5, 10, 3, 3)), phis.reshape(5, 10, 3), atol=1e-12)
+
+
 def test_rotation_split_by_motion_sees_a_model_that_does_not_turn():
     """Straight frames dominate: a model that never turns keeps a low mean RAE, and turn_gain,
     rae_turn and rae_still tell it apart from one that turns right but wobbles at a standstill."""

@@ -29,7 +29,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from fourdrvo.geometry import as_poses, invert_pose, orthonormalize_poses, rotation_angle
+from fourdrvo.geometry import as_poses, invert_pose, orthonormalize_poses, rotation_angle, rotation_vectors
 
 PAPER_LENGTHS: Tuple[float, ...] = (20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0, 160.0)
 KITTI_LENGTHS: Tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
@@ -200,15 +200,6 @@ def mean_over_sequences(values: Iterable[float]) -> float:
 #: below STILL_M (m per frame; 0.1 m/s at 10 Hz).
 TURN_DEG = 0.5
 STILL_M = 0.01
-
-
-def rotation_vectors(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (axis x angle, radians) ``[..., 3]`` of ``R[..., 3, 3]`` (angles below pi)."""
-    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    th = rotation_angle(R)
-    s = np.linalg.norm(w, axis=-1)
-    scale = np.where(s > 1e-12, th / np.maximum(s, 1e-12), 1.0)
-    return w * scale[..., None]
 
 
 @dataclass
