@@ -59,6 +59,20 @@ __device__ __forceinline__ T dist_reg(const T* q, const T* r, int d) {
   }
 }
 
+// Writes one query's register top-k (the first k of KT slots); an empty slot (index -1) gets +inf.
+template <int KT, typename scalar_t, typename acc_t>
+__device__ __forceinline__ void store_topk(const acc_t (&bd)[KT], const int (&bi)[KT], int k, scalar_t* dp,
+                                           int64_t* ip) {
+  const acc_t inf = std::numeric_limits<acc_t>::infinity();
+#pragma unroll
+  for (int s = 0; s < KT; ++s) {
+    if (s < k) {
+      ip[s] = bi[s];
+      dp[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
+    }
+  }
+}
+
 template <typename scalar_t, typename acc_t, int D, int KT>
 __global__ void __launch_bounds__(kQueriesPerBlock) knn_reg_kernel(
     const scalar_t* __restrict__ query, const scalar_t* __restrict__ ref, const int64_t* __restrict__ qlen,
@@ -102,15 +116,7 @@ __global__ void __launch_bounds__(kQueriesPerBlock) knn_reg_kernel(
     }
   }
   if (m >= M) return;
-  scalar_t* dp = dout + (b * M + m) * int64_t(k);
-  int64_t* ip = iout + (b * M + m) * int64_t(k);
-#pragma unroll
-  for (int s = 0; s < KT; ++s) {
-    if (s < k) {
-      ip[s] = bi[s];
-      dp[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
-    }
-  }
+  store_topk<KT>(bd, bi, k, dout + (b * M + m) * int64_t(k), iout + (b * M + m) * int64_t(k));
 }
 
 // Any k, any D: the sorted list lives in global memory (acc_t scratch for the distances).
@@ -411,15 +417,7 @@ __global__ void __launch_bounds__(kQueriesPerBlock) knn_grid_query_kernel(
                              }
                            });
   }
-  scalar_t* dp = dout + (b * M + m) * int64_t(k);
-  int64_t* ip = iout + (b * M + m) * int64_t(k);
-#pragma unroll
-  for (int s = 0; s < KT; ++s) {
-    if (s < k) {
-      ip[s] = bi[s];
-      dp[s] = static_cast<scalar_t>(bi[s] >= 0 ? bd[s] : inf);
-    }
-  }
+  store_topk<KT>(bd, bi, k, dout + (b * M + m) * int64_t(k), iout + (b * M + m) * int64_t(k));
 }
 
 template <typename scalar_t>
