@@ -200,6 +200,34 @@ def test_rotation_split_by_motion_sees_a_model_that_does_not_turn():
     assert d["turn_gain"] is None and d["rae_turn_deg"] is None and d["rae_still_deg"] is None
 
 
+def test_rotation_bias_is_the_signed_mean_that_the_rae_hides():
+    """A constant extra yaw adds up over a segment, zero-mean noise of the same size mostly
+    cancels: rot_bias / yaw_bias tell them apart where the RAE does not."""
+    from fourdrvo.geometry import so3_exp
+
+    gt_rel = np.stack([rel_motion(0.5, 0.4)] * 200)
+    biased = gt_rel @ np.stack([rel_motion(0.0, 0.05)] * 200)            # turns 0.05 deg further left
+    rng = np.random.default_rng(1)
+    signs = rng.choice([-1.0, 1.0], 200)
+    signs -= signs.mean()                                                # exactly zero-mean
+    noisy = gt_rel @ np.stack([make_pose(so3_exp(np.radians([0.0, 0.0, 0.05 * s])), np.zeros(3)) for s in signs])
+    fb, fn = M.frame_errors_relative(gt_rel, biased), M.frame_errors_relative(gt_rel, noisy)
+    np.testing.assert_allclose(fb.rot_bias, [0.0, 0.0, 0.05], atol=1e-9)
+    assert fb.yaw_bias == pytest.approx(0.05, abs=1e-9)
+    assert fn.yaw_bias == pytest.approx(0.0, abs=1e-9) and fn.rae > 0.03   # as large per frame, no bias
+    assert M.frame_errors_relative(gt_rel, gt_rel @ np.stack([rel_motion(0.0, -0.05)] * 200)).yaw_bias == \
+        pytest.approx(-0.05, abs=1e-9)                                       # further right: negative
+    # the drift of the bias is much larger than that of the noise
+    Pb, Pn, G = (relative_to_absolute(x) for x in (biased, noisy, gt_rel))
+    assert M.relative_errors(G, Pb).r_rel > 5 * M.relative_errors(G, Pn).r_rel
+    # a pitch bias shows on y, not on yaw
+    pitched = gt_rel @ np.stack([make_pose(so3_exp(np.radians([0.0, -0.07, 0.0])), np.zeros(3))] * 200)
+    np.testing.assert_allclose(M.frame_errors_relative(gt_rel, pitched).rot_bias, [0.0, -0.07, 0.0], atol=1e-6)
+    d = M.evaluate_sequence("x", G, Pb).as_dict()
+    assert d["yaw_bias_deg"] == pytest.approx(0.05, abs=1e-9) and len(d["rot_bias_deg"]) == 3
+    assert math.isnan(M.FrameErrors(np.zeros(0), np.zeros(0)).yaw_bias)
+
+
 def test_evaluate_sequence_bundle():
     gt, pred = path(500, 0.5, 0.3), path(500, 0.52, 0.35)
     sm = M.evaluate_sequence("x", gt, pred)

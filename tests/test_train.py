@@ -62,7 +62,7 @@ def test_checkpoint_files_and_best(data_dir, tmp_path):
     assert best["epoch"] in (1, 2) and best["val_score"] > 0
     # every validated epoch reports the rotation by motion: None where no frame turns or stands
     for row in _log(res["run_dir"]):
-        for key in ("val_turn_gain", "val_rae_still"):
+        for key in ("val_turn_gain", "val_rae_still", "val_yaw_bias"):
             assert row[key] is None or math.isfinite(row[key]), (key, row[key])
     state = torch.load(os.path.join(ck, "epoch_002.state.pt"), weights_only=True)
     assert state["epoch"] == 2

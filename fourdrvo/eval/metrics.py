@@ -210,16 +210,20 @@ class FrameErrors:
     ``E_k = inv(P_rel_k) @ G_rel_k``; ``rte``/``rae`` are their means (CMFlow's RTE/RAE).
     ``gt_t[n-1]`` (m), ``gt_rotvec`` / ``pred_rotvec`` ``[n-1, 3]`` (deg): the true and the
     estimated motion of each frame, for the errors split by motion (``turn_gain``, ``rae_turn``,
-    ``rae_still``); without them those are NaN.
+    ``rae_still``); without them those are NaN. ``excess_rotvec[n-1, 3]`` (deg): the rotation
+    vector of ``R_gt^T R_est``, what the estimate turns beyond the truth, for ``rot_bias``.
 
     The means hide what a model does in turns when most frames are straight: a model that never
-    turns keeps a low RAE on such data. ``turn_gain`` measures it directly.
+    turns keeps a low RAE on such data. ``turn_gain`` measures it directly. They also hide a bias:
+    a random rotation error of 0.4 deg per frame mostly cancels over a 100 m segment, a 0.05 deg
+    per frame bias adds up (``rot_bias``, ``yaw_bias``).
     """
     t_err: np.ndarray
     r_err: np.ndarray
     gt_t: Optional[np.ndarray] = None
     gt_rotvec: Optional[np.ndarray] = None
     pred_rotvec: Optional[np.ndarray] = None
+    excess_rotvec: Optional[np.ndarray] = None
 
     @property
     def rte(self) -> float:
@@ -259,14 +263,29 @@ class FrameErrors:
             return float("nan")
         return float(self.r_err[self.gt_t < STILL_M].mean())
 
+    @property
+    def rot_bias(self) -> np.ndarray:
+        """The mean rotation the estimate adds to the truth per frame, ``[3]`` deg about the radar's
+        x (roll), y (pitch) and z (yaw) axes; positive yaw: the estimate turns further left. NaN
+        without ``excess_rotvec`` or frames."""
+        if self.excess_rotvec is None or not len(self.excess_rotvec):
+            return np.full(3, np.nan)
+        return self.excess_rotvec.mean(axis=0)
+
+    @property
+    def yaw_bias(self) -> float:
+        """``rot_bias`` about z (deg per frame, signed): the part that turns into drift on a car."""
+        return float(self.rot_bias[2])
+
 
 def frame_errors_relative(gt_rel, pred_rel) -> FrameErrors:
     """Per-frame errors from relative poses ``gt_rel[m, 4, 4]``, ``pred_rel[m, 4, 4]`` (``T_{k<-k+1}``)."""
     G, P = check_pair(gt_rel, pred_rel, "gt_rel", "pred_rel")
     E = invert_pose(P) @ G
+    excess = np.swapaxes(G[:, :3, :3], -1, -2) @ P[:, :3, :3]
     return FrameErrors(np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3]) * RAD2DEG,
                        np.linalg.norm(G[:, :3, 3], axis=1), rotation_vectors(G[:, :3, :3]) * RAD2DEG,
-                       rotation_vectors(P[:, :3, :3]) * RAD2DEG)
+                       rotation_vectors(P[:, :3, :3]) * RAD2DEG, rotation_vectors(excess) * RAD2DEG)
 
 
 def frame_errors(gt, pred) -> FrameErrors:
@@ -303,7 +322,9 @@ class SequenceMetrics:
                 "rte_m": _nan_to_none(self.frames.rte), "rae_deg": _nan_to_none(self.frames.rae),
                 "turn_gain": _nan_to_none(self.frames.turn_gain),
                 "rae_turn_deg": _nan_to_none(self.frames.rae_turn),
-                "rae_still_deg": _nan_to_none(self.frames.rae_still)}
+                "rae_still_deg": _nan_to_none(self.frames.rae_still),
+                "yaw_bias_deg": _nan_to_none(self.frames.yaw_bias),
+                "rot_bias_deg": [_nan_to_none(float(x)) for x in self.frames.rot_bias]}
 
 
 def evaluate_sequence(name: str, gt, pred, lengths: Sequence[float] = PAPER_LENGTHS,

@@ -25,6 +25,8 @@ UNITS = {
     "turn_gain": f"fraction of the true rotation turned, on frames turning >= {TURN_DEG:g} deg (1 = right, 0 = no turn)",
     "rae_turn": f"deg per frame, the frames turning >= {TURN_DEG:g} deg",
     "rae_still": f"deg per frame, the frames moving < {STILL_M:g} m (the car stands: the estimate's own rotation)",
+    "yaw_bias": "deg per frame, the mean yaw the estimate turns beyond the truth (+: further left; per sequence signed, "
+                "the means: of its absolute value per sequence)",
     "runtime": "ms per frame (time.perf_counter around the estimator only)",
 }
 
@@ -70,7 +72,10 @@ def build_table(results: Mapping[str, Mapping[str, SequenceMetrics]], sequences:
                      "rte_m": _num(mean_over_sequences(rows[s]["rte_m"] for s in seqs)),
                      "rae_deg": _num(mean_over_sequences(rows[s]["rae_deg"] for s in seqs)),
                      **{k: _num(mean_over_sequences(rows[s].get(k) for s in seqs))
-                        for k in ("turn_gain", "rae_turn_deg", "rae_still_deg")}},
+                        for k in ("turn_gain", "rae_turn_deg", "rae_still_deg")},
+                     # signed biases of different sequences would cancel in a plain mean
+                     "yaw_bias_abs_deg": _num(mean_over_sequences(
+                         None if rows[s].get("yaw_bias_deg") is None else abs(rows[s]["yaw_bias_deg"]) for s in seqs))},
             "excluded_from_mean": excluded,
         }
         if runtime and m in runtime:
@@ -105,14 +110,16 @@ def format_markdown(table: dict, digits: int = 3) -> str:
                   + "; ".join(f"{m}: {', '.join(v)}" for m, v in excl.items())]
     # The means of RAE hide what a method does in turns when most frames are straight
     lines += ["", "## Rotation by motion (means over sequences that have such frames)", "",
-              "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] |", "|---|---|---|---|---|"]
+              "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] | abs yaw bias [deg] |",
+              "|---|---|---|---|---|---|"]
     for m, d in table["methods"].items():
         mean = d["mean"]
         lines.append(f"| {m} | {_f(mean['rae_deg'], 4)} | {_f(mean.get('rae_turn_deg'), 4)} | "
-                     f"{_f(mean.get('turn_gain'), digits)} | {_f(mean.get('rae_still_deg'), 4)} |")
+                     f"{_f(mean.get('turn_gain'), digits)} | {_f(mean.get('rae_still_deg'), 4)} | "
+                     f"{_f(mean.get('yaw_bias_abs_deg'), 4)} |")
     head2 = ["Method", "Sequence", "frames", "GT length [m]", "segments", "t_rel", "r_rel",
              "KITTI t [%]", "KITTI r [deg/100m]", "RTE [m]", "RAE [deg]", "RAE turning [deg]", "turn gain",
-             "RAE standing [deg]"]
+             "RAE standing [deg]", "yaw bias [deg]"]
     lines += ["", "## Details per sequence", "", "| " + " | ".join(head2) + " |", "|" + "---|" * len(head2)]
     for m, d in table["methods"].items():
         for s in seqs:
@@ -122,7 +129,7 @@ def format_markdown(table: dict, digits: int = 3) -> str:
                 _f(r["t_rel"], digits), _f(r["r_rel"], digits),
                 _f(r["kitti"]["t_rel"], 2, 100.0), _f(r["kitti"]["r_rel"], 2, 100.0),
                 _f(r["rte_m"], 4), _f(r["rae_deg"], 4), _f(r.get("rae_turn_deg"), 4), _f(r.get("turn_gain"), digits),
-                _f(r.get("rae_still_deg"), 4)]) + " |")
+                _f(r.get("rae_still_deg"), 4), _f(r.get("yaw_bias_deg"), 4)]) + " |")
     rt = {m: d["runtime"] for m, d in table["methods"].items() if "runtime" in d}
     if rt:
         lines += ["", "## Runtime per frame [ms]", "", "| Method | mean | median | max |", "|---|---|---|---|"]

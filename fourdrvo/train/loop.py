@@ -121,13 +121,14 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
             gt.setdefault(seq, []).append(Tg[i])
     model.train(was_training)
     res: Dict[str, Any] = {"val_L_e": float(np.mean(le)), "val_L_t": float(np.mean(lt))}
-    t_rel, r_rel, rte, rae, gain, still = [], [], [], [], [], []
+    t_rel, r_rel, rte, rae, gain, still, yaw_bias = [], [], [], [], [], [], []
     for seq in pred:
         fe = M.frame_errors_relative(np.stack(gt[seq]), np.stack(pred[seq]))
         rte.append(fe.rte)
         rae.append(fe.rae)
         gain.append(fe.turn_gain)
         still.append(fe.rae_still)
+        yaw_bias.append(abs(fe.yaw_bias))
         re = M.relative_errors(relative_to_absolute(np.stack(gt[seq])), relative_to_absolute(np.stack(pred[seq])))
         if math.isfinite(re.t_rel):
             t_rel.append(re.t_rel)
@@ -137,7 +138,8 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
     res["val_t_rel"] = float(np.mean(t_rel)) if t_rel else None
     res["val_r_rel"] = float(np.mean(r_rel)) if r_rel else None
     # Straight frames dominate most clips, so RAE and r_rel stay low for a model that never turns
-    for key, vals in (("val_turn_gain", gain), ("val_rae_still", still)):
+    # ... and a small yaw bias, which the long segments of a test clip add up, hides in the means
+    for key, vals in (("val_turn_gain", gain), ("val_rae_still", still), ("val_yaw_bias", yaw_bias)):
         m = M.mean_over_sequences(vals)
         res[key] = m if math.isfinite(m) else None
     # Model selection: the paper's metrics when the clips are long enough, per-frame errors otherwise
