@@ -222,3 +222,17 @@ def test_split_fractions_choose_the_clips_of_each_split(tmp_path):
         split = json.load(f)
     assert split == {"train": ["synth_000", "synth_001", "synth_002"], "val": ["synth_003"], "test": []}
     assert VodReader(out).sequences("train") == split["train"]
+
+
+@pytest.mark.parametrize("n, split, counts", [
+    (120, (0.9, 0.1, 0.0), (108, 12, 0)),      # the bundle's training data
+    (24, (0.6, 0.15, 0.25), (14, 4, 6)),
+    (1, (0.0, 1.0, 0.0), (0, 1, 0)),           # a validation set of its own: every clip, however few
+    (2, (0.0, 1.0, 0.0), (0, 2, 0)),
+    (2, (0.6, 0.15, 0.25), (1, 0, 1)),         # from 2 clips on a test share gets one
+    (3, (0.0, 0.5, 0.5), (0, 1, 2)),           # the shares never take more clips than there are
+])
+def test_split_counts(n, split, counts):
+    table = SynthConfig(n_clips=n, n_frames=2, split=split).split_table()
+    assert tuple(len(table[k]) for k in ("train", "val", "test")) == counts
+    assert sum(table.values(), []) == SynthConfig(n_clips=n, n_frames=2).clip_names()

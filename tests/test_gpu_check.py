@@ -98,3 +98,20 @@ def test_train_stage_returns_only_the_best_checkpoint_when_asked(tmp_path, data_
     best = json.load(open(runs / "4drvo-net" / "checkpoints" / "best.json"))["checkpoint"]
     assert any(n.endswith(f"{best}.safetensors") for n in names), names
     assert not any(n.endswith(".state.pt") for n in names), names
+
+
+def test_data_stage_writes_a_validation_set_of_its_own_and_new_runs_validate_on_it(tmp_path, data_dir):
+    val = tmp_path / "val"
+    r = run(tmp_path, "o", STAGES="data", TRAIN_DATA=data_dir, SYNTH_VAL_CLIPS=1, SYNTH_VAL_FRAMES=5,
+            VAL_DATA=val)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "validation data: 1 x 5 frames in" in r.stdout and "data: 3 x 4" not in r.stdout   # training data kept
+    assert json.load(open(val / "clips" / "split.json")) == {"train": [], "val": ["synth_000"], "test": []}
+    runs = tmp_path / "runs"
+    sets = "device=cpu,max_steps_per_epoch=1,batch_size=2,workers=0,val_every=1,epochs=1"
+    r = run(tmp_path, "a", STAGES="train", TRAIN_DATA=data_dir, TRAIN_DIR=runs, TRAIN_MINUTES=2, TRAIN_SETS=sets,
+            SYNTH_VAL_CLIPS=1, VAL_DATA=val)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert json.load(open(runs / "4drvo-net" / "config.json"))["val_data"] == str(val)
+    row = json.loads(open(runs / "4drvo-net" / "log.jsonl").read().splitlines()[-1])
+    assert row["val_rte"] is not None

@@ -240,3 +240,25 @@ def test_init_fine_tunes_from_weights_with_a_fresh_schedule(data_dir, tmp_path):
         train(_cfg(data_dir, tmp_path / "bad", epochs=1, init=stem + ".safetensors", model=other))
     with pytest.raises(ValueError, match="not both"):
         train(_cfg(data_dir, tmp_path / "src", init=stem + ".safetensors"), resume=str(tmp_path / "src"))
+
+
+def test_validation_from_its_own_dataset(data_dir, tmp_path):
+    """val_data: validation clips from another root (long clips of a seed of their own, so that the
+    drift over 100 m segments can choose the checkpoint), not the training root's split; a val_data
+    without that split is an error naming it, not a run without validation."""
+    from fourdrvo.model import ModelConfig
+    from fourdrvo.train.loop import build_datasets
+
+    val_root = tmp_path / "val"
+    generate_dataset(str(val_root), SynthConfig(n_clips=1, n_frames=14, seed=6, image_size=(320, 200),
+                                                split=(0.0, 1.0, 0.0)), progress=False)
+    mcfg = ModelConfig(**SMALL)
+    cfg = _cfg(data_dir, tmp_path / "r", val_split="val", val_data=str(val_root))
+    train_ds, val_ds = build_datasets(cfg, mcfg)
+    assert len(val_ds) == 13 and len(train_ds) > 0         # the 14-frame clip of val_data, all its pairs
+    _, own = build_datasets(_cfg(data_dir, tmp_path / "r2", val_split="test"), mcfg)
+    assert len(own) != len(val_ds)
+    res = train(_cfg(data_dir, tmp_path / "r3", epochs=1, val_split="val", val_data=str(val_root)))
+    assert _log(res["run_dir"])[-1]["val_rte"] is not None
+    with pytest.raises(ValueError, match="val_data"):
+        build_datasets(_cfg(data_dir, tmp_path / "r4", val_split="test", val_data=str(val_root)), mcfg)

@@ -22,6 +22,7 @@ class TrainConfig:
     out: str = "runs/train"
     train_split: str = "train"
     val_split: str = "val"
+    val_data: str = ""                  # validation from this root's val_split (default: data's); e.g. long clips of their own seed
     epochs: int = 40
     batch_size: int = 8                 # global batch
     optimizer: str = "adam"             # adam (the paper) | sgd (momentum 0.9)

@@ -50,11 +50,18 @@ def build_datasets(cfg: TrainConfig, mcfg):
                              aug_rot_deg=tuple(cfg.aug_rot_deg), aug_trans=tuple(cfg.aug_trans), **common)
     val = None
     if cfg.val_split:
+        # Without val_data a dataset without that split trains without validation; a val_data
+        # given for validation must have it.
+        root = cfg.val_data or cfg.data
         try:
-            val = RadarPairDataset(cfg.data, split=cfg.val_split, train=False, **common)
+            val = RadarPairDataset(root, split=cfg.val_split, train=False, **common)
         except KeyError:
+            if cfg.val_data:
+                raise ValueError(f"val_data: {cfg.val_data} has no split {cfg.val_split!r}") from None
             val = None
         if val is not None and len(val) == 0:
+            if cfg.val_data:
+                raise ValueError(f"val_data: split {cfg.val_split!r} of {cfg.val_data} has no frame pairs")
             val = None
     if len(train) == 0:
         raise ValueError(f"data: split {cfg.train_split!r} of {cfg.data} has no frame pairs")

@@ -187,9 +187,13 @@ class SynthConfig:
         if self.clip_specs:
             return {"train": [], "val": [], "test": names}
         n = len(names)
-        n_test = int(round(self.split[2] * n)) if n >= 2 else 0
-        n_val = max(1, int(round(self.split[1] * n))) if n >= 3 and self.split[1] > 0 else 0
+        # Rounded shares; from 2 (test) or 3 (val) clips on, a split with a share gets a clip even
+        # where it rounds to none; a split that is everything (a validation set: 0 1 0) gets every clip.
+        n_test = int(round(self.split[2] * n))
         n_test = max(n_test, 1) if n >= 2 and self.split[2] > 0 else n_test
+        n_val = int(round(self.split[1] * n))
+        n_val = max(1, n_val) if n >= 3 and self.split[1] > 0 else n_val
+        n_val = min(n_val, n - n_test)
         n_train = n - n_val - n_test
         return {"train": names[:n_train], "val": names[n_train:n_train + n_val], "test": names[n_train + n_val:]}
 
