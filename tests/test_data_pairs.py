@@ -137,6 +137,34 @@ def test_ground_truth_warps_frame2_onto_frame1(tmp_path, augment):
         np.testing.assert_allclose(cam2, transform_points(VOD_T_CAM_RADAR @ invert_pose(T_gt), warped), atol=1e-4)
 
 
+def test_pairs_that_stand_are_not_augmented_under_aug_still_m(tmp_path):
+    """aug_still_m: a pair moving less than it per frame keeps its true pose and points (a standing
+    car does not turn); one moving more is augmented as without the option; 0 (default) augments
+    every pair."""
+    T_gt = pose_from_euler_t(np.deg2rad(np.array([0.3, -0.5, 4.0])), np.array([1.2, 0.3, 0.05]))   # 1.24 m
+    _write_consistent_pair(str(tmp_path), T_gt)
+    kw = dict(num_points=128, image=False, train=True, aug_rot_deg=(2.0, 2.0, 8.0))
+    held = RadarPairDataset(str(tmp_path), aug_still_m=2.0, **kw)
+    moving = RadarPairDataset(str(tmp_path), aug_still_m=1.0, **kw)
+    default = RadarPairDataset(str(tmp_path), **kw)
+    assert default.aug_still_m == 0.0
+    for trial in range(3):
+        torch.manual_seed(trial)
+        h = held[0]
+        torch.manual_seed(trial)
+        m = moving[0]
+        torch.manual_seed(trial)
+        d = default[0]
+        np.testing.assert_allclose(h["T_gt"].double().numpy(), T_gt, atol=1e-6)
+        assert not np.allclose(m["T_gt"].double().numpy(), T_gt, atol=1e-3)
+        # the same draw as without the option, points included
+        assert torch.equal(m["T_gt"], d["T_gt"]) and torch.equal(m["pc2"], d["pc2"])
+        assert torch.equal(h["pc1"], d["pc1"]) and not torch.equal(h["pc2"], d["pc2"])
+    for bad in (-0.1, float("nan"), True):
+        with pytest.raises(ValueError, match="aug_still_m"):
+            RadarPairDataset(str(tmp_path), aug_still_m=bad, **kw)
+
+
 def test_a_rotation_keeps_the_translation_that_the_doppler_measures_and_a_shift_does_not(synth_root):
     """v_r is kept under the augmentation, so only a motion that v_r still describes is a valid
     one: a rotation of frame k+1 about the radar keeps the translation; a translation

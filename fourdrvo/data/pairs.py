@@ -25,6 +25,12 @@ standing. Without it, though, the network does not learn to turn: it turns a fra
 rotation on held-out clips (the tables' turn gain), while its mean RAE and the validation numbers
 look as good (`docs/training/no-rotation-augmentation-gpu/`). Most training frames are straight,
 and the random yaw is what makes rotation worth learning.
+
+``aug_still_m`` > 0 leaves the pairs whose true motion is below it (m per frame) as they are: a
+car that stands does not turn, and a standing pair with a random rotation teaches the network to
+find a rotation in two draws of a standing radar's detections (the 0.4 deg per frame it turns while
+standing). The random draw is still made, so every other pair gets the transform it gets without
+the option. Off by default (0): it has not yet been compared on the GPU.
 """
 from __future__ import annotations
 
@@ -59,6 +65,9 @@ class RadarPairDataset(Dataset):
             copy to the device: a quarter of the bytes and no float work in the loader workers).
         augment: apply the training augmentation (see module doc); ``train`` selects random
             (training) or seeded (evaluation) sampling. ``augment`` defaults to ``train``.
+        aug_rot_deg, aug_trans: the augmentation's bounds (module doc).
+        aug_still_m: pairs whose true translation is below this (m per frame) are not augmented
+            (module doc); 0 (default) augments every pair.
         seed: base seed of the evaluation-mode sampling.
         z_max: height filter (radar frame), None to disable.
     """
@@ -69,7 +78,7 @@ class RadarPairDataset(Dataset):
                  image_uint8: bool = False,
                  seed: int = 0, z_max: Optional[float] = 3.0,
                  aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0),
-                 aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0)):
+                 aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0), aug_still_m: float = 0.0):
         self.reader = data if isinstance(data, VodReader) else VodReader(os.fspath(data))
         if sequences is not None and split is not None:
             raise ValueError("give either split or sequences, not both")
@@ -91,6 +100,10 @@ class RadarPairDataset(Dataset):
         self.z_max = z_max
         self.aug_rot = np.deg2rad(np.asarray(aug_rot_deg, dtype=np.float64))
         self.aug_trans = np.asarray(aug_trans, dtype=np.float64)
+        if isinstance(aug_still_m, bool) or not isinstance(aug_still_m, (int, float)) or \
+                not np.isfinite(aug_still_m) or aug_still_m < 0:
+            raise ValueError(f"aug_still_m: expected a finite number >= 0 (m per frame), got {aug_still_m!r}")
+        self.aug_still_m = float(aug_still_m)
         # ground truth is computed once here (reads every pose file) and travels to the workers
         self._pairs: List[Tuple[str, int, int, int]] = []
         self._rel: Dict[str, np.ndarray] = {}
@@ -158,6 +171,7 @@ class RadarPairDataset(Dataset):
         T_cr2 = c2.T_img_radar
         if self.augment:
             T_aug = self.random_augmentation(rng)
+        if self.augment and not np.linalg.norm(T_gt[:3, 3]) < self.aug_still_m:
             pc2 = pc2.copy()
             pc2[:, :3] = transform_points(T_aug, pc2[:, :3].astype(np.float64)).astype(np.float32)
             T_inv = invert_pose(T_aug)

@@ -40,6 +40,7 @@ class TrainConfig:
     augment: bool = True
     aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0)  # roll, pitch, yaw of frame k+1 (fourdrvo.data.pairs)
     aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0)    # m; non-zero contradicts the Doppler (fourdrvo.data.pairs)
+    aug_still_m: float = 0.0            # m per frame: pairs moving less are not augmented (a standing car does not turn)
     max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
     max_val_pairs: int = 0              # 0 = all validation pairs
     time_limit_min: float = 0.0         # 0 = none; else stop at the last epoch boundary that fits
@@ -91,7 +92,8 @@ FIELDS_ADDED_LATER = {"aug_rot_deg": [0.5, 0.5, 3.0], "aug_trans": [0.5, 0.3, 0.
 #: TrainConfig's counts and their minimum; its rates (True: must be > 0, False: >= 0)
 _INT_MIN = {"epochs": 1, "batch_size": 1, "lr_step": 1, "val_every": 1, "workers": 0, "seed": 0,
             "max_steps_per_epoch": 0, "max_val_pairs": 0}
-_FLOAT_RANGE = {"lr": False, "lr_gamma": True, "weight_decay": False, "grad_clip": False, "time_limit_min": False}
+_FLOAT_RANGE = {"lr": False, "lr_gamma": True, "weight_decay": False, "grad_clip": False, "time_limit_min": False,
+                "aug_still_m": False}
 
 
 def load_config_file(path: str) -> Dict[str, Any]:

@@ -47,7 +47,8 @@ def build_datasets(cfg: TrainConfig, mcfg):
     common = dict(num_points=mcfg.num_points, image=mcfg.uses_images, image_size=(W, H), seed=cfg.seed,
                   image_uint8=True)
     train = RadarPairDataset(cfg.data, split=cfg.train_split, train=True, augment=cfg.augment,
-                             aug_rot_deg=tuple(cfg.aug_rot_deg), aug_trans=tuple(cfg.aug_trans), **common)
+                             aug_rot_deg=tuple(cfg.aug_rot_deg), aug_trans=tuple(cfg.aug_trans),
+                             aug_still_m=cfg.aug_still_m, **common)
     val = None
     if cfg.val_split:
         # Without val_data a dataset without that split trains without validation; a val_data
