@@ -30,7 +30,8 @@ and the random yaw is what makes rotation worth learning.
 car that stands does not turn, and a standing pair with a random rotation teaches the network to
 find a rotation in two draws of a standing radar's detections (the 0.4 deg per frame it turns while
 standing). The random draw is still made, so every other pair gets the transform it gets without
-the option. Off by default (0): it has not yet been compared on the GPU.
+the option. Off by default (0): a short CPU A/B favours it, with a lower turn gain
+(`docs/training/still-augmentation-cpu/`), and no GPU run has compared it yet.
 """
 from __future__ import annotations
 
