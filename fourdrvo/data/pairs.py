@@ -171,13 +171,13 @@ class RadarPairDataset(Dataset):
         T_cr1 = c1.T_img_radar
         T_cr2 = c2.T_img_radar
         if self.augment:
-            T_aug = self.random_augmentation(rng)
-        if self.augment and not np.linalg.norm(T_gt[:3, 3]) < self.aug_still_m:
-            pc2 = pc2.copy()
-            pc2[:, :3] = transform_points(T_aug, pc2[:, :3].astype(np.float64)).astype(np.float32)
-            T_inv = invert_pose(T_aug)
-            T_gt = T_gt @ T_inv
-            T_cr2 = T_cr2 @ T_inv
+            T_aug = self.random_augmentation(rng)      # drawn for a standing pair too (module doc)
+            if not np.linalg.norm(T_gt[:3, 3]) < self.aug_still_m:
+                pc2 = pc2.copy()
+                pc2[:, :3] = transform_points(T_aug, pc2[:, :3].astype(np.float64)).astype(np.float32)
+                T_inv = invert_pose(T_aug)
+                T_gt = T_gt @ T_inv
+                T_cr2 = T_cr2 @ T_inv
         euler, t = euler_t_from_pose(T_gt)
         out: PairBatch = {
             "pc1": torch.from_numpy(np.ascontiguousarray(pc1)),
