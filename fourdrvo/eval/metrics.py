@@ -265,16 +265,19 @@ class FrameErrors:
 
     @property
     def rot_bias(self) -> np.ndarray:
-        """The mean rotation the estimate adds to the truth per frame, ``[3]`` deg about the radar's
-        x (roll), y (pitch) and z (yaw) axes; positive yaw: the estimate turns further left. NaN
-        without ``excess_rotvec`` or frames."""
+        """The mean rotation the estimate adds to the truth per frame, ``[3]`` deg about the
+        trajectory frame's x, y and z axes. In the radar frame (x forward, y left, z up), which every
+        trajectory fourdrvo writes uses, these are roll, pitch and yaw, and a positive yaw means
+        the estimate turns further left; for trajectories in a camera frame (y down) z is not the
+        yaw. NaN without ``excess_rotvec`` or frames."""
         if self.excess_rotvec is None or not len(self.excess_rotvec):
             return np.full(3, np.nan)
         return self.excess_rotvec.mean(axis=0)
 
     @property
     def yaw_bias(self) -> float:
-        """``rot_bias`` about z (deg per frame, signed): the part that turns into drift on a car."""
+        """``rot_bias`` about z (deg per frame, signed; the yaw in the radar frame): the part that
+        turns into drift on a car."""
         return float(self.rot_bias[2])
 
 

@@ -25,8 +25,9 @@ UNITS = {
     "turn_gain": f"fraction of the true rotation turned, on frames turning >= {TURN_DEG:g} deg (1 = right, 0 = no turn)",
     "rae_turn": f"deg per frame, the frames turning >= {TURN_DEG:g} deg",
     "rae_still": f"deg per frame, the frames moving < {STILL_M:g} m (the car stands: the estimate's own rotation)",
-    "yaw_bias": "deg per frame, the mean yaw the estimate turns beyond the truth (+: further left; per sequence signed, "
-                "the means: of its absolute value per sequence)",
+    "yaw_bias": "deg per frame, the mean rotation about the trajectories' z axis (the radar frame's yaw) the estimate "
+                "turns beyond the truth (+: further left; per sequence signed, the means: of its absolute value per "
+                "sequence)",
     "runtime": "ms per frame (time.perf_counter around the estimator only)",
 }
 
