@@ -134,6 +134,18 @@ def test_cuda_every_cluster_size_equals_cpu(monkeypatch, cluster):
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("cluster", ["2", "4", "8", "16"])
+def test_cuda_short_run_on_every_cluster_size(monkeypatch, cluster):
+    """Few samples on every cluster size: short enough for compute-sanitizer's racecheck, which
+    instruments every shared-memory access of the cluster's distributed reduction (the case above
+    runs for minutes under it)."""
+    p = random_points(1, 4096, seed=37)
+    monkeypatch.setenv("FOURDRVO_FPS_CLUSTER", cluster)
+    gpu = fps(p.cuda(), 12)
+    assert torch.equal(fps(p, 12), gpu.cpu())
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_cuda_graph_capture_and_replay():
     p = random_points(8, 256, device="cuda")
     static_out = fps(p, 128)
