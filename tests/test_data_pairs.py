@@ -165,6 +165,47 @@ def test_pairs_that_stand_are_not_augmented_under_aug_still_m(tmp_path):
             RadarPairDataset(str(tmp_path), aug_still_m=bad, **kw)
 
 
+def test_a_pair_played_backwards_under_aug_reverse(tmp_path):
+    """aug_reverse: frame k+1 comes first, the target is the inverse motion, v_r of both frames is
+    negated (time reversed), and the rotation augmentation still holds the warp; 0 (default) gives
+    exactly the pairs of before."""
+    T_gt = pose_from_euler_t(np.deg2rad(np.array([0.3, -0.5, 4.0])), np.array([1.2, 0.3, 0.05]))
+    _write_consistent_pair(str(tmp_path), T_gt)
+    kw = dict(num_points=128, image=False, train=True)
+    plain = RadarPairDataset(str(tmp_path), aug_rot_deg=(0.0, 0.0, 0.0), aug_reverse=1.0, **kw)
+    s = plain[0]
+    np.testing.assert_allclose(s["T_gt"].double().numpy(), invert_pose(T_gt), atol=1e-6)
+    assert (s["pc1"][:, 3] <= 0).all() and (s["pc2"][:, 3] <= 0).all() and (s["pc1"][:, 3] < 0).any()
+    assert (s["frame1"], s["frame2"]) == (1, 0)
+    rotated = RadarPairDataset(str(tmp_path), aug_rot_deg=(2.0, 2.0, 8.0), aug_reverse=1.0, **kw)
+    for trial in range(3):
+        s = rotated[0]
+        T = s["T_gt"].double().numpy()
+        pc1, pc2 = s["pc1"].double().numpy(), s["pc2"].double().numpy()
+        ids1 = {int(i): p for i, p in zip(pc1[:, 3], pc1[:, :3])}
+        warped = transform_points(T, pc2[:, :3])
+        common = [(ids1[int(i)], w) for i, w in zip(pc2[:, 3], warped) if int(i) in ids1]
+        assert len(common) > 20
+        np.testing.assert_allclose(np.array([c[1] for c in common]), np.array([c[0] for c in common]), atol=1e-4)
+    half = RadarPairDataset(str(tmp_path), aug_rot_deg=(0.0, 0.0, 0.0), aug_reverse=0.5, **kw)
+    firsts = set()
+    for trial in range(40):
+        firsts.add(half[0]["frame1"])
+    assert firsts == {0, 1}
+    off = RadarPairDataset(str(tmp_path), aug_rot_deg=(2.0, 2.0, 8.0), **kw)
+    assert off.aug_reverse == 0.0
+    zero = RadarPairDataset(str(tmp_path), aug_rot_deg=(2.0, 2.0, 8.0), aug_reverse=0.0, **kw)
+    for trial in range(3):
+        torch.manual_seed(trial)
+        a = off[0]
+        torch.manual_seed(trial)
+        b = zero[0]
+        assert torch.equal(a["T_gt"], b["T_gt"]) and torch.equal(a["pc1"], b["pc1"]) and torch.equal(a["pc2"], b["pc2"])
+    for bad in (-0.1, 1.5, float("nan"), True, "0.5"):
+        with pytest.raises(ValueError, match="aug_reverse"):
+            RadarPairDataset(str(tmp_path), aug_reverse=bad, **kw)
+
+
 def test_a_rotation_keeps_the_translation_that_the_doppler_measures_and_a_shift_does_not(synth_root):
     """v_r is kept under the augmentation, so only a motion that v_r still describes is a valid
     one: a rotation of frame k+1 about the radar keeps the translation; a translation

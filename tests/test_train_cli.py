@@ -138,6 +138,8 @@ def test_a_broken_state_under_resume_is_one_line(trained, tmp_path, capsys):
     ("workers", -2, "workers must be an integer >= 0"), ("epochs", True, "epochs must be an integer"),
     ("grad_clip", -1.0, "grad_clip must be a finite number >= 0"),
     ("aug_still_m", -0.01, "aug_still_m must be a finite number >= 0"),
+    ("aug_reverse", 1.5, "aug_reverse must be a probability in [0, 1], got 1.5"),
+    ("aug_reverse", float("nan"), "aug_reverse must be a probability in [0, 1]"),
     ("aug_trans", [0.1, 0.1], "aug_trans must be 3 finite numbers >= 0 (x, y, z), got [0.1, 0.1]"),
     ("aug_rot_deg", [1.0, -1.0, 3.0], "aug_rot_deg must be 3 finite numbers >= 0"),
     ("aug_rot_deg", [1.0, float("nan"), 3.0], "aug_rot_deg must be 3 finite numbers >= 0")])

@@ -32,6 +32,15 @@ find a rotation in two draws of a standing radar's detections (the 0.4 deg per f
 standing). The random draw is still made, so every other pair gets the transform it gets without
 the option. Off by default (0): a short CPU A/B favours it, with a lower turn gain
 (`docs/training/still-augmentation-cpu/`), and no GPU run has compared it yet.
+
+``aug_reverse`` (a probability, default 0: off) plays a pair backwards: frame k+1 comes first,
+the target is ``inv(T_gt)`` and v_r of both frames is negated (reversing time reverses every
+velocity, the sensor's and the traffic's, so a reversed pair is a physically consistent pair of a
+car driving backwards). The rotation augmentation then applies to the new second frame. It is
+what lets the predictor average each pair's forward estimate with the inverted estimate of the
+reversed pair (``Predictor(bidirectional=True)``): a bias that the scene gives both directions
+alike cancels there. A network never trained on reversed pairs estimates them badly (the bundled
+model: t_rel 0.44 backwards against 0.12 forwards on the test set), so the average needs it.
 """
 from __future__ import annotations
 
@@ -69,6 +78,7 @@ class RadarPairDataset(Dataset):
         aug_rot_deg, aug_trans: the augmentation's bounds (module doc).
         aug_still_m: pairs whose true translation is below this (m per frame) are not augmented
             (module doc); 0 (default) augments every pair.
+        aug_reverse: the probability that a training pair is played backwards (module doc).
         seed: base seed of the evaluation-mode sampling.
         z_max: height filter (radar frame), None to disable.
     """
@@ -79,7 +89,8 @@ class RadarPairDataset(Dataset):
                  image_uint8: bool = False,
                  seed: int = 0, z_max: Optional[float] = 3.0,
                  aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0),
-                 aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0), aug_still_m: float = 0.0):
+                 aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0), aug_still_m: float = 0.0,
+                 aug_reverse: float = 0.0):
         self.reader = data if isinstance(data, VodReader) else VodReader(os.fspath(data))
         if sequences is not None and split is not None:
             raise ValueError("give either split or sequences, not both")
@@ -105,6 +116,10 @@ class RadarPairDataset(Dataset):
                 not np.isfinite(aug_still_m) or aug_still_m < 0:
             raise ValueError(f"aug_still_m: expected a finite number >= 0 (m per frame), got {aug_still_m!r}")
         self.aug_still_m = float(aug_still_m)
+        if isinstance(aug_reverse, bool) or not isinstance(aug_reverse, (int, float)) or \
+                not 0.0 <= aug_reverse <= 1.0:
+            raise ValueError(f"aug_reverse: expected a probability in [0, 1], got {aug_reverse!r}")
+        self.aug_reverse = float(aug_reverse)
         # ground truth is computed once here (reads every pose file) and travels to the workers
         self._pairs: List[Tuple[str, int, int, int]] = []
         self._rel: Dict[str, np.ndarray] = {}
@@ -168,10 +183,15 @@ class RadarPairDataset(Dataset):
         n1, n2 = len(p1), len(p2)
         pc1, pc2 = sample_points(p1, self.num_points, rng), sample_points(p2, self.num_points, rng)
         T_gt = self._rel[seq][k].copy()
+        T_aug = self.random_augmentation(rng) if self.augment else None  # drawn for a standing pair too
+        # drawn only when the option is on, so that without it every pair is what it was before it
+        if self.augment and self.aug_reverse > 0 and rng.random() < self.aug_reverse:
+            pc1, pc2 = _negate_doppler(pc2), _negate_doppler(pc1)
+            n1, n2, f1, f2, c1, c2 = n2, n1, f2, f1, c2, c1
+            T_gt = invert_pose(T_gt)
         T_cr1 = c1.T_img_radar
         T_cr2 = c2.T_img_radar
-        if self.augment:
-            T_aug = self.random_augmentation(rng)      # drawn for a standing pair too (module doc)
+        if T_aug is not None:
             if not np.linalg.norm(T_gt[:3, 3]) < self.aug_still_m:
                 pc2 = pc2.copy()
                 pc2[:, :3] = transform_points(T_aug, pc2[:, :3].astype(np.float64)).astype(np.float32)
@@ -199,6 +219,12 @@ class RadarPairDataset(Dataset):
             out["img1"] = self._image(f1, size)
             out["img2"] = self._image(f2, size)
         return out
+
+
+def _negate_doppler(pc: np.ndarray) -> np.ndarray:
+    out = pc.copy()
+    out[:, 3] = -out[:, 3]        # column 3 is v_r (fourdrvo.data.preprocess.FEATURE_NAMES)
+    return out
 
 
 def images_to_float(batch: PairBatch) -> PairBatch:

@@ -41,6 +41,7 @@ class TrainConfig:
     aug_rot_deg: Tuple[float, float, float] = (0.5, 0.5, 3.0)  # roll, pitch, yaw of frame k+1 (fourdrvo.data.pairs)
     aug_trans: Tuple[float, float, float] = (0.0, 0.0, 0.0)    # m; non-zero contradicts the Doppler (fourdrvo.data.pairs)
     aug_still_m: float = 0.0            # m per frame: pairs moving less are not augmented (a standing car does not turn)
+    aug_reverse: float = 0.0            # probability of a pair played backwards (v_r negated; fourdrvo.data.pairs)
     max_steps_per_epoch: int = 0        # 0 = full epoch (small values for smoke runs)
     max_val_pairs: int = 0              # 0 = all validation pairs
     time_limit_min: float = 0.0         # 0 = none; else stop at the last epoch boundary that fits
@@ -65,6 +66,9 @@ class TrainConfig:
                 raise ValueError(f"train config: {name} must be a finite number {'> 0' if positive else '>= 0'}, "
                                  f"got {v!r}")
 
+        v = self.aug_reverse
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+            raise ValueError(f"train config: aug_reverse must be a probability in [0, 1], got {v!r}")
         for name in ("aug_rot_deg", "aug_trans"):
             v = getattr(self, name)
             ok = isinstance(v, (list, tuple)) and len(v) == 3 and all(

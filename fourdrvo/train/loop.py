@@ -48,7 +48,7 @@ def build_datasets(cfg: TrainConfig, mcfg):
                   image_uint8=True)
     train = RadarPairDataset(cfg.data, split=cfg.train_split, train=True, augment=cfg.augment,
                              aug_rot_deg=tuple(cfg.aug_rot_deg), aug_trans=tuple(cfg.aug_trans),
-                             aug_still_m=cfg.aug_still_m, **common)
+                             aug_still_m=cfg.aug_still_m, aug_reverse=cfg.aug_reverse, **common)
     val = None
     if cfg.val_split:
         # Without val_data a dataset without that split trains without validation; a val_data
