@@ -21,6 +21,7 @@ from fourdrvo.cli.threads import add_threads_argument, apply_threads
 from fourdrvo.eval import metrics as M
 
 DEFAULT_LOADER = "fourdrvo.inference.predictor:load_predictor"
+BIDIRECTIONAL_LOADER = "fourdrvo.inference.predictor:load_bidirectional_predictor"
 
 
 def parse_lengths(text: str):
@@ -82,6 +83,9 @@ def add_arguments(parser) -> None:
                         help="model mode: 'map' refines each network pose by scan-to-local-map registration "
                              "(KISS-ICP's voxel map, the kiss-icp baseline's settings; method '<name>+map'); "
                              "'both' reports the network and the refined network (default none)")
+    parser.add_argument("--bidirectional", action="store_true",
+                        help="model mode: average each pair's pose with its time-reversed estimate (method "
+                             "'4drvo-net-bi'; for a network trained with aug_reverse, fourdrvo.data.pairs)")
     parser.add_argument("--confidence-frames", default="0",
                         help="comma-separated frame indices for the point-confidence overlay (model mode)")
     add_common_arguments(parser, "runs/eval")
@@ -109,13 +113,19 @@ def run(args) -> int:
     elif args.checkpoint:
         if not args.data:
             raise ValueError("--data: required with --checkpoint")
-        predictor = load_checkpoint_predictor(args.checkpoint, args.loader, args.device)
+        loader = args.loader
+        if args.bidirectional:
+            if loader != DEFAULT_LOADER:
+                raise ValueError(f"--bidirectional: works with the default loader only, got --loader {loader}")
+            loader = BIDIRECTIONAL_LOADER
+        predictor = load_checkpoint_predictor(args.checkpoint, loader, args.device)
         frames = [int(x) for x in args.confidence_frames.split(",") if x.strip()]
         run_dir = evaluate_source(open_frame_source(args.data, sequences_arg(args)),
                                   with_refinement(predictor, args.refine), args.out,
                                   lengths, args.step, not args.no_plots, frames, not args.no_progress,
                                   reference={"command": " ".join(sys.argv), "checkpoint": str(args.checkpoint),
-                                             "data": args.data, "refine": args.refine})
+                                             "data": args.data, "refine": args.refine,
+                                             "bidirectional": args.bidirectional})
     else:
         raise ValueError("nothing to evaluate: give --gt DIR --pred DIR, or --data SPEC --checkpoint CKPT")
     print((run_dir / "table.md").read_text())

@@ -23,6 +23,13 @@ the eager B=1 forward is bound by host-side kernel launches, not by the GPU.
 ``reset()`` and ``predict(seq, k, init) -> PairPrediction`` for frames k, k+1 of a
 ``SequenceData`` (``init``, the evaluator's initial guess, is not used: the network needs none);
 each frame is preprocessed once per sequence (frame k+1 of one call is frame k of the next).
+
+``bidirectional=True`` (``load_bidirectional_predictor``, name ``4drvo-net-bi``) also runs each
+pair backwards (frame k+1 first, v_r of both frames negated: time reversed) and returns the
+midpoint of the forward pose and the inverse of the backward one (geodesic on the rotation, mean of
+the translations): a bias that the scene gives both directions alike cancels. It needs a network
+trained with reversed pairs (``aug_reverse``, ``fourdrvo.data.pairs``); the confidences are the
+forward pass's. It costs a second forward per pair.
 """
 from __future__ import annotations
 
@@ -33,7 +40,7 @@ import numpy as np
 import torch
 
 from fourdrvo.data.preprocess import NUM_FEATURES, image_tensor, sample_points, scale_intrinsics
-from fourdrvo.geometry import orthonormalize
+from fourdrvo.geometry import invert_pose, orthonormalize, so3_exp, so3_log
 from fourdrvo.inference.graphed import GraphedForward
 from fourdrvo.model.backend import OpBackend, get_backend
 from fourdrvo.model.checkpoint import load_checkpoint
@@ -44,13 +51,28 @@ from fourdrvo.records import PairPrediction, SequenceData
 Seed = Union[int, Sequence[int]]
 
 
+def _reversed(frame: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    out = dict(frame)
+    pc = frame["pc"].clone()
+    pc[:, 3] = -pc[:, 3]          # v_r (fourdrvo.data.preprocess.FEATURE_NAMES): time runs backwards
+    out["pc"] = pc
+    return out
+
+
+def pose_midpoint(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """The pose halfway between ``T_a`` and ``T_b`` (4x4): ``R_a exp(log(R_a^T R_b) / 2)`` and the
+    mean translation."""
+    out = np.eye(4)
+    out[:3, :3] = orthonormalize(T_a[:3, :3] @ so3_exp(0.5 * so3_log(T_a[:3, :3].T @ T_b[:3, :3])))
+    out[:3, 3] = 0.5 * (T_a[:3, 3] + T_b[:3, 3])
+    return out
+
+
 class Predictor:
     """Wraps a trained ``FourDRVONet`` for frame-pair and sequence inference."""
 
-    name = "4drvo-net"
-
     def __init__(self, model: FourDRVONet, device: Union[str, torch.device] = "cpu", seed: Seed = 0,
-                 fold_bn: bool = True, cuda_graph: Optional[bool] = None) -> None:
+                 fold_bn: bool = True, cuda_graph: Optional[bool] = None, bidirectional: bool = False) -> None:
         """``fold_bn``: run an inference copy with the BatchNorms folded into the layers before them
         (``fold_batchnorm``: the same outputs up to float32 rounding, ~70 fewer kernels per pair);
         ``model`` is moved to ``device`` and put in eval mode, but its weights are not changed.
@@ -60,7 +82,9 @@ class Predictor:
         ``fold_bn=False`` the graph runs the caller's ``model`` itself: do not put it back in train
         mode or replace its parameter tensors while the predictor is in use. ``seed``: the seed
         (an int or a sequence of ints, as ``np.random.default_rng`` takes) of every frame's point
-        choice."""
+        choice. ``bidirectional``: average each pair with its time-reversed estimate (module doc)."""
+        self.bidirectional = bool(bidirectional)
+        self.name = "4drvo-net-bi" if self.bidirectional else "4drvo-net"
         self.device = torch.device(device)
         if cuda_graph and self.device.type != "cuda":
             raise ValueError(f"Predictor: cuda_graph=True needs a CUDA device, got {self.device}")
@@ -120,11 +144,20 @@ class Predictor:
         with torch.inference_mode():
             return self.model(batch)
 
-    def _predict_prepared(self, a, b) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _pose(self, a, b) -> Tuple[np.ndarray, Dict[str, torch.Tensor]]:
         out = self._forward(self._batch(a, b))
         T = out["T"][0].double().cpu().numpy()
         T[:3, :3] = orthonormalize(T[:3, :3])
-        return T, out["confidence"][0].float().cpu().numpy(), out["confidence_xyz"][0].float().cpu().numpy()
+        return T, out
+
+    def _predict_prepared(self, a, b) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        T, out = self._pose(a, b)
+        # copied before a second replay overwrites the graph's output buffers
+        conf, xyz = out["confidence"][0].float().cpu().numpy(), out["confidence_xyz"][0].float().cpu().numpy()
+        if self.bidirectional:
+            T_back, _ = self._pose(_reversed(b), _reversed(a))
+            T = pose_midpoint(T, invert_pose(T_back))
+        return T, conf, xyz
 
     def predict_pair(self, frame_k: Mapping[str, Any], frame_k1: Mapping[str, Any]) -> Tuple[np.ndarray, np.ndarray]:
         """``T_{k<-k+1}`` (4x4 float64, maps frame-(k+1) radar points into frame k) and the point
@@ -177,16 +210,21 @@ class Predictor:
 
 def load_predictor(checkpoint_path: str, device: Union[str, torch.device] = "cpu",
                    backend: Optional[Union[str, OpBackend]] = None, fold_bn: bool = True,
-                   cuda_graph: Optional[bool] = None) -> Predictor:
-    """A ``Predictor`` for a checkpoint written by ``save_checkpoint`` (``fold_bn``, ``cuda_graph``:
-    see ``Predictor``).
+                   cuda_graph: Optional[bool] = None, bidirectional: bool = False) -> Predictor:
+    """A ``Predictor`` for a checkpoint written by ``save_checkpoint`` (``fold_bn``, ``cuda_graph``,
+    ``bidirectional``: see ``Predictor``).
 
     ``backend`` defaults to the custom ops, with the reference implementation for any op this build
     of ``fourdrvo_ops`` does not export.
     """
     ops = backend if backend is not None else get_backend("custom", fallback="reference")
     model, _ = load_checkpoint(checkpoint_path, device="cpu", backend=ops)
-    return Predictor(model, device, fold_bn=fold_bn, cuda_graph=cuda_graph)
+    return Predictor(model, device, fold_bn=fold_bn, cuda_graph=cuda_graph, bidirectional=bidirectional)
 
 
-__all__ = ["Predictor", "load_predictor"]
+def load_bidirectional_predictor(checkpoint_path: str, device: Union[str, torch.device] = "cpu") -> Predictor:
+    """``load_predictor(..., bidirectional=True)``: the loader of ``fourdrvo eval --bidirectional``."""
+    return load_predictor(checkpoint_path, device, bidirectional=True)
+
+
+__all__ = ["Predictor", "load_bidirectional_predictor", "load_predictor", "pose_midpoint"]
