@@ -97,3 +97,17 @@ def test_intrinsics_scale_with_the_image():
     Ks = scale_intrinsics(K, (100, 80), (50, 20))
     np.testing.assert_allclose(Ks.numpy(), [[50, 0, 25], [0, 20, 10], [0, 0, 1]])
     assert Ks.dtype == torch.float32
+
+
+def test_time_reversed_negates_v_r_only_and_copies():
+    from fourdrvo.data.preprocess import FEATURE_NAMES, time_reversed
+
+    pts = np.arange(30, dtype=np.float32).reshape(6, 5) - 10
+    for x in (pts, torch.from_numpy(pts.copy()), pts[None]):
+        r = time_reversed(x)
+        assert type(r) is type(x) and r is not x
+        r_np, x_np = np.asarray(r), np.asarray(x)
+        v = FEATURE_NAMES.index("v_r")
+        np.testing.assert_array_equal(r_np[..., v], -x_np[..., v])
+        np.testing.assert_array_equal(np.delete(r_np, v, -1), np.delete(x_np, v, -1))
+    np.testing.assert_array_equal(pts, np.arange(30, dtype=np.float32).reshape(6, 5) - 10)  # input untouched

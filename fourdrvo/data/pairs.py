@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from fourdrvo.data.preprocess import image_tensor, radar_features, sample_points, scale_intrinsics
+from fourdrvo.data.preprocess import image_tensor, radar_features, sample_points, scale_intrinsics, time_reversed
 from fourdrvo.data.vod import VOD_IMAGE_SIZE, VodReader, frame_stem
 from fourdrvo.geometry import euler_t_from_pose, euler_to_matrix, invert_pose, make_pose, transform_points
 from fourdrvo.records import PairBatch
@@ -186,7 +186,7 @@ class RadarPairDataset(Dataset):
         T_aug = self.random_augmentation(rng) if self.augment else None  # drawn for a standing pair too
         # drawn only when the option is on, so that without it every pair is what it was before it
         if self.augment and self.aug_reverse > 0 and rng.random() < self.aug_reverse:
-            pc1, pc2 = _negate_doppler(pc2), _negate_doppler(pc1)
+            pc1, pc2 = time_reversed(pc2), time_reversed(pc1)
             n1, n2, f1, f2, c1, c2 = n2, n1, f2, f1, c2, c1
             T_gt = invert_pose(T_gt)
         T_cr1 = c1.T_img_radar
@@ -219,12 +219,6 @@ class RadarPairDataset(Dataset):
             out["img1"] = self._image(f1, size)
             out["img2"] = self._image(f2, size)
         return out
-
-
-def _negate_doppler(pc: np.ndarray) -> np.ndarray:
-    out = pc.copy()
-    out[:, 3] = -out[:, 3]        # column 3 is v_r (fourdrvo.data.preprocess.FEATURE_NAMES)
-    return out
 
 
 def images_to_float(batch: PairBatch) -> PairBatch:

@@ -11,6 +11,8 @@ exactly the kind of input it was trained on:
 * :func:`sample_points`: N points from M, in the order of the scan (a random choice without
   replacement when ``M >= N``, all points followed by random duplicates when fewer), drawn from a
   given numpy Generator;
+* :func:`time_reversed`: the points of a frame with v_r negated (a pair played backwards: the
+  ``aug_reverse`` augmentation and the bidirectional predictor);
 * :func:`image_tensor`: the image resized to the network's size with ``cv2.INTER_AREA`` (the
   bundled weights were trained on it) as a ``[3, H, W]`` tensor, and :func:`scale_intrinsics`, K
   scaled with it (continuous pixel coordinates scale exactly with the image).
@@ -28,6 +30,7 @@ from fourdrvo.data.vod import Calibration
 FEATURE_COLUMNS = (0, 1, 2, 4, 3)      # VoD columns -> (x, y, z, v_r, RCS)
 FEATURE_NAMES = ("x", "y", "z", "v_r", "rcs")
 NUM_FEATURES = len(FEATURE_COLUMNS)
+V_R = FEATURE_NAMES.index("v_r")
 
 
 def fov_mask(points: np.ndarray, calib: Calibration, image_size: Tuple[int, int],
@@ -78,6 +81,15 @@ def sample_points(pts: np.ndarray, num_points: int, rng: np.random.Generator) ->
     else:
         idx = np.concatenate([np.arange(n), rng.choice(n, num_points - n, replace=True)])
     return pts[idx]
+
+
+def time_reversed(points):
+    """A copy of network points ``[..., M, 5]`` (numpy or torch) with v_r negated: with time
+    reversed every velocity is, the sensor's and the traffic's, so frame k+1's points under it are
+    what a car driving backwards from k+1 to k would measure."""
+    out = points.clone() if isinstance(points, torch.Tensor) else np.array(points, copy=True)
+    out[..., V_R] = -out[..., V_R]
+    return out
 
 
 def resize_image(img: np.ndarray, size: Tuple[int, int]) -> np.ndarray:

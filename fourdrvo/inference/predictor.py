@@ -39,7 +39,7 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from fourdrvo.data.preprocess import NUM_FEATURES, image_tensor, sample_points, scale_intrinsics
+from fourdrvo.data.preprocess import NUM_FEATURES, image_tensor, sample_points, scale_intrinsics, time_reversed
 from fourdrvo.geometry import invert_pose, orthonormalize, so3_exp, so3_log
 from fourdrvo.inference.graphed import GraphedForward
 from fourdrvo.model.backend import OpBackend, get_backend
@@ -52,11 +52,7 @@ Seed = Union[int, Sequence[int]]
 
 
 def _reversed(frame: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-    out = dict(frame)
-    pc = frame["pc"].clone()
-    pc[:, 3] = -pc[:, 3]          # v_r (fourdrvo.data.preprocess.FEATURE_NAMES): time runs backwards
-    out["pc"] = pc
-    return out
+    return {**frame, "pc": time_reversed(frame["pc"])}
 
 
 def pose_midpoint(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
