@@ -184,26 +184,25 @@ data_ready() {
   [ -f "$TRAIN_DATA/clips/split.json" ] && { [ "$SYNTH_VAL_CLIPS" = 0 ] || [ -f "$VAL_DATA/clips/split.json" ]; }
 }
 
+# synth_set WHAT OUT CLIPS FRAMES SEED SPLIT LOG: one synthetic set unless OUT already holds one. The model's
+# input size: the loader then only decodes, it never resizes. The workers run one thread each, so the
+# synthesis can share the machine with a build or the CUDA tests.
+synth_set() {
+  local what=$1 out=$2 clips=$3 frames=$4 seed=$5 split=$6 log=$7 s0
+  [ -f "$out/clips/split.json" ] && return 0
+  s0=$(date +%s)
+  timeout 300 python -m fourdrvo synth --out "$out" --clips "$clips" --frames "$frames" --seed "$seed" --split $split \
+    --image-size 640 400 --lidar-points 0 --workers "$(nproc)" --no-progress > "$OUT/$log" 2>&1 \
+    || { stamp "synthesis of the $what failed (exit $?)"; tail -5 "$OUT/$log"; return 1; }
+  stamp "$what: $clips x $frames frames in $(( $(date +%s) - s0 )) s: $out"
+}
+
 stage_data() {
   data_ready && { stamp "data: $TRAIN_DATA is there"; return 0; }
-  # The model's input size: the loader then only decodes, it never resizes. The workers run one
-  # thread each, so the synthesis can share the machine with a build or the CUDA tests.
-  local s0; s0=$(date +%s)
-  if [ ! -f "$TRAIN_DATA/clips/split.json" ]; then
-    timeout 300 python -m fourdrvo synth --out "$TRAIN_DATA" --clips "${SYNTH_CLIPS:-120}" --frames "${SYNTH_FRAMES:-80}" \
-      --seed "${SYNTH_SEED:-1}" --split ${SYNTH_SPLIT:-0.9 0.1 0} --image-size 640 400 --lidar-points 0 \
-      --workers "$(nproc)" --no-progress > "$OUT/train-data.log" 2>&1 \
-      || { stamp "synthesis failed (exit $?)"; tail -5 "$OUT/train-data.log"; return 1; }
-    stamp "data: ${SYNTH_CLIPS:-120} x ${SYNTH_FRAMES:-80} frames in $(( $(date +%s) - s0 )) s: $TRAIN_DATA"
-  fi
-  if [ "$SYNTH_VAL_CLIPS" != 0 ] && [ ! -f "$VAL_DATA/clips/split.json" ]; then
-    s0=$(date +%s)
-    timeout 300 python -m fourdrvo synth --out "$VAL_DATA" --clips "$SYNTH_VAL_CLIPS" --frames "${SYNTH_VAL_FRAMES:-250}" \
-      --seed "${SYNTH_VAL_SEED:-2}" --split 0 1 0 --image-size 640 400 --lidar-points 0 \
-      --workers "$(nproc)" --no-progress > "$OUT/val-data.log" 2>&1 \
-      || { stamp "synthesis of the validation set failed (exit $?)"; tail -5 "$OUT/val-data.log"; return 1; }
-    stamp "validation data: $SYNTH_VAL_CLIPS x ${SYNTH_VAL_FRAMES:-250} frames in $(( $(date +%s) - s0 )) s: $VAL_DATA"
-  fi
+  synth_set data "$TRAIN_DATA" "${SYNTH_CLIPS:-120}" "${SYNTH_FRAMES:-80}" "${SYNTH_SEED:-1}" "${SYNTH_SPLIT:-0.9 0.1 0}" \
+    train-data.log || return 1
+  [ "$SYNTH_VAL_CLIPS" = 0 ] || synth_set "validation data" "$VAL_DATA" "$SYNTH_VAL_CLIPS" "${SYNTH_VAL_FRAMES:-250}" \
+    "${SYNTH_VAL_SEED:-2}" "0 1 0" val-data.log
 }
 
 stage_train() {
