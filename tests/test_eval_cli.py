@@ -67,8 +67,13 @@ def test_eval_files_mode_end_to_end(traj_dirs, capsys):
     md = (run / "table.md").read_text()
     assert "| Method | 03 t_rel | 03 r_rel | short t_rel | short r_rel | Mean t_rel | Mean r_rel |" in md
     assert f"| mine | {exp.t_rel:.3f} | {exp.r_rel:.3f} | n/a | n/a |" in md
-    assert "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] | abs yaw bias [deg] |" in md
-    assert re.search(r"\| b \| [0-9.]+ \| 0\.6000 \| 0\.000 \| n/a \| 0\.3000 \|", md), md
+    assert "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] | abs yaw bias [deg] | " \
+        "step gain |" in md
+    assert re.search(r"\| b \| [0-9.]+ \| 0\.6000 \| 0\.000 \| n/a \| 0\.3000 \| 1\.000 \|", md), md
+    # the step gain: mine travels 0.53 of each 0.5 m step on 03 and 0.6 on short, b the right length
+    assert table["methods"]["mine"]["per_sequence"]["03"]["step_gain"] == pytest.approx(0.53 / 0.5, rel=1e-9)
+    assert table["methods"]["mine"]["mean"]["step_gain"] == pytest.approx((0.53 + 0.6) / 2 / 0.5, rel=1e-9)
+    assert table["methods"]["b"]["mean"]["step_gain"] == pytest.approx(1.0, rel=1e-9)
     # the yaw bias: signed per sequence (b turns 0.6 deg per frame less than the truth, mine 0.05
     # more), the mean of its absolute values over the sequences (short is straight: 0)
     assert table["methods"]["b"]["per_sequence"]["03"]["yaw_bias_deg"] == pytest.approx(-0.6, abs=1e-9)

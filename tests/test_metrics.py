@@ -200,6 +200,26 @@ def test_rotation_split_by_motion_sees_a_model_that_does_not_turn():
     assert d["turn_gain"] is None and d["rae_turn_deg"] is None and d["rae_still_deg"] is None
 
 
+def test_step_gain_is_the_scale_of_the_translation_on_moving_frames():
+    """Steps 7 % short everywhere: step_gain 0.93; standing frames do not count; a step the wrong
+    way counts against it; the camera-like frame gives the same gain."""
+    gt_rel = np.stack([rel_motion(0.4)] * 60 + [rel_motion(0.2, 1.0)] * 20 + [rel_motion(0.0)] * 20)
+    short = np.stack([rel_motion(0.93 * 0.4)] * 60 + [rel_motion(0.93 * 0.2, 1.0)] * 20 + [rel_motion(0.003)] * 20)
+    assert M.frame_errors_relative(gt_rel, short).step_gain == pytest.approx(0.93, abs=1e-9)
+    backwards = np.stack([rel_motion(-0.4)] * 60 + [rel_motion(0.2, 1.0)] * 20 + [rel_motion(0.0)] * 20)
+    expect = (-60 * 0.16 + 20 * 0.04) / (60 * 0.16 + 20 * 0.04)
+    assert M.frame_errors_relative(gt_rel, backwards).step_gain == pytest.approx(expect, abs=1e-9)
+    sideways = np.stack([rel_motion(0.0, 0.0, 0.4)] * 60 + [rel_motion(0.2, 1.0)] * 20 + [rel_motion(0.0)] * 20)
+    assert M.frame_errors_relative(gt_rel, sideways).step_gain == pytest.approx(0.8 / 10.4, abs=1e-9)
+    Q = make_pose(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), np.zeros(3))
+    to_cam = lambda T: np.linalg.inv(Q) @ T @ Q
+    assert M.frame_errors_relative(to_cam(gt_rel), to_cam(short)).step_gain == pytest.approx(0.93, abs=1e-9)
+    standing = np.stack([rel_motion(0.0)] * 5)
+    assert math.isnan(M.frame_errors_relative(standing, standing).step_gain)
+    assert math.isnan(M.FrameErrors(np.zeros(0), np.zeros(0)).step_gain)
+    assert M.evaluate_sequence("x", path(6, 0.4), path(6, 0.5)).as_dict()["step_gain"] == pytest.approx(1.25)
+
+
 def test_rotation_bias_is_the_signed_mean_that_the_rae_hides():
     """A constant extra yaw adds up over a segment, zero-mean noise of the same size mostly
     cancels: rot_bias / yaw_bias tell them apart where the RAE does not."""

@@ -212,6 +212,8 @@ class FrameErrors:
     estimated motion of each frame, for the errors split by motion (``turn_gain``, ``rae_turn``,
     ``rae_still``); without them those are NaN. ``excess_rotvec[n-1, 3]`` (deg): the rotation
     vector of ``R_gt^T R_est``, what the estimate turns beyond the truth, for ``rot_bias``.
+    ``gt_tvec`` / ``pred_tvec`` ``[n-1, 3]`` (m): the true and the estimated translation of each
+    frame, for ``step_gain``.
 
     The means hide what a model does in turns when most frames are straight: a model that never
     turns keeps a low RAE on such data. ``turn_gain`` measures it directly. They also hide a bias:
@@ -224,6 +226,8 @@ class FrameErrors:
     gt_rotvec: Optional[np.ndarray] = None
     pred_rotvec: Optional[np.ndarray] = None
     excess_rotvec: Optional[np.ndarray] = None
+    gt_tvec: Optional[np.ndarray] = None
+    pred_tvec: Optional[np.ndarray] = None
 
     @property
     def rte(self) -> float:
@@ -247,6 +251,20 @@ class FrameErrors:
         if m is None or not m.any():
             return float("nan")
         g, p = self.gt_rotvec[m], self.pred_rotvec[m]
+        return float((p * g).sum() / (g * g).sum())
+
+    @property
+    def step_gain(self) -> float:
+        """How far the estimate travels of the true translation, on the frames that move (true step
+        at least ``STILL_M``): the least-squares scale ``sum <t_est, t_gt> / sum |t_gt|^2``. 1: the
+        right length, below 1: steps too short (a scale drift that t_rel shows only mixed with the
+        heading's). NaN without moving frames."""
+        if self.gt_tvec is None or self.pred_tvec is None:
+            return float("nan")
+        m = np.linalg.norm(self.gt_tvec, axis=-1) >= STILL_M
+        if not m.any():
+            return float("nan")
+        g, p = self.gt_tvec[m], self.pred_tvec[m]
         return float((p * g).sum() / (g * g).sum())
 
     @property
@@ -288,7 +306,8 @@ def frame_errors_relative(gt_rel, pred_rel) -> FrameErrors:
     excess = np.swapaxes(G[:, :3, :3], -1, -2) @ P[:, :3, :3]
     return FrameErrors(np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3]) * RAD2DEG,
                        np.linalg.norm(G[:, :3, 3], axis=1), rotation_vectors(G[:, :3, :3]) * RAD2DEG,
-                       rotation_vectors(P[:, :3, :3]) * RAD2DEG, rotation_vectors(excess) * RAD2DEG)
+                       rotation_vectors(P[:, :3, :3]) * RAD2DEG, rotation_vectors(excess) * RAD2DEG,
+                       G[:, :3, 3].copy(), P[:, :3, 3].copy())
 
 
 def frame_errors(gt, pred) -> FrameErrors:
@@ -324,6 +343,7 @@ class SequenceMetrics:
                 "paper": self.paper.as_dict(), "kitti": self.kitti.as_dict(),
                 "rte_m": _nan_to_none(self.frames.rte), "rae_deg": _nan_to_none(self.frames.rae),
                 "turn_gain": _nan_to_none(self.frames.turn_gain),
+                "step_gain": _nan_to_none(self.frames.step_gain),
                 "rae_turn_deg": _nan_to_none(self.frames.rae_turn),
                 "rae_still_deg": _nan_to_none(self.frames.rae_still),
                 "yaw_bias_deg": _nan_to_none(self.frames.yaw_bias),

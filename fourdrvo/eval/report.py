@@ -23,6 +23,8 @@ UNITS = {
     "rte": "m per frame (mean ||t|| of the per-frame error pose)",
     "rae": "deg per frame (mean angle of the per-frame error pose)",
     "turn_gain": f"fraction of the true rotation turned, on frames turning >= {TURN_DEG:g} deg (1 = right, 0 = no turn)",
+    "step_gain": f"fraction of the true translation travelled, on frames moving >= {STILL_M:g} m (1 = right, "
+                 "below 1: steps too short)",
     "rae_turn": f"deg per frame, the frames turning >= {TURN_DEG:g} deg",
     "rae_still": f"deg per frame, the frames moving < {STILL_M:g} m (the car stands: the estimate's own rotation)",
     "yaw_bias": "deg per frame, the mean rotation about the trajectories' z axis (the radar frame's yaw) the estimate "
@@ -73,7 +75,7 @@ def build_table(results: Mapping[str, Mapping[str, SequenceMetrics]], sequences:
                      "rte_m": _num(mean_over_sequences(rows[s]["rte_m"] for s in seqs)),
                      "rae_deg": _num(mean_over_sequences(rows[s]["rae_deg"] for s in seqs)),
                      **{k: _num(mean_over_sequences(rows[s].get(k) for s in seqs))
-                        for k in ("turn_gain", "rae_turn_deg", "rae_still_deg")},
+                        for k in ("turn_gain", "rae_turn_deg", "rae_still_deg", "step_gain")},
                      # signed biases of different sequences would cancel in a plain mean
                      "yaw_bias_abs_deg": _num(mean_over_sequences(
                          None if rows[s].get("yaw_bias_deg") is None else abs(rows[s]["yaw_bias_deg"]) for s in seqs))},
@@ -109,18 +111,19 @@ def format_markdown(table: dict, digits: int = 3) -> str:
     if excl:
         lines += ["", "Sequences shorter than the shortest segment (n/a) are left out of the Mean: "
                   + "; ".join(f"{m}: {', '.join(v)}" for m, v in excl.items())]
-    # The means of RAE hide what a method does in turns when most frames are straight
-    lines += ["", "## Rotation by motion (means over sequences that have such frames)", "",
-              "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] | abs yaw bias [deg] |",
-              "|---|---|---|---|---|---|"]
+    # The means of RAE hide what a method does in turns when most frames are straight, and t_rel
+    # mixes a scale drift with the heading's
+    lines += ["", "## Rotation by motion, and the step length (means over sequences that have such frames)", "",
+              "| Method | RAE [deg] | RAE turning [deg] | turn gain | RAE standing [deg] | abs yaw bias [deg] | step gain |",
+              "|---|---|---|---|---|---|---|"]
     for m, d in table["methods"].items():
         mean = d["mean"]
         lines.append(f"| {m} | {_f(mean['rae_deg'], 4)} | {_f(mean.get('rae_turn_deg'), 4)} | "
                      f"{_f(mean.get('turn_gain'), digits)} | {_f(mean.get('rae_still_deg'), 4)} | "
-                     f"{_f(mean.get('yaw_bias_abs_deg'), 4)} |")
+                     f"{_f(mean.get('yaw_bias_abs_deg'), 4)} | {_f(mean.get('step_gain'), digits)} |")
     head2 = ["Method", "Sequence", "frames", "GT length [m]", "segments", "t_rel", "r_rel",
              "KITTI t [%]", "KITTI r [deg/100m]", "RTE [m]", "RAE [deg]", "RAE turning [deg]", "turn gain",
-             "RAE standing [deg]", "yaw bias [deg]"]
+             "RAE standing [deg]", "yaw bias [deg]", "step gain"]
     lines += ["", "## Details per sequence", "", "| " + " | ".join(head2) + " |", "|" + "---|" * len(head2)]
     for m, d in table["methods"].items():
         for s in seqs:
@@ -130,7 +133,7 @@ def format_markdown(table: dict, digits: int = 3) -> str:
                 _f(r["t_rel"], digits), _f(r["r_rel"], digits),
                 _f(r["kitti"]["t_rel"], 2, 100.0), _f(r["kitti"]["r_rel"], 2, 100.0),
                 _f(r["rte_m"], 4), _f(r["rae_deg"], 4), _f(r.get("rae_turn_deg"), 4), _f(r.get("turn_gain"), digits),
-                _f(r.get("rae_still_deg"), 4), _f(r.get("yaw_bias_deg"), 4)]) + " |")
+                _f(r.get("rae_still_deg"), 4), _f(r.get("yaw_bias_deg"), 4), _f(r.get("step_gain"), digits)]) + " |")
     rt = {m: d["runtime"] for m, d in table["methods"].items() if "runtime" in d}
     if rt:
         lines += ["", "## Runtime per frame [ms]", "", "| Method | mean | median | max |", "|---|---|---|---|"]
