@@ -60,10 +60,12 @@ def test_checkpoint_files_and_best(data_dir, tmp_path):
             assert os.path.isfile(os.path.join(ck, f"epoch_{e:03d}{suffix}"))
     best = json.load(open(os.path.join(ck, "best.json")))
     assert best["epoch"] in (1, 2) and best["val_score"] > 0
-    # every validated epoch reports the rotation by motion: None where no frame turns or stands
+    # every validated epoch reports the errors by motion: None where no frame turns, stands or moves
     for row in _log(res["run_dir"]):
-        for key in ("val_turn_gain", "val_rae_still", "val_yaw_bias"):
+        for key in ("val_turn_gain", "val_rae_still", "val_yaw_bias", "val_step_gain"):
             assert row[key] is None or math.isfinite(row[key]), (key, row[key])
+        if row.get("val_score") is not None:                 # the validation clips move
+            assert math.isfinite(row["val_step_gain"]) and row["val_step_gain"] != 0.0
     state = torch.load(os.path.join(ck, "epoch_002.state.pt"), weights_only=True)
     assert state["epoch"] == 2
     assert find_checkpoint(res["run_dir"]).endswith("epoch_002")

@@ -190,7 +190,8 @@ def plot_confidence_overlay(image, uv, confidence, path: PathLike, depth=None, t
 TRAINING_CURVES = (("training loss", ("train_loss",)),
                    ("loss terms (train and validation)", ("train_L_t", "val_L_t", "train_L_e", "val_L_e")),
                    ("validation drift", ("val_t_rel", "val_r_rel", "val_score")),
-                   ("validation rotation by motion (turn gain: 1 = right)", ("val_turn_gain", "val_rae_still", "val_yaw_bias")),
+                   ("validation by motion (turn gain, step gain: 1 = right)",
+                    ("val_turn_gain", "val_step_gain", "val_rae_still", "val_yaw_bias")),
                    ("learning rate", ("lr",)))
 
 

@@ -129,7 +129,7 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
             gt.setdefault(seq, []).append(Tg[i])
     model.train(was_training)
     res: Dict[str, Any] = {"val_L_e": float(np.mean(le)), "val_L_t": float(np.mean(lt))}
-    t_rel, r_rel, rte, rae, gain, still, yaw_bias = [], [], [], [], [], [], []
+    t_rel, r_rel, rte, rae, gain, still, yaw_bias, step = [], [], [], [], [], [], [], []
     for seq in pred:
         fe = M.frame_errors_relative(np.stack(gt[seq]), np.stack(pred[seq]))
         rte.append(fe.rte)
@@ -137,6 +137,7 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
         gain.append(fe.turn_gain)
         still.append(fe.rae_still)
         yaw_bias.append(abs(fe.yaw_bias))
+        step.append(fe.step_gain)
         re = M.relative_errors(relative_to_absolute(np.stack(gt[seq])), relative_to_absolute(np.stack(pred[seq])))
         if math.isfinite(re.t_rel):
             t_rel.append(re.t_rel)
@@ -146,8 +147,10 @@ def validate(model, ds, device: torch.device, cfg: TrainConfig, bf16: bool) -> D
     res["val_t_rel"] = float(np.mean(t_rel)) if t_rel else None
     res["val_r_rel"] = float(np.mean(r_rel)) if r_rel else None
     # Straight frames dominate most clips, so RAE and r_rel stay low for a model that never turns
-    # ... and a small yaw bias, which the long segments of a test clip add up, hides in the means
-    for key, vals in (("val_turn_gain", gain), ("val_rae_still", still), ("val_yaw_bias", yaw_bias)):
+    # ... and a small yaw bias, which the long segments of a test clip add up, hides in the means,
+    # as steps a few per cent short hide in t_rel beside the heading's drift
+    for key, vals in (("val_turn_gain", gain), ("val_rae_still", still), ("val_yaw_bias", yaw_bias),
+                      ("val_step_gain", step)):
         m = M.mean_over_sequences(vals)
         res[key] = m if math.isfinite(m) else None
     # Model selection: the paper's metrics when the clips are long enough, per-frame errors otherwise

@@ -45,7 +45,7 @@ STATE_FORMAT = "fourdrvo-train-state-v1"
 # Every column a row can have; rows of epochs without validation leave the val_* cells empty.
 LOG_COLUMNS = ("epoch", "lr", "steps", "time_s", "samples_per_s", "graph_steps", "train_loss", "train_L_e", "train_L_t",
                "val_L_e", "val_L_t", "val_rte", "val_rae", "val_t_rel", "val_r_rel", "val_turn_gain", "val_rae_still",
-               "val_yaw_bias", "val_score")
+               "val_yaw_bias", "val_step_gain", "val_score")
 
 
 def _rng_state() -> Dict[str, Any]:
