@@ -202,6 +202,15 @@ TURN_DEG = 0.5
 STILL_M = 0.01
 
 
+def _gain(gt: np.ndarray, pred: np.ndarray, mask: Optional[np.ndarray]) -> float:
+    """The least-squares scale ``sum <pred, gt> / sum |gt|^2`` of the vectors ``[m, 3]`` where
+    ``mask``; NaN without a mask or a selected row."""
+    if mask is None or not mask.any():
+        return float("nan")
+    g, p = gt[mask], pred[mask]
+    return float((p * g).sum() / (g * g).sum())
+
+
 @dataclass
 class FrameErrors:
     """Per-frame errors of the relative motions ``T_{k<-k+1}``, ``k = 0..n-2``.
@@ -247,11 +256,7 @@ class FrameErrors:
         """How much of the true rotation the estimate turns, on the frames that turn: the
         least-squares scale ``sum <w_est, w_gt> / sum |w_gt|^2`` of the rotation vectors. 1: the
         right amount, 0: no turn, below 0: the wrong way. NaN without turning frames."""
-        m = self._turning()
-        if m is None or not m.any():
-            return float("nan")
-        g, p = self.gt_rotvec[m], self.pred_rotvec[m]
-        return float((p * g).sum() / (g * g).sum())
+        return _gain(self.gt_rotvec, self.pred_rotvec, self._turning())
 
     @property
     def step_gain(self) -> float:
@@ -261,11 +266,7 @@ class FrameErrors:
         heading's). NaN without moving frames."""
         if self.gt_tvec is None or self.pred_tvec is None:
             return float("nan")
-        m = np.linalg.norm(self.gt_tvec, axis=-1) >= STILL_M
-        if not m.any():
-            return float("nan")
-        g, p = self.gt_tvec[m], self.pred_tvec[m]
-        return float((p * g).sum() / (g * g).sum())
+        return _gain(self.gt_tvec, self.pred_tvec, np.linalg.norm(self.gt_tvec, axis=-1) >= STILL_M)
 
     @property
     def rae_turn(self) -> float:
