@@ -12,15 +12,19 @@ Per op, in one process and alternated, the median over ``--repeats`` rounds of t
   the Python autograd kernel that ``torch.library.register_autograd`` installed on every call.
 
 Their difference is what the no-grad path saves per call. The cost-volume ops (the layers the
-attentive cost volume runs at radar size, bound by host time) get four more columns, with gradients:
-the public function with every floating input a leaf that requires grad,
+attentive cost volume runs at radar size, bound by host time) and deform_sample (the image
+branch's sampling) get four more columns, with gradients: the public function with every floating
+input a leaf that requires grad,
 
 * ``grad fwd``: the forward, which records the op's autograd node (its eager autograd.Function);
 * ``fwd+bwd``: that forward and ``torch.autograd.grad`` into every leaf (a fixed output gradient);
 
 and the same two through ``torch.ops.fourdrvo.<op>`` (``registered``: the dispatcher's autograd
 kernel that ``torch.library.register_autograd`` installed; in a tree before the stable-ABI port, the
-C++ autograd node).
+C++ autograd node). One more row, ``autograd floor``, is no fourdrvo op: ``torch.autograd.grad``
+through an aten ``x * 2`` of 4 elements, what the autograd engine alone costs per backward on this
+machine (on CUDA the engine runs the backward on its device thread), so a ``fwd+bwd`` column can
+be read as that floor plus the op's own cost.
 
 On CUDA the calls are not synchronised (one synchronisation per round): host time, as when a
 radar-size network runs eagerly. ``--ops-from`` times the ``fourdrvo_ops`` of another checkout with
@@ -92,10 +96,14 @@ def grad_cases(fourdrvo_ops, device: str):
     idx = torch.randint(0, N, (B, N, K), generator=g).to(device)
     w1, w2, gw, b = leaf(C, C), leaf(C, C), leaf(C, 10), leaf(C)
     s, v = leaf(B, N, K, C), leaf(B, N, K, C)
+    value, loc = leaf(B, 16, 1, C), torch.rand(B, N, 1, 1, 2, 2, generator=g).to(device).requires_grad_()
+    aw = torch.rand(B, N, 1, 1, 2, generator=g).softmax(-1).to(device).requires_grad_()
+    shapes, starts = torch.tensor([[4, 4]], device=device), torch.tensor([0], device=device)
     fwds = {
         "cost_volume_preact": ((f1, f2, x1, x2, idx, gw, b), [f1, f2, x1, x2, gw, b]),
         "cost_volume_first_layer": ((f1, f2, x1, x2, idx, w1, w2, gw, b), [f1, f2, x1, x2, w1, w2, gw, b]),
         "softmax_aggregate": ((s, v, idx), [s, v]),
+        "deform_sample": ((value, shapes, starts, loc, aw), [value, loc, aw]),
     }
 
     def fwd_bwd(fwd, leaves):
@@ -109,6 +117,13 @@ def grad_cases(fourdrvo_ops, device: str):
         out[name] = {"grad fwd": public, "fwd+bwd": fwd_bwd(public, leaves),
                      "grad fwd registered": registered, "fwd+bwd registered": fwd_bwd(registered, leaves)}
     return out
+
+
+def autograd_floor(device: str):
+    """``torch.autograd.grad`` through an aten ``x * 2`` of 4 elements: the engine's own cost."""
+    x = torch.randn(4, device=device, requires_grad=True)
+    grad_out = torch.ones(4, device=device)
+    return lambda: torch.autograd.grad(x * 2, (x,), grad_out)
 
 
 def import_ops(checkout):
@@ -175,13 +190,19 @@ def main(argv=None) -> int:
                 line += f"   {k} {med[k]:7.2f} us"
         rows.append(row)
         print(line, flush=True)
+    floor = autograd_floor(args.device)
+    for _ in range(200):
+        floor()
+    us = statistics.median(per_call_us(floor, args.calls, args.device) for _ in range(args.repeats))
+    rows.append({"op": "autograd floor (aten x * 2)", "fwd_bwd_us": round(us, 2)})
+    print(f"{'autograd floor (aten x * 2)':26s} fwd+bwd {us:7.2f} us", flush=True)
     columns = ["op", "public_us", "through_autograd_us", "saved_us", "grad_fwd_us", "fwd_bwd_us",
                "grad_fwd_registered_us", "fwd_bwd_registered_us"]
     path = save_results("call-overhead", env, rows, columns, out_dir=args.out,
                         notes=f"median of {args.repeats} rounds of {args.calls} calls, {args.threads} thread(s); "
                               "public / through autograd without gradients, grad fwd / fwd+bwd (cost-volume "
-                              "ops) with every floating input requiring grad, through the public function and "
-                              "(registered) through torch.ops.fourdrvo"
+                              "ops, deform_sample) with every floating input requiring grad, through the public function and "
+                              "(registered) through torch.ops.fourdrvo; autograd floor: torch.autograd.grad of an aten x * 2"
                               + (f"; fourdrvo_ops of {env['ops_from']}" if args.ops_from else ""))
     print(markdown_table(rows, columns))
     print(f"results: {path}.md")

@@ -98,8 +98,13 @@ def test_call_overhead_cpu_smoke_run(tmp_path):
     assert bench_call_overhead.main(["--repeats", "1", "--calls", "3", "--out", str(tmp_path)]) == 0
     (js,) = [p for p in tmp_path.iterdir() if p.suffix == ".json"]
     rows = json.loads(js.read_text())["rows"]
-    assert {r["op"] for r in rows} >= {"gather", "knn", "cost_volume_first_layer", "deform_sample"}
-    assert all(r["public_us"] > 0 and r["through_autograd_us"] > 0 for r in rows), rows
+    ops = [r for r in rows if not r["op"].startswith("autograd floor")]
+    assert {r["op"] for r in ops} >= {"gather", "knn", "cost_volume_first_layer", "deform_sample"}
+    assert all(r["public_us"] > 0 and r["through_autograd_us"] > 0 for r in ops), rows
+    with_grads = {r["op"] for r in ops if r.get("fwd_bwd_us", 0) > 0}
+    assert with_grads == {"cost_volume_preact", "cost_volume_first_layer", "softmax_aggregate", "deform_sample"}, rows
+    (floor,) = [r for r in rows if r["op"].startswith("autograd floor")]
+    assert floor["fwd_bwd_us"] > 0
 
 
 def test_environment_commit_override(monkeypatch):
