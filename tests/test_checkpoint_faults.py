@@ -61,7 +61,7 @@ def kill_child(run_dir, step, log):
 FILES = ["epoch_002.safetensors", "epoch_002.json", "epoch_002.state.pt", "log.jsonl", "log.csv", "best.json",
          "last.json"]
 STEPS = ([f"write:{f}" for f in FILES] + [f"replace:{f}" for f in FILES]
-         + [f"epoch_002:{s}" for s in ("files", "log", "best", "last")])
+         + [f"epoch_002:{s}" for s in ("files", "log", "best", "last", "pruned")])
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +101,7 @@ def test_kill_at_each_step_then_resume_is_complete(killed_runs, step):
         assert temp_files(run), "a kill mid-write leaves its temporary file (what resume must delete)"
     stem = find_checkpoint(str(run))
     done = int(os.path.basename(stem).split("_")[1])
-    assert done == (2 if step in ("replace:last.json", "epoch_002:last") else 1)
+    assert done == (2 if step in ("replace:last.json", "epoch_002:last", "epoch_002:pruned") else 1)
     rows = reconcile(str(run), done)
     assert not temp_files(run)
     run_epochs(run, done + 1, rows)

@@ -71,6 +71,30 @@ def test_checkpoint_files_and_best(data_dir, tmp_path):
     assert find_checkpoint(res["run_dir"]).endswith("epoch_002")
 
 
+def test_old_training_states_are_deleted_and_the_run_still_resumes(data_dir, tmp_path):
+    """keep_states: only the last N epochs keep their optimizer/RNG state (a resume needs the
+    latest); every epoch keeps its weights and sidecar. A resume from an epoch without its state
+    names the file and the setting."""
+    res = train(_cfg(data_dir, tmp_path / "r", keep_states=1))
+    ck = os.path.join(res["run_dir"], "checkpoints")
+    assert sorted(n for n in os.listdir(ck) if n.endswith(".state.pt")) == ["epoch_003.state.pt"]
+    for e in (1, 2, 3):
+        assert os.path.isfile(os.path.join(ck, f"epoch_{e:03d}.safetensors"))
+        assert os.path.isfile(os.path.join(ck, f"epoch_{e:03d}.json"))
+    resumed = train(_cfg(data_dir, tmp_path / "r", epochs=4, keep_states=1), resume=res["run_dir"])
+    assert [r["epoch"] for r in _log(resumed["run_dir"])] == [1, 2, 3, 4]
+    assert sorted(n for n in os.listdir(ck) if n.endswith(".state.pt")) == ["epoch_004.state.pt"]
+    with pytest.raises(FileNotFoundError, match=r"epoch_002\.state\.pt .*missing.*keep_states"):
+        train(_cfg(data_dir, tmp_path / "r", epochs=5), resume=os.path.join(ck, "epoch_002.safetensors"))
+
+    every = train(_cfg(data_dir, tmp_path / "all", keep_states=0))
+    ck = os.path.join(every["run_dir"], "checkpoints")
+    assert sorted(n for n in os.listdir(ck) if n.endswith(".state.pt")) == [
+        f"epoch_{e:03d}.state.pt" for e in (1, 2, 3)]
+    with pytest.raises(ValueError, match="keep_states must be an integer >= 0"):
+        _cfg(data_dir, tmp_path / "bad", keep_states=-1)
+
+
 def test_interrupted_checkpoint_write_keeps_previous(data_dir, tmp_path, monkeypatch):
     run = tmp_path / "crash"
     train(_cfg(data_dir, run, epochs=1))

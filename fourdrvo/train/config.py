@@ -49,6 +49,8 @@ class TrainConfig:
     val_every: int = 1
     progress: bool = True
     cuda_graph: str = "auto"            # auto | on | off: the step replayed from a CUDA graph (captured_step)
+    keep_states: int = 2                # optimizer/RNG state files kept for the last N epochs (0 = every epoch;
+                                        # weights and sidecars stay for every epoch: fourdrvo.train.state)
     model: Dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
 
     def __post_init__(self) -> None:
@@ -95,7 +97,7 @@ FIELDS_ADDED_LATER = {"aug_rot_deg": [0.5, 0.5, 3.0], "aug_trans": [0.5, 0.3, 0.
 
 #: TrainConfig's counts and their minimum; its rates (True: must be > 0, False: >= 0)
 _INT_MIN = {"epochs": 1, "batch_size": 1, "lr_step": 1, "val_every": 1, "workers": 0, "seed": 0,
-            "max_steps_per_epoch": 0, "max_val_pairs": 0}
+            "max_steps_per_epoch": 0, "max_val_pairs": 0, "keep_states": 0}
 _FLOAT_RANGE = {"lr": False, "lr_gamma": True, "weight_decay": False, "grad_clip": False, "time_limit_min": False,
                 "aug_still_m": False}
 

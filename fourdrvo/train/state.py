@@ -17,11 +17,17 @@ The protocol of one epoch (:func:`save_epoch`), every file written by ``fourdrvo
     2. log.jsonl and log.csv, rewritten whole from the rows of epochs 1..N
     3. best.json (the lowest val_score among those rows)
     4. last.json, last: the epoch counts as done only once it moves
+    5. the state files of epochs older than the last ``keep_states`` (TrainConfig; 0 keeps all)
+       deleted: only a resume needs one, and only the latest; every epoch keeps its weights and
+       sidecar, which model selection and evaluation read (a full-model state is twice its
+       weights: 100 epochs of states would take 1.1 GB).
 
 A crash before step 4 leaves last.json at the previous epoch with all of that epoch's files
-intact; the log and best.json may already name the new epoch. :func:`reconcile` (run on every
-resume) therefore rebuilds the log and best.json from the per-epoch rows up to the resumed epoch
-and deletes temporary files, so every crash point resumes to a complete, right state (tested by
+intact (step 5 of the previous epoch kept its state: ``keep_states`` >= 1 keeps the latest); the
+log and best.json may already name the new epoch. A crash in step 5 leaves an old state file
+more, which the next epoch's step 5 deletes. :func:`reconcile` (run on every resume) therefore
+rebuilds the log and best.json from the per-epoch rows up to the resumed epoch and deletes
+temporary files, so every crash point resumes to a complete, right state (tested by
 killing the process at each step: ``FOURDRVO_FAULT``, :func:`fourdrvo.io.fault_point`).
 """
 from __future__ import annotations
@@ -32,6 +38,7 @@ import json
 import os
 import pickle
 import random
+import re
 from typing import Any, Dict, List, Optional
 
 import numpy as np
@@ -141,8 +148,8 @@ def save_epoch(run_dir: str, model, optimizer, scheduler, epoch: int, rows: List
                cfg: TrainConfig) -> str:
     """Write epoch ``epoch`` (whose row is ``rows[-1]``; ``rows`` are the rows of epochs 1..epoch)
     in the order of the module docstring; returns the checkpoint stem. Fault steps
-    (:func:`fourdrvo.io.fault_point`): ``epoch_NNN:files``, ``:log``, ``:best``, ``:last`` after
-    each step, and the ``write:<name>`` / ``replace:<name>`` steps of every file."""
+    (:func:`fourdrvo.io.fault_point`): ``epoch_NNN:files``, ``:log``, ``:best``, ``:last``, ``:pruned``
+    after each step, and the ``write:<name>`` / ``replace:<name>`` steps of every file."""
     from fourdrvo.model.checkpoint import save_checkpoint
 
     row = rows[-1]
@@ -165,7 +172,27 @@ def save_epoch(run_dir: str, model, optimizer, scheduler, epoch: int, rows: List
     write_json(os.path.join(run_dir, "checkpoints", "last.json"), {"epoch": epoch,
                                                                     "checkpoint": os.path.basename(stem)})
     fault_point(f"{tag}:last")
+    prune_states(run_dir, epoch, cfg.keep_states)
+    fault_point(f"{tag}:pruned")
     return stem
+
+
+_STATE_FILE = re.compile(r"^epoch_(\d+)\.state\.pt$")
+
+
+def prune_states(run_dir: str, epoch: int, keep: int) -> List[str]:
+    """Delete ``epoch_NNN.state.pt`` of every epoch NNN <= ``epoch - keep`` (``keep`` 0: none);
+    returns the deleted paths. The weights and sidecars stay."""
+    if keep <= 0:
+        return []
+    ck = os.path.join(run_dir, "checkpoints")
+    gone = []
+    for name in sorted(os.listdir(ck)):
+        m = _STATE_FILE.match(name)
+        if m and int(m.group(1)) <= epoch - keep:
+            os.remove(os.path.join(ck, name))
+            gone.append(os.path.join(ck, name))
+    return gone
 
 
 def _logged_rows(run_dir: str) -> Dict[int, Dict[str, Any]]:
@@ -243,7 +270,9 @@ def load_training_state(stem: str) -> Dict[str, Any]:
     truncated, not loadable without running code, not ours or its RNG state is damaged."""
     path = stem + ".state.pt"
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"resume: {path} (optimizer/scheduler state) is missing")
+        raise FileNotFoundError(f"resume: {path} (optimizer/scheduler state) is missing; a run keeps it for "
+                                "its last keep_states epochs (2 unless set): resume from the run folder or "
+                                "its last.json, or start from these weights with init")
     if os.path.getsize(path) == 0:
         raise ValueError(f"resume: {path} is empty")
     try:
