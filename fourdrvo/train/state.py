@@ -180,19 +180,16 @@ def save_epoch(run_dir: str, model, optimizer, scheduler, epoch: int, rows: List
 _STATE_FILE = re.compile(r"^epoch_(\d+)\.state\.pt$")
 
 
-def prune_states(run_dir: str, epoch: int, keep: int) -> List[str]:
-    """Delete ``epoch_NNN.state.pt`` of every epoch NNN <= ``epoch - keep`` (``keep`` 0: none);
-    returns the deleted paths. The weights and sidecars stay."""
+def prune_states(run_dir: str, epoch: int, keep: int) -> None:
+    """Delete ``epoch_NNN.state.pt`` of every epoch NNN <= ``epoch - keep`` (``keep`` 0: none).
+    The weights and sidecars stay."""
     if keep <= 0:
-        return []
+        return
     ck = os.path.join(run_dir, "checkpoints")
-    gone = []
-    for name in sorted(os.listdir(ck)):
+    for name in os.listdir(ck):
         m = _STATE_FILE.match(name)
         if m and int(m.group(1)) <= epoch - keep:
             os.remove(os.path.join(ck, name))
-            gone.append(os.path.join(ck, name))
-    return gone
 
 
 def _logged_rows(run_dir: str) -> Dict[int, Dict[str, Any]]:
