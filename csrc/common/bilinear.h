@@ -9,9 +9,10 @@
 // with no corner inside (|x| or |y| far outside, NaN or Inf) contributes 0 and gets 0 gradient.
 //
 // Memory safety without a host check: the CUDA path never reads spatial_shapes on the host, so a
-// level whose (H, W, start) is inconsistent with value's S is rejected or clipped here: a level with
-// H or W outside [1, S] or start outside [0, S) has no valid corner, and every corner index must
-// also lie in [0, S). With H, W <= S < 2^31 the products below cannot overflow int64.
+// level whose (H, W, start) is inconsistent with value's S is skipped whole: deform_level_fits says
+// whether every pixel of the level lies in [0, S), and only such levels are sampled. The corner
+// indices are then relative to the level start and need no bounds check of their own. With
+// H, W <= S < 2^31 the products below cannot overflow int64.
 #pragma once
 
 #include <cmath>
@@ -21,18 +22,27 @@
 
 namespace fourdrvo {
 
-FDR_HD bool deform_level_ok(int64_t H, int64_t W, int64_t start, int64_t S) {
-  return H >= 1 && W >= 1 && H <= S && W <= S && start >= 0 && start < S;
+FDR_HD bool deform_level_fits(int64_t H, int64_t W, int64_t start, int64_t S) {
+  return H >= 1 && W >= 1 && H <= S && W <= S && start >= 0 && start < S && H * W <= S - start;
 }
 
 // Corner k = 2*dy + dx: 0 = (y0, x0), 1 = (y0, x1), 2 = (y1, x0), 3 = (y1, x1).
 template <typename acc_t>
 struct BilinearCorners {
-  int idx[4];  // pixel index along value's S axis (level start included); only where `mask` has bit k
+  int idx[4];  // pixel index inside the level (y * W + x, add the level start for value's S axis); only
+               // where `mask` has bit k
   acc_t w[4];  // bilinear weights, 0 where the corner is invalid
   acc_t lx, ly;  // fractional offsets x - x0, y - y0 (the backward needs them)
-  int mask;      // bit k set: corner k is inside the level and inside [0, S)
+  int mask;      // bit k set: corner k is inside the level
 };
+
+// No corner: mask 0 and every weight and offset 0, so a caller may run the backward formulas on it.
+template <typename acc_t>
+FDR_HD void clear_corners(BilinearCorners<acc_t>& c) {
+  for (int k = 0; k < 4; ++k) c.idx[k] = 0, c.w[k] = acc_t(0);
+  c.lx = c.ly = acc_t(0);
+  c.mask = 0;
+}
 
 FDR_HD float floor_acc(float v) {
 #if defined(__CUDA_ARCH__)
@@ -49,24 +59,28 @@ FDR_HD double floor_acc(double v) {
 #endif
 }
 
-// Fills c for the sample at normalised (loc_x, loc_y) of a level (H, W, start) of a value with S
-// pixels. Returns false when no corner is valid (the sample contributes nothing and gets no
-// gradient). The caller must have checked deform_level_ok(H, W, start, S).
+// Fills c for the sample at normalised (loc_x, loc_y) of a level of H x W pixels. Returns false
+// (and cleared corners) when no corner is inside (the sample contributes nothing and gets no gradient). The
+// caller must have checked deform_level_fits for the level.
 template <typename acc_t>
-FDR_HD bool bilinear_corners(acc_t loc_x, acc_t loc_y, int64_t H, int64_t W, int64_t start, int64_t S,
-                             BilinearCorners<acc_t>& c) {
+FDR_HD bool bilinear_corners(acc_t loc_x, acc_t loc_y, int64_t H, int64_t W, BilinearCorners<acc_t>& c) {
   const acc_t x = loc_x * acc_t(W) - acc_t(0.5);
   const acc_t y = loc_y * acc_t(H) - acc_t(0.5);
   // Written so that NaN fails: only samples with a corner possibly inside go on, which also keeps
   // the float -> int conversions below in range.
-  if (!(x >= acc_t(-1) && x < acc_t(W) && y >= acc_t(-1) && y < acc_t(H))) return false;
+  if (!(x >= acc_t(-1) && x < acc_t(W) && y >= acc_t(-1) && y < acc_t(H))) {
+    clear_corners(c);
+    return false;
+  }
   const acc_t fx = floor_acc(x), fy = floor_acc(y);
+  // -1 <= x0 < W and -1 <= y0 < H; an in-level corner index is < H * W <= S < 2^31 (an int), the
+  // others are computed in int64 (y0 + 1 = H may reach past 2^31) and dropped
   const int64_t x0 = int64_t(fx), y0 = int64_t(fy);
   c.lx = x - fx;
   c.ly = y - fy;
   const acc_t hx = acc_t(1) - c.lx, hy = acc_t(1) - c.ly;
   const bool vx0 = x0 >= 0, vx1 = x0 + 1 < W, vy0 = y0 >= 0, vy1 = y0 + 1 < H;
-  const int64_t base = start + y0 * W + x0;
+  const int64_t base = y0 * W + x0;
   const int64_t off[4] = {base, base + 1, base + W, base + W + 1};
   const bool ok[4] = {vy0 && vx0, vy0 && vx1, vy1 && vx0, vy1 && vx1};
   const acc_t ww[4] = {hy * hx, hy * c.lx, c.ly * hx, c.ly * c.lx};
@@ -75,10 +89,9 @@ FDR_HD bool bilinear_corners(acc_t loc_x, acc_t loc_y, int64_t H, int64_t W, int
 #pragma unroll
 #endif
   for (int k = 0; k < 4; ++k) {
-    const bool v = ok[k] && off[k] >= 0 && off[k] < S;
-    c.idx[k] = v ? int(off[k]) : 0;
-    c.w[k] = v ? ww[k] : acc_t(0);
-    c.mask |= v ? (1 << k) : 0;
+    c.idx[k] = ok[k] ? int(off[k]) : 0;
+    c.w[k] = ok[k] ? ww[k] : acc_t(0);
+    c.mask |= ok[k] ? (1 << k) : 0;
   }
   return c.mask != 0;
 }

@@ -55,12 +55,12 @@ Tensor deform_sample_cpu(const Tensor& value_in, const Tensor& shapes_in, const 
           for (int64_t p = 0; p < P; ++p) {
             const int64_t i = (row * L + l) * P + p;
             BilinearCorners<acc_t> c;
-            if (!bilinear_corners(lp[2 * i], lp[2 * i + 1], Hl, Wl, start, S, c)) continue;
+            if (!bilinear_corners(lp[2 * i], lp[2 * i + 1], Hl, Wl, c)) continue;
             const acc_t a = wp[i];
             for (int k = 0; k < 4; ++k) {
               if (!(c.mask >> k & 1)) continue;
               const acc_t cw = a * c.w[k];
-              const acc_t* v = vp + ((b * S + c.idx[k]) * H + h) * D;
+              const acc_t* v = vp + ((b * S + start + c.idx[k]) * H + h) * D;
               for (int64_t ch = 0; ch < D; ++ch) ac[ch] += cw * v[ch];
             }
           }
@@ -119,18 +119,18 @@ std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cpu(
               for (int64_t p = 0; p < P; ++p) {
                 const int64_t i = (row * L + l) * P + p, j = l * P + p;
                 BilinearCorners<acc_t>& c = corners[j];
-                inside[j] = bilinear_corners(lp[2 * i], lp[2 * i + 1], Hl, Wl, start, S, c);
+                inside[j] = bilinear_corners(lp[2 * i], lp[2 * i + 1], Hl, Wl, c);
                 if (!inside[j]) continue;
                 for (int k = 0; k < 4; ++k) {
                   if (!(c.mask >> k & 1)) continue;
-                  const int64_t off = ((b * S + c.idx[k]) * H + h) * D;
+                  const int64_t off = ((b * S + start + c.idx[k]) * H + h) * D;
                   FDR_PREFETCH(vp + off, 0);
                   FDR_PREFETCH(gvp + off, 1);
                 }
               }
             }
             for (int64_t l = 0; l < L; ++l) {
-              const int64_t Hl = shp[2 * l], Wl = shp[2 * l + 1];
+              const int64_t Hl = shp[2 * l], Wl = shp[2 * l + 1], start = stp[l];
               for (int64_t p = 0; p < P; ++p) {
                 const int64_t i = (row * L + l) * P + p;
                 if (!inside[l * P + p]) continue;
@@ -139,7 +139,7 @@ std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cpu(
                 acc_t dot[4] = {acc_t(0), acc_t(0), acc_t(0), acc_t(0)};
                 for (int k = 0; k < 4; ++k) {
                   if (!(c.mask >> k & 1)) continue;
-                  const int64_t off = ((b * S + c.idx[k]) * H + h) * D;
+                  const int64_t off = ((b * S + start + c.idx[k]) * H + h) * D;
                   const acc_t* v = vp + off;
                   acc_t* gvr = gvp + off;
                   const acc_t cw = a * c.w[k];

@@ -4,19 +4,25 @@
 // the warp) per output row (b, q, h); lane j owns the channel vectors [(k*G + j)*VEC, +VEC) for
 // k < NCH, VEC = 16 bytes of value's dtype when D allows it (float4 / 8 halves / 2 doubles), else 1.
 // All lanes of a group walk the same L*P samples: the location, weight and the 4 corner indices and
-// weights are computed by every lane (a broadcast load of 12 bytes and ~20 FLOPs, cheaper than
-// shuffling 8 values from one lane), then each lane gathers its channels of the valid corners with
-// vector loads and accumulates in float32 (float64 for float64). Rows whose D exceeds
-// G*VEC*NCH take several channel passes (the corner math is repeated per pass; only large D).
-// Groups take the rows head-major inside a batch element ((b, h, q) order, row_of_group): with
-// uniformly spread samples the value gathers are L2-bandwidth bound (B=8, Q=10000, 8 heads, 16
-// samples, D=32 float32: 5.2 GB of 128-byte corner lines per call), and this order keeps the few
-// (b, h) planes an SM works on at a time small enough for the small levels to be served from L1;
-// levels whose per-head plane exceeds L1 bypass it (ld.global.cg) so they do not evict those.
+// weights are computed by every lane (a broadcast load of 12 bytes and ~20 instructions, cheaper
+// than shuffling 8 values from one lane), then each lane gathers its channels of the valid corners
+// with vector loads and accumulates in float32 (float64 for float64). The forward takes the samples
+// in chunks of kUnroll: the corners of a chunk first, then all of its loads, so 16 corner loads per
+// lane are in flight at once. Rows whose D exceeds G*VEC*NCH take several channel passes (only
+// large D).
+// With uniformly spread samples the forward is bound by the instructions of that corner math, not
+// by memory (Deformable-DETR size on an H200: SM throughput 77 %, L2 31 % in Nsight Compute), so
+// it gives each lane two channel vectors where D has them (half the lanes repeat the math); the
+// backward, which also carries the atomics, keeps one vector per lane. Both take the rows
+// head-major inside a batch element ((b, h, q) order, row_of_group), so the few (b, h) value planes
+// an SM works on at a time keep the small levels in L1. In the backward, levels whose per-head
+// plane exceeds L1 bypass it (ld.global.cg) so they do not evict those; in the forward the same
+// bypass made it slower (kernel variants timed side by side at that size).
 // spatial_shapes and level_start_index are read on the device (a few cached loads per level): no
 // host synchronisation anywhere, so the op is CUDA-graph capturable. Inconsistent level values are
-// not detected here (that needs a device-to-host copy); common/bilinear.h bounds-checks every
-// level and corner against S, so they cannot make the kernels read or write out of bounds.
+// not detected here (that needs a device-to-host copy); a level that does not lie inside value's
+// S pixels is skipped whole (common/bilinear.h: deform_level_fits), so they cannot make the kernels
+// read or write out of bounds.
 //
 // Backward: the group keeps its grad_out channels in registers; per sample each lane forms the 4
 // partial dot products <grad_out, corner value> over its channels, folds them into the three
@@ -24,7 +30,8 @@
 // xor-shuffles (no shared memory, no barriers); lane 0 writes grad_loc / grad_weight, so those two
 // never use atomics and are deterministic. grad_value is a scatter:
 // * default: vector atomics (red.global.add.v4.f32 on sm_90, scalar elsewhere) into a float32
-//   (float64) buffer; flagged with alertNotDeterministic;
+//   (float64) buffer; the autograd backward never takes it under
+//   torch.use_deterministic_algorithms(True);
 // * deterministic: the kernel writes, per sample corner, the scalar coefficient weight*bilinear and
 //   the destination pixel-row key (b, s, h); a stable sort of the keys groups the contributions
 //   per destination in ascending source order and a gather kernel sums coef * grad_out rows. This
@@ -100,6 +107,7 @@ struct Dims {
   int64_t Q;
   int S, H, D, L, P;
   int G, log2G;
+  bool loc_pairs;  // loc is aligned to a pair of scalars: (x, y) in one load (forward)
 };
 
 // Groups walk the rows head-major inside a batch element: group t -> (b, h, q), so the blocks
@@ -153,6 +161,34 @@ __device__ __forceinline__ void load_value(const scalar_t* __restrict__ p, bool 
 
 
 
+// Samples whose corners are found before any of their value loads is issued: the loads of kUnroll
+// samples (4 corners each) are then in flight together instead of one sample's at a time.
+constexpr int kUnroll = 4;
+
+// Corners and weights of samples p0 .. p0 + kUnroll - 1 of one level (cleared past P or outside).
+template <typename scalar_t, typename acc_t>
+__device__ __forceinline__ void sample_chunk(const scalar_t* __restrict__ loc, const scalar_t* __restrict__ weight,
+                                             int64_t i0, int p0, const Dims& d, int64_t Hl, int64_t Wl,
+                                             BilinearCorners<acc_t> (&c)[kUnroll], acc_t (&a)[kUnroll]) {
+#pragma unroll
+  for (int u = 0; u < kUnroll; ++u) {
+    const int64_t i = i0 + p0 + u;
+    a[u] = acc_t(0);
+    if (p0 + u >= d.P) {
+      clear_corners(c[u]);
+      continue;
+    }
+    acc_t x, y;
+    if (d.loc_pairs) {
+      const Pack<scalar_t, 2> xy = *reinterpret_cast<const Pack<scalar_t, 2>*>(loc + 2 * i);
+      x = static_cast<acc_t>(xy.v[0]), y = static_cast<acc_t>(xy.v[1]);
+    } else {
+      x = static_cast<acc_t>(loc[2 * i]), y = static_cast<acc_t>(loc[2 * i + 1]);
+    }
+    if (bilinear_corners(x, y, Hl, Wl, c[u])) a[u] = static_cast<acc_t>(weight[i]);
+  }
+}
+
 template <typename scalar_t, typename acc_t, int VEC, int NCH>
 __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __restrict__ value,
                                                               const int64_t* __restrict__ shapes,
@@ -166,8 +202,7 @@ __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __
   const int lane = int(t & (d.G - 1));
   int64_t b, h;
   const int64_t row = row_of_group(grp, d, b, h);
-  const int64_t pix_stride = int64_t(d.H) * d.D;
-  const int64_t plane_bytes_per_pixel = int64_t(d.D) * int64_t(sizeof(scalar_t));
+  const int pix_stride = d.H * d.D;  // fits an int (checked on the host)
   const scalar_t* vb = value + (b * d.S * d.H + h) * d.D;
   const int span = d.G * VEC * NCH;
   for (int c0 = 0; c0 < d.D; c0 += span) {
@@ -176,38 +211,34 @@ __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __
     for (int j = 0; j < NCH; ++j)
 #pragma unroll
       for (int e = 0; e < VEC; ++e) acc[j][e] = acc_t(0);
-    // One level's samples; via_l1: the L1 policy of its corner loads.
-    auto level = [&](bool via_l1, int64_t Hl, int64_t Wl, int64_t st, int64_t i0) {
-      for (int p = 0; p < d.P; ++p) {
-        const int64_t i = i0 + p;
-        BilinearCorners<acc_t> c;
-        if (!bilinear_corners(static_cast<acc_t>(loc[2 * i]), static_cast<acc_t>(loc[2 * i + 1]), Hl, Wl, st,
-                              int64_t(d.S), c))
-          continue;
-        const acc_t a = static_cast<acc_t>(weight[i]);
-#pragma unroll
-        for (int k = 0; k < 4; ++k) {
-          if (!(c.mask >> k & 1)) continue;
-          const acc_t cw = a * c.w[k];
-          const scalar_t* vr = vb + int64_t(c.idx[k]) * pix_stride;
-#pragma unroll
-          for (int j = 0; j < NCH; ++j) {
-            const int ch = c0 + (j * d.G + lane) * VEC;
-            if (ch < d.D) {
-              acc_t v[VEC];
-              load_value<VEC>(vr + ch, via_l1, v);
-#pragma unroll
-              for (int e = 0; e < VEC; ++e) acc[j][e] += cw * v[e];
-            }
-          }
-        }
-      }
-    };
     for (int l = 0; l < d.L; ++l) {
       const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
-      if (!deform_level_ok(Hl, Wl, st, int64_t(d.S))) continue;
+      if (!deform_level_fits(Hl, Wl, st, int64_t(d.S))) continue;
+      const scalar_t* vl = vb + st * pix_stride;
       const int64_t i0 = (row * d.L + l) * d.P;
-      level(Hl * Wl * plane_bytes_per_pixel <= kL1PlaneBytes, Hl, Wl, st, i0);  // Hl, Wl <= S < 2^31
+      for (int p0 = 0; p0 < d.P; p0 += kUnroll) {
+        BilinearCorners<acc_t> c[kUnroll];
+        acc_t a[kUnroll];
+        sample_chunk(loc, weight, i0, p0, d, Hl, Wl, c, a);
+#pragma unroll
+        for (int u = 0; u < kUnroll; ++u)
+#pragma unroll
+          for (int k = 0; k < 4; ++k) {
+            if (!(c[u].mask >> k & 1)) continue;
+            const acc_t cw = a[u] * c[u].w[k];
+            const scalar_t* vr = vl + int64_t(c[u].idx[k]) * pix_stride;  // one 32 x 32 -> 64-bit multiply
+#pragma unroll
+            for (int j = 0; j < NCH; ++j) {
+              const int ch = c0 + (j * d.G + lane) * VEC;
+              if (ch < d.D) {
+                acc_t v[VEC];
+                load_vec<VEC>(vr + ch, v);
+#pragma unroll
+                for (int e = 0; e < VEC; ++e) acc[j][e] += cw * v[e];
+              }
+            }
+          }
+      }
     }
 #pragma unroll
     for (int j = 0; j < NCH; ++j) {
@@ -217,9 +248,19 @@ __global__ void __launch_bounds__(kThreads) deform_fwd_kernel(const scalar_t* __
   }
 }
 
+// The backward is bound by the loads and atomics it has in flight: for one channel vector per lane
+// and 32-bit or smaller scalars, three resident blocks per SM (at most 85 registers a thread) beat
+// the compiler's own allocation (96 registers, two blocks) at Deformable-DETR size, and a chunked
+// sample loop like the forward's (more registers again) was slower still
+// (docs/benchmarks/nvidia-h200.md). Wider lanes and float64 need their registers: no bound there.
+template <typename scalar_t, int NCH>
+constexpr int bwd_blocks_per_sm() {
+  return NCH == 1 && sizeof(scalar_t) <= 4 ? 3 : 1;
+}
+
 // grad_value goes to `gv` with atomics, or (gv == nullptr) to coef/keys for the deterministic gather.
 template <typename scalar_t, typename acc_t, int VEC, int NCH>
-__global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
+__global__ void __launch_bounds__(kThreads, bwd_blocks_per_sm<scalar_t, NCH>()) deform_bwd_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ value, const int64_t* __restrict__ shapes,
     const int64_t* __restrict__ starts, const scalar_t* __restrict__ loc, const scalar_t* __restrict__ weight,
     acc_t* __restrict__ gv, acc_t* __restrict__ coef, void* __restrict__ keys, bool key32,
@@ -231,7 +272,7 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
   const unsigned mask = group_mask(d.G);
   int64_t b, h;
   const int64_t row = row_of_group(grp, d, b, h);
-  const int64_t pix_stride = int64_t(d.H) * d.D;
+  const int pix_stride = d.H * d.D;  // fits an int (checked on the host)
   const int64_t plane_bytes_per_pixel = int64_t(d.D) * int64_t(sizeof(scalar_t));
   const int64_t vrow0 = (b * d.S * d.H + h) * d.D;  // value / grad_value offset of pixel 0
   const int64_t key_none = int64_t(d.rows / d.QH) * d.S * d.H;  // B*S*H: sorts after every real key
@@ -250,11 +291,12 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
   }
   // One level's samples; via_l1: the L1 policy of its corner loads.
   auto level = [&](bool via_l1, bool level_ok, int64_t Hl, int64_t Wl, int64_t st, int64_t i0) {
+    const int64_t lrow0 = level_ok ? vrow0 + st * pix_stride : vrow0;  // offset of the level's pixel 0
     for (int p = 0; p < d.P; ++p) {
       const int64_t i = i0 + p;
       BilinearCorners<acc_t> c;
       const bool ok = level_ok && bilinear_corners(static_cast<acc_t>(loc[2 * i]), static_cast<acc_t>(loc[2 * i + 1]),
-                                                   Hl, Wl, st, int64_t(d.S), c);
+                                                   Hl, Wl, c);
       if (!ok) {
         if (lane == 0) {
           grad_weight[i] = static_cast<scalar_t>(0.f);
@@ -288,7 +330,7 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
 #pragma unroll
           for (int k = 0; k < 4; ++k) {
             if (!(c.mask >> k & 1)) continue;
-            const int64_t off = vrow0 + int64_t(c.idx[k]) * pix_stride + ch;
+            const int64_t off = lrow0 + int64_t(c.idx[k]) * pix_stride + ch;
             acc_t v[VEC];
             load_value<VEC>(value + off, via_l1, v);
             acc_t s = acc_t(0);
@@ -320,7 +362,7 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
           for (int k = 0; k < 4; ++k) {
             const bool v = c.mask >> k & 1;
             coef[4 * i + k] = v ? a * c.w[k] : acc_t(0);
-            const int64_t key = v ? (b * d.S + c.idx[k]) * d.H + h : key_none;
+            const int64_t key = v ? (b * d.S + st + c.idx[k]) * d.H + h : key_none;
             if (key32) static_cast<int32_t*>(keys)[4 * i + k] = int32_t(key);
             else static_cast<int64_t*>(keys)[4 * i + k] = key;
           }
@@ -330,7 +372,7 @@ __global__ void __launch_bounds__(kThreads) deform_bwd_kernel(
   };
   for (int l = 0; l < d.L; ++l) {
     const int64_t Hl = shapes[2 * l], Wl = shapes[2 * l + 1], st = starts[l];
-    const bool level_ok = deform_level_ok(Hl, Wl, st, int64_t(d.S));
+    const bool level_ok = deform_level_fits(Hl, Wl, st, int64_t(d.S));
     const int64_t i0 = (row * d.L + l) * d.P;
     level(level_ok && Hl * Wl * plane_bytes_per_pixel <= kL1PlaneBytes, level_ok, Hl, Wl, st, i0);
   }
@@ -362,16 +404,21 @@ struct Config {
   Dims d;
 };
 
+// forward: two channel vectors per lane where D has them (half the lanes repeat a sample's corner
+// math, which bounds the forward; at Deformable-DETR size 4 lanes x 2 float4 beat 8 x 1,
+// docs/benchmarks/nvidia-h200.md); backward: one, its lanes also carry the atomics and the dot
+// products. loc_pairs is the forward's (the backward reads loc by scalars).
 Config make_config(int64_t B, int64_t S, int64_t H, int64_t D, int64_t L, int64_t P, int64_t Q, int vec_max,
-                   bool aligned) {
+                   bool aligned, bool forward) {
   Config cfg;
   cfg.vec = (aligned && D % vec_max == 0) ? vec_max : 1;
   const int64_t nvec = D / cfg.vec;
-  cfg.nch = nvec <= 32 ? 1 : nvec <= 64 ? 2 : 4;
+  if (forward) cfg.nch = nvec <= 1 ? 1 : nvec <= 64 ? 2 : 4;
+  else cfg.nch = nvec <= 32 ? 1 : nvec <= 64 ? 2 : 4;
   int G = pow2_at_least(std::max<int64_t>(1, (nvec + cfg.nch - 1) / cfg.nch), 1, 32);
   int log2G = 0;
   while ((1 << log2G) < G) ++log2G;
-  cfg.d = Dims{B * Q * H, Q * H, Q, int(S), int(H), int(D), int(L), int(P), G, log2G};
+  cfg.d = Dims{B * Q * H, Q * H, Q, int(S), int(H), int(D), int(L), int(P), G, log2G, false};
   return cfg;
 }
 
@@ -399,6 +446,7 @@ void check_dims_fit(int64_t H, int64_t D, int64_t L, int64_t P) {
   check_fits_int32(D, "value: D");
   check_fits_int32(L, "spatial_shapes: L");
   check_fits_int32(P, "loc: P");
+  check_fits_int32(H * D, "value: H * D");
 }
 
 Tensor deform_sample_cuda(const Tensor& value_in, const Tensor& shapes_in, const Tensor& starts_in,
@@ -417,8 +465,9 @@ Tensor deform_sample_cuda(const Tensor& value_in, const Tensor& shapes_in, const
   FDR_DISPATCH_FLOATING(value.scalar_type(), "deform_sample_cuda", [&] {
     using acc_t = acc_type_t<scalar_t>;
     constexpr int kVecMax = 16 / sizeof(scalar_t);
-    const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax,
-        aligned16(value.data_ptr()) && aligned16(out.data_ptr()));
+    Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax,
+        aligned16(value.data_ptr()) && aligned16(out.data_ptr()), true);
+    cfg.d.loc_pairs = reinterpret_cast<uintptr_t>(loc.data_ptr()) % (2 * sizeof(scalar_t)) == 0;
     FDR_DEFORM_SWITCH(kVecMax, [&] {
       deform_fwd_kernel<scalar_t, acc_t, VEC, NCH><<<grid_for(cfg.d), kThreads, 0, stream>>>(
           value.mutable_data_ptr<scalar_t>(), shapes.mutable_data_ptr<int64_t>(), starts.mutable_data_ptr<int64_t>(),
@@ -456,7 +505,7 @@ std::tuple<Tensor, Tensor, Tensor> deform_sample_backward_cuda(
     const auto acc_type = scalar_type_v<acc_t>;
     constexpr int kVecMax = 16 / sizeof(scalar_t);
     const Config cfg = make_config(B, S, H, D, L, P, Q, kVecMax,
-        aligned16(value.data_ptr()) && aligned16(grad.data_ptr()));
+        aligned16(value.data_ptr()) && aligned16(grad.data_ptr()), false);
     Tensor gv_acc, coef, keys;
     const int64_t num_pix_rows = B * S * H;
     const bool key32 = num_pix_rows < int64_t(std::numeric_limits<int32_t>::max());

@@ -225,6 +225,22 @@ def test_non_contiguous(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_loc_at_odd_offset(device):
+    """A contiguous loc view one scalar into its buffer: its (x, y) pairs are not aligned to two
+    scalars, so the CUDA kernels must read them one by one (they read a pair at once otherwise)."""
+    value, ss, st, loc, weight = make_inputs(2, 5, 2, 8, SHAPES_2, 3, device=device, seed=21)
+    buf = torch.zeros(loc.numel() + 1, device=device, dtype=loc.dtype)
+    buf[1:] = loc.flatten()
+    l_odd = buf[1:].view(loc.shape)
+    assert l_odd.is_contiguous() and l_odd.data_ptr() % (2 * l_odd.element_size()) != 0
+    go = torch.randn(2, 5, 16, device=device)
+    torch.testing.assert_close(deform_sample(value, ss, st, l_odd, weight), deform_sample(value, ss, st, loc, weight))
+    back = torch.ops.fourdrvo._deform_sample_backward
+    for a, b in zip(back(go, value, ss, st, l_odd, weight, False), back(go, value, ss, st, loc, weight, False)):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_borders_and_outside(device, dtype):
     ss, st, S = levels([(4, 5)], device)
@@ -386,7 +402,7 @@ def test_cuda_inconsistent_levels_are_memory_safe():
     value, ss, st, loc, weight = make_inputs(2, 6, 2, 8, SHAPES_2, 2, device="cuda", seed=15)
     bad = [(torch.tensor([[100, 100], [3, 2]], device="cuda"), st),  # level larger than S: skipped
            (ss, torch.tensor([0, 10**12], device="cuda")),  # start past S: skipped
-           (torch.tensor([[6, 4], [6, 4]], device="cuda"), st),  # second level runs past S: clipped
+           (torch.tensor([[6, 4], [6, 4]], device="cuda"), st),  # second level runs past S: skipped
            (torch.tensor([[-3, 4], [0, 2]], device="cuda"), st)]
     go = torch.ones(2, 6, 16, device="cuda")
     for s_bad, st_bad in bad:
