@@ -50,8 +50,8 @@ def deform_sample(value: torch.Tensor, spatial_shapes: torch.Tensor, level_start
     Checks: on the CPU the levels must tile S (``sum H_l W_l == S``, ``level_start_index`` the
     cumulative sizes), else ValueError. On CUDA those values are not checked (that would need a
     device-to-host copy, which breaks CUDA graphs and costs a sync): inconsistent levels give wrong
-    numbers but stay memory-safe, since every level and every corner index is bounds-checked against
-    S on the device.
+    numbers but stay memory-safe, since the device checks that each level lies inside value's S
+    pixels and skips one that does not.
     """
     require_kernels(value, "deform_sample")
     return call(torch.ops.fourdrvo.deform_sample.default, value, spatial_shapes, level_start_index, loc, weight)
