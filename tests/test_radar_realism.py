@@ -437,3 +437,35 @@ def test_cluster_mean_adds_angle_peaks_at_the_same_range_and_doppler():
     dev = np.concatenate([az[inv == g] - az[inv == g].mean() for g in np.flatnonzero(size >= 3)])
     spread = dev.std() * np.sqrt(3.0 / 2.0)                 # groups of ~3: the spread of offsets about their mean
     assert 0.9 <= spread <= 2.2, spread
+
+
+def test_snr_angle_exponent_scales_each_detections_angle_noise():
+    """_measure's angle_scale multiplies each point's azimuth and elevation noise (range noise
+    unchanged); snr_angle_exponent e > 0 changes a scan (which detections pass the camera field of
+    view depends on the noise, as on the sensor) and keeps its size."""
+    from dataclasses import replace
+
+    from fourdrvo.data.synthetic.radar import _measure, simulate_scan
+
+    sim = ClipSimulator(SynthConfig(n_clips=1, n_frames=3, seed=6), 0, with_images=False)
+    prof = replace(sim.profile, el_outlier_frac=0.0)
+    pts = np.tile([[20.0, 0.0, 0.0]], (4000, 1))
+
+    def spread(scale):
+        m = _measure(pts, np.random.default_rng(0), prof, np.full(len(pts), scale))
+        r = np.linalg.norm(m, axis=1)
+        return float(np.arctan2(m[:, 1], m[:, 0]).std()), float(np.arcsin(m[:, 2] / r).std()), r
+
+    (a1, e1, r1), (a4, e4, r4) = spread(1.0), spread(4.0)
+    assert a4 == pytest.approx(4 * a1, rel=1e-6) and e4 == pytest.approx(4 * e1, rel=1e-6)
+    assert a1 == pytest.approx(np.deg2rad(prof.sigma_az_deg), rel=0.05)
+    np.testing.assert_allclose(r1, r4)
+
+    def scan(profile):
+        return simulate_scan(sim.scene, sim.T_odom_radar[1], sim.v_radar_world[1], float(sim.traj.times[1]),
+                             int(sim.n_target[1]), np.random.default_rng(3), profile, sim.calib,
+                             sim.cfg.image_size)[0]
+
+    p0, p1 = scan(prof), scan(replace(prof, snr_angle_exponent=1.0))
+    assert abs(len(p1) - len(p0)) <= 0.05 * len(p0)
+    assert not (len(p0) == len(p1) and np.allclose(p0, p1))

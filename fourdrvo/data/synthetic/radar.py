@@ -107,6 +107,10 @@ class RadarProfile:
     # precise); the scan's count stays the same, so fewer distinct reflectors are seen
     cluster_mean: float = 1.5
     cluster_spread_deg: float = 1.5
+    # angle accuracy grows with the signal-to-noise ratio (Cramer-Rao: sigma ~ 1 / sqrt(SNR)): a
+    # detection's azimuth and elevation noise is sigma * 10^(-e (score - scan median) / 20), clipped to
+    # 0.25-4x, so strong returns are precise and weak ones scatter; e = 0: every detection alike
+    snr_angle_exponent: float = 0.0
     radar_height: float = 0.484        # m above ground (VoD's T_cam_radar and 1.30 m camera height)
 
     def __post_init__(self) -> None:
@@ -427,16 +431,18 @@ def surface_points(scene: Scene, T_world_sensor: np.ndarray, t: float, rng: np.r
     return np.concatenate([pl[:, :2] @ lev.R.T + o[:2], pl[:, 2:3]], axis=1)
 
 
-def _measure(pts: np.ndarray, rng: np.random.Generator, profile: RadarProfile) -> np.ndarray:
+def _measure(pts: np.ndarray, rng: np.random.Generator, profile: RadarProfile,
+             angle_scale: np.ndarray | None = None) -> np.ndarray:
     """Measurement noise in spherical coordinates: range, azimuth and (coarse, heavy-tailed)
-    elevation."""
+    elevation; ``angle_scale`` ``[N]`` multiplies each point's angle noise (None: 1)."""
     n = len(pts)
     if n == 0:
         return np.zeros((0, 3))
+    k = 1.0 if angle_scale is None else angle_scale
     r = np.linalg.norm(pts, axis=1) + rng.normal(0, profile.sigma_range, n)
-    a = np.arctan2(pts[:, 1], pts[:, 0]) + rng.normal(0, np.deg2rad(profile.sigma_az_deg), n)
+    a = np.arctan2(pts[:, 1], pts[:, 0]) + rng.normal(0, np.deg2rad(profile.sigma_az_deg), n) * k
     sig_e = np.where(rng.random(n) < profile.el_outlier_frac, profile.el_outlier_deg, profile.sigma_el_deg)
-    e = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])) + rng.normal(0, 1.0, n) * np.deg2rad(sig_e)
+    e = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])) + rng.normal(0, 1.0, n) * np.deg2rad(sig_e) * k
     r = np.maximum(r, 0.5)
     return np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], axis=1)
 
@@ -497,8 +503,11 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     _, first = np.unique(cell[order], return_index=True)
     win = np.sort(order[first])
     idx, score = idx[win], score[win]
+    angle_scale = None
+    if profile.snr_angle_exponent > 0.0 and len(score):
+        angle_scale = np.clip(10.0 ** (-profile.snr_angle_exponent * (score - np.median(score)) / 20.0), 0.25, 4.0)
     # measured positions (noise before the field-of-view filter, as on the real sensor)
-    meas = _measure(p[idx], rng, profile)
+    meas = _measure(p[idx], rng, profile, angle_scale)
     in_f = fov_mask(meas, calib, image_size, z_max=3.0)
 
     # ---- budget
@@ -521,6 +530,7 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
     j = np.concatenate([top(in_f, n_real_in), top(~in_f, n_real_out)])
     sel = idx[j]
     meas_sel = meas[j]
+    scale_sel = None if angle_scale is None else angle_scale[j]
     # if the scene is too open to supply enough real returns, the shortfall becomes ground clutter
     shortfall = max(0, n_real_in - int(in_f.sum()))
 
@@ -590,7 +600,7 @@ def simulate_scan(scene: Scene, T_world_radar: np.ndarray, v_radar_world: np.nda
         a_k = np.arctan2(pts[k, 1], pts[k, 0]) + rng.normal(0.0, sd, len(k))
         e_k = np.arcsin(np.clip(pts[k, 2] / r_k, -1, 1)) + rng.normal(0.0, sd, len(k))
         q_k = np.stack([r_k * np.cos(e_k) * np.cos(a_k), r_k * np.cos(e_k) * np.sin(a_k), r_k * np.sin(e_k)], 1)
-        meas_sel = np.concatenate([meas_sel, _measure(q_k, rng, profile)])
+        meas_sel = np.concatenate([meas_sel, _measure(q_k, rng, profile, None if scale_sel is None else scale_sel[k])])
         vr_true = np.concatenate([vr_true, vr_true[k]])
         rcs_sel = np.concatenate([rcs_sel, rcs_sel[k] - rng.uniform(3.0, 10.0, len(k))])
         kind_sel = np.concatenate([kind_sel, kind_sel[k]])
