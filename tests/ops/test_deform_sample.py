@@ -227,7 +227,7 @@ def test_non_contiguous(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_loc_at_odd_offset(device):
     """A contiguous loc view one scalar into its buffer: its (x, y) pairs are not aligned to two
-    scalars, so the CUDA kernels must read them one by one (they read a pair at once otherwise)."""
+    scalars, so the CUDA forward must read them one by one (it reads a pair at once otherwise)."""
     value, ss, st, loc, weight = make_inputs(2, 5, 2, 8, SHAPES_2, 3, device=device, seed=21)
     buf = torch.zeros(loc.numel() + 1, device=device, dtype=loc.dtype)
     buf[1:] = loc.flatten()
